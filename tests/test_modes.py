@@ -50,13 +50,13 @@ def plant(beam: exact_modes.Beam, segments: int) -> PlantParameters:
         time_step=1e-5, hub_clamped=beam.hub_clamped)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def exact(case: str) -> np.ndarray:
     beam, cut = CASES[case]
     return exact_modes.frequencies(beam, cut, SCAN_STEP)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def model(case: str, segments: int) -> np.ndarray:
     """Non-zero model frequencies, ascending (the rigid mode of a free hub removed)."""
     beam, _ = CASES[case]
@@ -134,7 +134,8 @@ def test_frequencies_within_one_percent_at_40_segments(case: str) -> None:
     """First four non-zero model frequencies at N = 40 agree with the exact ones within 1%.
 
     Exact solution: roots Ω of the harmonic-motion ODE of eqs. (2)-(7) with the clamp (4) and the
-    tip/hub conditions (5)-(7) (exact_modes, transfer matrix expm(A(Ω) z)), matched by sorted order.
+    tip/hub conditions (5)-(7) (exact_modes, transfer matrix expm(A(Ω) z)), matched in sorted
+    order.
     """
     freq = exact(case)
     np.testing.assert_allclose(model(case, 40)[:MODES], freq, rtol=1e-2)

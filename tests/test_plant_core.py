@@ -12,8 +12,15 @@ import numpy as np
 import pytest
 
 from timo_msgs_py import layout
-from timo_sim_node.core import (Plant, PlantParameters, linear_model, natural_frequencies,
-                                paper_initial_state, rest_state, stable_time_step)
+from timo_sim_node.core import (
+    Plant,
+    PlantParameters,
+    linear_model,
+    natural_frequencies,
+    paper_initial_state,
+    rest_state,
+    stable_time_step,
+)
 from timo_sim_node.core.disturbances import from_function
 
 PAPER = PlantParameters()

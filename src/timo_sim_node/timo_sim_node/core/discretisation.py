@@ -192,7 +192,7 @@ def linear_model(p: PlantLike) -> LinearModel:
 
     def slope(row: int, cols: tuple[int, int, int], offset: int, base: int) -> None:
         # one-sided second-order stencil (3 f_N − 4 f_{N−1} + f_{N−2}) / (2 dz)
-        for col, weight in zip(cols, (3.0, -4.0, 1.0)):
+        for col, weight in zip(cols, (3.0, -4.0, 1.0), strict=True):
             if col >= base:
                 c[row, offset + col] += weight / (2.0 * dz)
 

@@ -1,0 +1,68 @@
+# Entry points for people and CI. Everything runs from the repo's own .venv (make setup).
+#
+#   make setup   create/update .venv (idempotent; a stamp makes the second run instant)
+#   make test    setup + ruff check + the whole pytest suite, with the ament index pointed at .venv
+#   make lint    ruff check
+#   make format  ruff format
+#   make bench   setup + every bench/*.py
+#   make colcon  colcon build of ros2_ws (build/, install/, log/ under ros2_ws/)
+#   make demo    the paper's scenario, closed and open loop, and the stability check
+#   make freeze  rewrite requirements/constraints.txt from .venv
+#   make clean   remove build outputs (keeps .venv)
+
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DEFAULT_GOAL := help
+
+VENV := $(CURDIR)/.venv
+PY := $(VENV)/bin/python
+
+# What `source install/setup.bash` would give on a full ROS install, for our pip-installed one:
+# the ament index lives under the venv prefix. Only the venv is searched, so a sourced
+# /opt/ros/jazzy cannot mix its packages in.
+export AMENT_PREFIX_PATH := $(VENV)
+export PATH := $(VENV)/bin:$(PATH)
+# Keep DDS discovery on this machine (Jazzy's knob); tests must not talk to other hosts.
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+
+.PHONY: help setup test lint format bench colcon demo freeze clean
+
+help:
+	@sed -n '3,12p' Makefile | sed 's/^# //'
+
+setup:
+	@bash scripts/setup_env.sh
+
+test: setup
+	$(VENV)/bin/ruff check --quiet .
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+format: setup
+	$(VENV)/bin/ruff format .
+
+bench: setup
+	@shopt -s nullglob; files=(bench/*.py); \
+	if [[ $${#files[@]} -eq 0 ]]; then echo 'bench: no bench/*.py yet'; exit 0; fi; \
+	for f in "$${files[@]}"; do echo "== $$f"; $(PY) "$$f"; done
+
+colcon: setup
+	cd ros2_ws && $(VENV)/bin/colcon build
+
+# The paper's scenario, closed and open loop, in one process (the ROS graph and the MCAP
+# recorder replace this with `timo demo` once they land), plus the stability check.
+DEMO_DIR := bags/paper_offline
+demo: setup
+	$(VENV)/bin/timo sim --out $(DEMO_DIR)/closed_loop.npz
+	$(VENV)/bin/timo sim --open-loop --out $(DEMO_DIR)/open_loop.npz
+	$(VENV)/bin/timo stability | tee $(DEMO_DIR)/stability.txt
+	@echo "demo: runs and stability report in $(DEMO_DIR)/"
+
+freeze: setup
+	$(PY) scripts/freeze_constraints.py > requirements/constraints.txt
+
+clean:
+	rm -rf ros2_ws/build ros2_ws/install ros2_ws/log .pytest_cache .ruff_cache
+	find . -path ./.venv -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,100 @@
+"""The ``timo`` command line: one entry point, one verb per module.
+
+Usage::
+
+    timo --version        # prints the version of timo_bringup
+    timo --help           # lists the verbs
+    timo <verb> --help    # a verb's own options
+
+Adding a verb
+-------------
+A verb ``<verb>`` lives in its own module and exposes one function::
+
+    def add_<verb>_parser(subparsers: argparse._SubParsersAction) -> None:
+        parser = subparsers.add_parser('<verb>', help='one line shown by timo --help')
+        parser.add_argument(...)
+        parser.set_defaults(func=_run)   # _run(args: argparse.Namespace) -> int (exit code)
+
+and gets one line in :data:`VERBS` below (``'module:function'``). Keep heavy imports (numba,
+rclpy, the cores) inside ``_run`` so that ``timo --help`` and ``timo --version`` stay fast. A
+verb listed here whose module cannot be imported stops every ``timo`` command, on purpose: the
+colcon build test then fails at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from timo_bringup import __version__
+
+#: The verbs, in the order ``timo --help`` lists them, as ``'module:add_<verb>_parser'``.
+VERBS: list[str] = [
+    'timo_bringup.cli:add_info_parser',
+]
+
+
+def add_info_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``timo info``: where the installed packages and their config files are.
+
+    :param subparsers: the object returned by ``ArgumentParser.add_subparsers``.
+    """
+    parser = subparsers.add_parser(
+        'info', help='show the version and where the timo packages are installed'
+    )
+    parser.set_defaults(func=_run_info)
+
+
+def _run_info(args: argparse.Namespace) -> int:
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+    print(f'timo {__version__}')
+    status = 0
+    for package in ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_bringup'):
+        try:
+            share = get_package_share_directory(package)
+        except (PackageNotFoundError, ValueError) as error:
+            # ValueError: AMENT_PREFIX_PATH is unset, so the index cannot be searched at all.
+            share = f'NOT FOUND in the ament index ({error})'
+            status = 1
+        print(f'{package}: {share}')
+    return status
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the ``timo`` parser with every verb in :data:`VERBS` registered.
+
+    :return: the top-level parser; each verb's namespace carries ``func``.
+    """
+    parser = argparse.ArgumentParser(
+        prog='timo',
+        description='Digital twin of a flexible Timoshenko manipulator under boundary robust '
+        'adaptive control (ROS 2 Jazzy).',
+    )
+    parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
+    subparsers = parser.add_subparsers(title='verbs', metavar='<verb>')
+    for spec in VERBS:
+        module_name, function_name = spec.split(':')
+        getattr(importlib.import_module(module_name), function_name)(subparsers)
+    return parser
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Run ``timo``.
+
+    :param args: the command-line arguments without the program name; ``None`` reads
+        ``sys.argv[1:]``.
+    :return: the exit code (0 on success).
+    """
+    parser = build_parser()
+    namespace = parser.parse_args(args)
+    if not hasattr(namespace, 'func'):
+        parser.print_help(sys.stderr)
+        return 2
+    return int(namespace.func(namespace) or 0)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,37 @@
+"""ament_python package timo_controller_node; also pip-installable (see the top-level Makefile)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'timo_controller_node'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        # The ament index marker: ament_index_python finds the package through it.
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Timoshenko twin maintainers',
+    maintainer_email='timo@example.com',
+    description=(
+        'Boundary robust adaptive controller node of the Timoshenko manipulator twin '
+        '(paper eqs. 8-27): a ROS-free core behind a thin rclpy shell.'
+    ),
+    license='Apache-2.0',
+    extras_require={'test': ['pytest']},
+    entry_points={
+        'console_scripts': [
+            # Uncomment once timo_controller_node/controller_node.py exists; it installs to
+            # lib/timo_controller_node/controller_node, where `ros2 run` looks for it:
+            # 'controller_node = timo_controller_node.controller_node:main',
+        ],
+    },
+)

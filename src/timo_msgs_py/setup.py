@@ -1,0 +1,35 @@
+"""ament_python package timo_msgs_py; also pip-installable (see the top-level Makefile)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'timo_msgs_py'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        # The ament index marker: ament_index_python finds the package through it.
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Timoshenko twin maintainers',
+    maintainer_email='timo@example.com',
+    description=(
+        'The contract of the Timoshenko manipulator twin: topic names, QoS profiles, '
+        'field orders and message converters. No nodes.'
+    ),
+    license='Apache-2.0',
+    extras_require={'test': ['pytest']},
+    entry_points={
+        'console_scripts': [
+            # The contract has no executables.
+        ],
+    },
+)

@@ -1,0 +1,37 @@
+"""ament_python package timo_sim_node; also pip-installable (see the top-level Makefile)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'timo_sim_node'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        # The ament index marker: ament_index_python finds the package through it.
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Timoshenko twin maintainers',
+    maintainer_email='timo@example.com',
+    description=(
+        'Plant node of the Timoshenko manipulator twin: a numba finite-difference model '
+        'of the beam and hub (paper eqs. 2-7) behind a thin rclpy shell.'
+    ),
+    license='Apache-2.0',
+    extras_require={'test': ['pytest']},
+    entry_points={
+        'console_scripts': [
+            # Uncomment once timo_sim_node/plant_node.py exists; it installs to
+            # lib/timo_sim_node/plant_node, where `ros2 run` looks for it:
+            # 'plant_node = timo_sim_node.plant_node:main',
+        ],
+    },
+)
