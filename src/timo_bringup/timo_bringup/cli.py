@@ -32,6 +32,8 @@ from timo_bringup import __version__
 
 #: The verbs, in the order ``timo --help`` lists them, as ``'module:add_<verb>_parser'``.
 VERBS: list[str] = [
+    'timo_bringup.verbs.sim:add_sim_parser',
+    'timo_bringup.verbs.stability:add_stability_parser',
     'timo_bringup.cli:add_info_parser',
 ]
 

@@ -1,0 +1,178 @@
+"""Scenario files: one YAML, in the ROS 2 ``--params-file`` layout, describes a run.
+
+The file has a ``timo_plant: ros__parameters:`` section (the plant's physical parameters, the
+grid and step, the initial state, the disturbance, run length and recording decimation) and a
+``timo_controller: ros__parameters:`` section (the fields of
+:class:`timo_controller_node.core.ControllerGains`).  The ROS nodes read the same file with
+``--ros-args --params-file``; :func:`load_scenario` reads it for the one-process runner.
+Values missing from the file keep the defaults of the paper's scenario; unknown keys are
+errors (a typo must not silently run the paper's value).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from timo_controller_node.core import ControllerGains
+from timo_sim_node.core import InitialState, PlantParameters, paper_initial_state, rest_state
+
+PLANT_SECTION = 'timo_plant'
+CONTROLLER_SECTION = 'timo_controller'
+ROS_PARAMETERS = 'ros__parameters'
+
+#: The shipped scenario files, next to this package's source (and in its share/config).
+CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config'
+PAPER_SCENARIO = CONFIG_DIR / 'paper_scenario.yaml'
+
+#: Keys of the plant section that are not PlantParameters fields: the run's own settings.
+RUN_KEYS = ('duration', 'initial_shape', 'initial_hub_angle', 'disturbance', 'control_period',
+            'profile_decimation')
+INITIAL_SHAPES = ('paper', 'rest')
+DISTURBANCES = ('paper', 'zero')
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated run description.
+
+    :param plant: true plant parameters (only the plant sees them).
+    :param gains: controller gains and design constants.
+    :param duration: simulated time, s; a whole number of control periods.
+    :param control_period: Tc, s; an integer multiple of the plant step.
+    :param initial_shape: ``'paper'`` (ω = φ = z/(2l)) or ``'rest'``.
+    :param initial_hub_angle: θ(0), rad.
+    :param disturbance: ``'paper'`` (eqs. 61-62) or ``'zero'``.
+    :param profile_decimation: profiles and energy recorded every this many control periods.
+    """
+
+    plant: PlantParameters = PlantParameters()
+    gains: ControllerGains = ControllerGains()
+    duration: float = 19.0
+    control_period: float = 0.5e-3
+    initial_shape: str = 'paper'
+    initial_hub_angle: float = math.pi / 3 + 0.1
+    disturbance: str = 'paper'
+    profile_decimation: int = 20
+
+    def __post_init__(self) -> None:
+        if self.initial_shape not in INITIAL_SHAPES:
+            raise ValueError(f'initial_shape = {self.initial_shape!r} is not known: must be one '
+                             f'of {list(INITIAL_SHAPES)}')
+        if self.disturbance not in DISTURBANCES:
+            raise ValueError(f'disturbance = {self.disturbance!r} is not known: must be one of '
+                             f'{list(DISTURBANCES)}')
+        if not math.isfinite(self.initial_hub_angle):
+            raise ValueError(f'initial_hub_angle = {self.initial_hub_angle!r} is out of range: '
+                             'must be finite')
+        if isinstance(self.profile_decimation, bool) or not isinstance(
+                self.profile_decimation, int) or self.profile_decimation < 1:
+            raise ValueError(f'profile_decimation = {self.profile_decimation!r} is out of '
+                             'range: must be an integer >= 1')
+        dt = self.plant.time_step
+        if not (self.control_period > 0 and math.isfinite(self.control_period)):
+            raise ValueError(f'control_period = {self.control_period!r} s is out of range: '
+                             'must be > 0')
+        ratio = self.control_period / dt
+        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
+            raise ValueError(f'control_period = {self.control_period!r} s is out of range: '
+                             f'must be a whole multiple (>= 1) of time_step = {dt!r} s')
+        if abs(self.gains.control_period - self.control_period) > 1e-12 * self.control_period:
+            raise ValueError(f'control_period = {self.gains.control_period!r} s of '
+                             f'{CONTROLLER_SECTION} must equal control_period = '
+                             f'{self.control_period!r} s of {PLANT_SECTION}: the adaptive laws '
+                             'are integrated over the period at which the plant samples')
+        periods = self.duration / self.control_period
+        if not (self.duration > 0 and math.isfinite(self.duration)) or abs(
+                periods - round(periods)) > 1e-9 * max(periods, 1.0):
+            raise ValueError(f'duration = {self.duration!r} s is out of range: must be > 0 and '
+                             f'a whole number of control periods ({self.control_period!r} s)')
+
+    @property
+    def steps_per_period(self) -> int:
+        """Plant steps per control period."""
+        return round(self.control_period / self.plant.time_step)
+
+    @property
+    def periods(self) -> int:
+        """Control periods in the run."""
+        return round(self.duration / self.control_period)
+
+    def initial_state(self) -> InitialState:
+        if self.initial_shape == 'rest':
+            return rest_state(self.plant, self.initial_hub_angle)
+        return paper_initial_state(self.plant, self.initial_hub_angle)
+
+    def to_yaml_dict(self) -> dict[str, Any]:
+        """The scenario in the params-file layout (what :func:`load_scenario` reads)."""
+        plant = {f.name: getattr(self.plant, f.name) for f in dataclasses.fields(self.plant)}
+        plant.update({key: getattr(self, key) for key in RUN_KEYS})
+        return {PLANT_SECTION: {ROS_PARAMETERS: plant},
+                CONTROLLER_SECTION: {ROS_PARAMETERS: self.gains.to_dict()}}
+
+
+def _section(document: dict[str, Any], name: str, source: str) -> dict[str, Any]:
+    node = document.get(name, {}) or {}
+    if not isinstance(node, dict):
+        raise ValueError(f'{source}: section {name!r} must be a mapping')
+    extra = set(node) - {ROS_PARAMETERS}
+    if extra:
+        raise ValueError(f'{source}: section {name!r} may only hold {ROS_PARAMETERS!r}, '
+                         f'found {sorted(extra)}')
+    values = node.get(ROS_PARAMETERS, {}) or {}
+    if not isinstance(values, dict):
+        raise ValueError(f'{source}: {name}.{ROS_PARAMETERS} must be a mapping')
+    return dict(values)
+
+
+def scenario_from_dict(document: dict[str, Any], source: str = 'scenario') -> Scenario:
+    """Build a :class:`Scenario` from a params-file document (see the module docstring)."""
+    unknown = set(document) - {PLANT_SECTION, CONTROLLER_SECTION}
+    if unknown:
+        raise ValueError(f'{source}: unknown sections {sorted(unknown)}: expected '
+                         f'{PLANT_SECTION!r} and {CONTROLLER_SECTION!r}')
+    plant_values = _section(document, PLANT_SECTION, source)
+    gain_values = _section(document, CONTROLLER_SECTION, source)
+    plant_fields = set(PlantParameters.field_names())
+    gain_fields = {f.name for f in dataclasses.fields(ControllerGains)}
+    bad = set(plant_values) - plant_fields - set(RUN_KEYS)
+    if bad:
+        raise ValueError(f'{source}: unknown {PLANT_SECTION} parameters {sorted(bad)}')
+    bad = set(gain_values) - gain_fields
+    if bad:
+        raise ValueError(f'{source}: unknown {CONTROLLER_SECTION} parameters {sorted(bad)}')
+    run = {key: plant_values.pop(key) for key in RUN_KEYS if key in plant_values}
+    for key in ('duration', 'control_period', 'initial_hub_angle'):
+        if key in run and isinstance(run[key], int) and not isinstance(run[key], bool):
+            run[key] = float(run[key])
+    plant = PlantParameters(**{k: float(v) if isinstance(v, int) and not isinstance(v, bool)
+                               and k not in ('segments',) else v
+                               for k, v in plant_values.items()})
+    gains = ControllerGains(**gain_values)
+    return Scenario(plant=plant, gains=gains, **run)
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``'timo_plant.tip_mass=3.0'`` → ``('timo_plant', 'tip_mass', 3.0)`` (YAML-typed value)."""
+    key, sep, value = text.partition('=')
+    section, dot, name = key.partition('.')
+    if not sep or not dot or section not in (PLANT_SECTION, CONTROLLER_SECTION) or not name:
+        raise ValueError(f'override {text!r} must look like {PLANT_SECTION}.<name>=<value> or '
+                         f'{CONTROLLER_SECTION}.<name>=<value>')
+    return section, name, yaml.safe_load(value)
+
+
+def load_scenario(path: str | Path | None = None, overrides: tuple[str, ...] = ()) -> Scenario:
+    """Read a scenario file (default: the paper's) and apply ``section.name=value`` overrides."""
+    path = Path(path) if path is not None else PAPER_SCENARIO
+    document = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(document, dict):
+        raise ValueError(f'{path}: a scenario file must be a mapping of node sections')
+    for text in overrides:
+        section, name, value = parse_override(text)
+        document.setdefault(section, {}).setdefault(ROS_PARAMETERS, {})[name] = value
+    return scenario_from_dict(document, str(path))
