@@ -181,3 +181,42 @@ def test_conforming_gains_without_disturbance_drive_energy_to_zero() -> None:
     for i in range(3):
         zeta_sq = record['zeta'][:, i] ** 2
         assert np.max(zeta_sq[tail]) < 0.01 * np.max(zeta_sq[first]), i
+
+
+def test_sampled_control_with_a_longer_period_is_a_zero_order_hold() -> None:
+    """Tc = 4 Δt: the runner equals a hand-written sample → answer → hold loop, bit for bit,
+    and the command is constant over each period (what the ROS graph will do)."""
+    from timo_controller_node.core import initial_state, update
+    from timo_sim_node.core import Plant
+    gains = ControllerGains(control_period=2e-3)
+    scenario = Scenario(gains=gains, control_period=2e-3, duration=0.2)
+    assert scenario.steps_per_period == 4
+    record = run_scenario(scenario)
+
+    plant = Plant(scenario.plant, initial=scenario.initial_state(), disturbance='paper')
+    state = initial_state(gains)
+    theta = []
+    for _ in range(scenario.periods):
+        command, state, _ = update(state, plant.measurement(), gains, 2e-3)
+        theta.append(plant.hub[0])
+        for _ in range(4):                     # held over the four plant steps of the period
+            plant.advance(1, command)
+    theta.append(plant.hub[0])
+    np.testing.assert_array_equal(record['theta'], np.array(theta))
+    assert record['t'][1] == pytest.approx(2e-3)
+
+
+def test_theta_desired_can_change_between_updates() -> None:
+    """A new θd takes effect at the next sample; the loop then tracks it."""
+    from timo_controller_node.core import initial_state, update
+    from timo_sim_node.core import Plant
+    scenario = Scenario(duration=6.0, disturbance='zero')
+    plant = Plant(scenario.plant, initial=scenario.initial_state(), disturbance='zero')
+    gains = scenario.gains
+    state = initial_state(gains)
+    for k in range(scenario.periods):
+        if k == scenario.periods // 3:
+            gains = gains.with_theta_desired(0.5)
+        command, state, _ = update(state, plant.measurement(), gains, gains.control_period)
+        plant.advance(1, command)
+    assert abs(plant.hub[0] - 0.5) < 1e-2
