@@ -29,9 +29,8 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
-            # Uncomment once timo_sim_node/plant_node.py exists; it installs to
-            # lib/timo_sim_node/plant_node, where `ros2 run` looks for it:
-            # 'plant_node = timo_sim_node.plant_node:main',
+            # installs to lib/timo_sim_node/plant_node, where `ros2 run` looks for it
+            'plant_node = timo_sim_node.plant_node:main',
         ],
     },
 )

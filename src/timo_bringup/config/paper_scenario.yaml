@@ -5,7 +5,8 @@
 #   ros2 run timo_controller_node controller_node --ros-args --params-file paper_scenario.yaml
 # Units are SI.  Every value can be changed here, or on the command line with
 #   timo sim --set timo_plant.tip_mass=3.0 --set timo_controller.k5=6.0
-timo_plant:
+# '/**/' makes each section apply in any namespace (-r __ns:=/arm2).
+/**/timo_plant:
   ros__parameters:
     # Plant (eqs. 2-7)
     mass_per_length: 0.1        # ρ, kg/m
@@ -31,7 +32,7 @@ timo_plant:
     # Profiles ω(z), φ(z) and the energy are recorded every this many control periods.
     profile_decimation: 20
 
-timo_controller:
+/**/timo_controller:
   ros__parameters:
     # Gains (eqs. 11-13)
     k1: 50.0

@@ -19,7 +19,9 @@ from typing import Any
 import yaml
 
 from timo_controller_node.core import ControllerGains
-from timo_sim_node.core import InitialState, PlantParameters, paper_initial_state, rest_state
+from timo_controller_node.core.gains import NODE_ONLY_KEYS as CONTROLLER_NODE_ONLY_KEYS
+from timo_sim_node.core import InitialState, PlantParameters
+from timo_sim_node.core.run import NODE_ONLY_KEYS, RunSettings
 
 PLANT_SECTION = 'timo_plant'
 CONTROLLER_SECTION = 'timo_controller'
@@ -30,20 +32,18 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config'
 PAPER_SCENARIO = CONFIG_DIR / 'paper_scenario.yaml'
 
 #: Keys of the plant section that are not PlantParameters fields: the run's own settings.
-RUN_KEYS = ('duration', 'initial_shape', 'initial_hub_angle', 'disturbance', 'control_period',
-            'profile_decimation')
-INITIAL_SHAPES = ('paper', 'rest')
-DISTURBANCES = ('paper', 'zero')
+RUN_KEYS = tuple(f.name for f in dataclasses.fields(RunSettings) if f.name != 'time_step')
 
 
 @dataclass(frozen=True)
 class Scenario:
-    """A validated run description.
+    """A validated run description: plant, gains and the plant's run settings.
 
     :param plant: true plant parameters (only the plant sees them).
     :param gains: controller gains and design constants.
     :param duration: simulated time, s; a whole number of control periods.
-    :param control_period: Tc, s; an integer multiple of the plant step.
+    :param control_period: Tc, s; an integer multiple of the plant step; equal to
+        ``gains.control_period`` (the adaptive laws are integrated over the sampling period).
     :param initial_shape: ``'paper'`` (ω = φ = z/(2l)) or ``'rest'``.
     :param initial_hub_angle: θ(0), rad.
     :param disturbance: ``'paper'`` (eqs. 61-62) or ``'zero'``.
@@ -60,59 +60,66 @@ class Scenario:
     profile_decimation: int = 20
 
     def __post_init__(self) -> None:
-        if self.initial_shape not in INITIAL_SHAPES:
-            raise ValueError(f'initial_shape = {self.initial_shape!r} is not known: must be one '
-                             f'of {list(INITIAL_SHAPES)}')
-        if self.disturbance not in DISTURBANCES:
-            raise ValueError(f'disturbance = {self.disturbance!r} is not known: must be one of '
-                             f'{list(DISTURBANCES)}')
-        if not math.isfinite(self.initial_hub_angle):
-            raise ValueError(f'initial_hub_angle = {self.initial_hub_angle!r} is out of range: '
-                             'must be finite')
-        if isinstance(self.profile_decimation, bool) or not isinstance(
-                self.profile_decimation, int) or self.profile_decimation < 1:
-            raise ValueError(f'profile_decimation = {self.profile_decimation!r} is out of '
-                             'range: must be an integer >= 1')
-        dt = self.plant.time_step
-        if not (self.control_period > 0 and math.isfinite(self.control_period)):
-            raise ValueError(f'control_period = {self.control_period!r} s is out of range: '
-                             'must be > 0')
-        ratio = self.control_period / dt
-        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
-            raise ValueError(f'control_period = {self.control_period!r} s is out of range: '
-                             f'must be a whole multiple (>= 1) of time_step = {dt!r} s')
+        _ = self.run  # validates (the rules live in timo_sim_node.core.run)
         if abs(self.gains.control_period - self.control_period) > 1e-12 * self.control_period:
             raise ValueError(f'control_period = {self.gains.control_period!r} s of '
                              f'{CONTROLLER_SECTION} must equal control_period = '
                              f'{self.control_period!r} s of {PLANT_SECTION}: the adaptive laws '
                              'are integrated over the period at which the plant samples')
-        periods = self.duration / self.control_period
-        if not (self.duration > 0 and math.isfinite(self.duration)) or abs(
-                periods - round(periods)) > 1e-9 * max(periods, 1.0):
-            raise ValueError(f'duration = {self.duration!r} s is out of range: must be > 0 and '
-                             f'a whole number of control periods ({self.control_period!r} s)')
+
+    @property
+    def run(self) -> RunSettings:
+        """The plant-side run settings (what the plant node reads as parameters)."""
+        return RunSettings(time_step=self.plant.time_step, **{
+            key: getattr(self, key) for key in RUN_KEYS})
 
     @property
     def steps_per_period(self) -> int:
         """Plant steps per control period."""
-        return round(self.control_period / self.plant.time_step)
+        return self.run.steps_per_period
 
     @property
     def periods(self) -> int:
         """Control periods in the run."""
-        return round(self.duration / self.control_period)
+        return self.run.periods
 
     def initial_state(self) -> InitialState:
-        if self.initial_shape == 'rest':
-            return rest_state(self.plant, self.initial_hub_angle)
-        return paper_initial_state(self.plant, self.initial_hub_angle)
+        return self.run.initial_state(self.plant)
 
     def to_yaml_dict(self) -> dict[str, Any]:
         """The scenario in the params-file layout (what :func:`load_scenario` reads)."""
         plant = {f.name: getattr(self.plant, f.name) for f in dataclasses.fields(self.plant)}
         plant.update({key: getattr(self, key) for key in RUN_KEYS})
-        return {PLANT_SECTION: {ROS_PARAMETERS: plant},
-                CONTROLLER_SECTION: {ROS_PARAMETERS: self.gains.to_dict()}}
+        return {section_keys(PLANT_SECTION)[0]: {ROS_PARAMETERS: plant},
+                section_keys(CONTROLLER_SECTION)[0]: {ROS_PARAMETERS: self.gains.to_dict()}}
+
+
+def section_keys(name: str) -> tuple[str, ...]:
+    """The YAML keys that address node ``name``: ``/**/name`` (any namespace: what the shipped
+    files use, so ``-r __ns:=/arm2`` keeps its parameters), ``/name`` and ``name``."""
+    return (f'/**/{name}', f'/{name}', name)
+
+
+def _normalise(document: dict[str, Any], source: str) -> dict[str, Any]:
+    """Map every accepted section key to the bare node name."""
+    out: dict[str, Any] = {}
+    for key, value in document.items():
+        bare = next((name for name in (PLANT_SECTION, CONTROLLER_SECTION)
+                     if key in section_keys(name)), None)
+        if bare is None:
+            raise ValueError(f'{source}: unknown section {key!r}: expected '
+                             f'{section_keys(PLANT_SECTION)[0]!r} and '
+                             f'{section_keys(CONTROLLER_SECTION)[0]!r}')
+        if bare in out:
+            raise ValueError(f'{source}: node {bare!r} has two sections')
+        out[bare] = value
+    return out
+
+
+def set_value(document: dict[str, Any], section: str, name: str, value: Any) -> None:
+    """Set ``section.name`` in a params-file document, whichever key form it uses."""
+    key = next((k for k in section_keys(section) if k in document), section_keys(section)[0])
+    document.setdefault(key, {}).setdefault(ROS_PARAMETERS, {})[name] = value
 
 
 def _section(document: dict[str, Any], name: str, source: str) -> dict[str, Any]:
@@ -131,20 +138,21 @@ def _section(document: dict[str, Any], name: str, source: str) -> dict[str, Any]
 
 def scenario_from_dict(document: dict[str, Any], source: str = 'scenario') -> Scenario:
     """Build a :class:`Scenario` from a params-file document (see the module docstring)."""
-    unknown = set(document) - {PLANT_SECTION, CONTROLLER_SECTION}
-    if unknown:
-        raise ValueError(f'{source}: unknown sections {sorted(unknown)}: expected '
-                         f'{PLANT_SECTION!r} and {CONTROLLER_SECTION!r}')
+    document = _normalise(document, source)
     plant_values = _section(document, PLANT_SECTION, source)
     gain_values = _section(document, CONTROLLER_SECTION, source)
     plant_fields = set(PlantParameters.field_names())
     gain_fields = {f.name for f in dataclasses.fields(ControllerGains)}
-    bad = set(plant_values) - plant_fields - set(RUN_KEYS)
+    bad = set(plant_values) - plant_fields - set(RUN_KEYS) - set(NODE_ONLY_KEYS)
     if bad:
         raise ValueError(f'{source}: unknown {PLANT_SECTION} parameters {sorted(bad)}')
-    bad = set(gain_values) - gain_fields
+    for key in NODE_ONLY_KEYS:          # the plant node's own settings; no effect offline
+        plant_values.pop(key, None)
+    bad = set(gain_values) - gain_fields - set(CONTROLLER_NODE_ONLY_KEYS)
     if bad:
         raise ValueError(f'{source}: unknown {CONTROLLER_SECTION} parameters {sorted(bad)}')
+    for key in CONTROLLER_NODE_ONLY_KEYS:
+        gain_values.pop(key, None)
     run = {key: plant_values.pop(key) for key in RUN_KEYS if key in plant_values}
     for key in ('duration', 'control_period', 'initial_hub_angle'):
         if key in run and isinstance(run[key], int) and not isinstance(run[key], bool):
@@ -174,5 +182,5 @@ def load_scenario(path: str | Path | None = None, overrides: tuple[str, ...] = (
         raise ValueError(f'{path}: a scenario file must be a mapping of node sections')
     for text in overrides:
         section, name, value = parse_override(text)
-        document.setdefault(section, {}).setdefault(ROS_PARAMETERS, {})[name] = value
+        set_value(document, section, name, value)
     return scenario_from_dict(document, str(path))
