@@ -29,9 +29,9 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
-            # Uncomment once timo_controller_node/controller_node.py exists; it installs to
-            # lib/timo_controller_node/controller_node, where `ros2 run` looks for it:
-            # 'controller_node = timo_controller_node.controller_node:main',
+            # Installs to lib/timo_controller_node/controller_node (setup.cfg script_dir),
+            # where `ros2 run` looks for it.
+            'controller_node = timo_controller_node.controller_node:main',
         ],
     },
 )

@@ -185,5 +185,9 @@ class ControllerGains:
         return out
 
 
+#: Controller-node settings that are not gains (the scenario loader accepts them in the
+#: controller section; the one-process loop ignores them).
+NODE_ONLY_KEYS = ('start_subscribers',)
+
 #: The paper's scenario (SPEC.md table): the default-constructed gains.
 PAPER_GAINS = ControllerGains()

@@ -1,0 +1,306 @@
+"""ROS 2 shell of the boundary robust adaptive controller (eqs. 8-27): node ``timo_controller``.
+
+The mathematics lives in :mod:`timo_controller_node.core` (no ROS there); this module only owns
+parameters, topics and the bookkeeping that makes the ROS loop equal the in-process loop bit
+for bit. Topic names, QoS profiles and field orders come from :mod:`timo_msgs_py` (all names
+relative, so ``-r __ns:=/arm2`` moves the node with its twin).
+
+Topics
+    * subscribes ``boundary_state`` (sensor_msgs/JointState, CONTROL_QOS): the measurement
+      θ, θ̇, ω(l), ω̇(l), ω'(l), ω̇'(l), φ(l), φ̇(l), φ'(l), φ̇'(l), stamped in simulation time;
+    * publishes ``command`` (sensor_msgs/JointState, CONTROL_QOS): (u, γ1, γ2) as effort, one per
+      answered measurement and stamped with that measurement's stamp;
+    * publishes ``controller_state`` (sensor_msgs/JointState, CONTROL_QOS): the estimates used
+      for that command, i.e. *before* the sample's adaptive step (K̂, M̂, EÎ, Ĵ, Îh, D̂1-3), then
+      e, ζ1, ζ2, ζ3; same stamp as the command;
+    * publishes ``diagnostics`` (diagnostic_msgs/DiagnosticArray, DIAGNOSTICS_QOS) once a second
+      of wall time (steady clock, also under ``use_sim_time``): counters, the last answered stamp
+      and θd; level WARN if a measurement was refused since the previous report.
+
+Parameters (section ``timo_controller: ros__parameters:`` of ``paper_scenario.yaml``)
+    Exactly the fields of :class:`~timo_controller_node.core.gains.ControllerGains`, defaults
+    from its defaults: gains ``k1``-``k5``; adaptation gains ``adaptation_gain1/2`` (diagonals
+    of Γ1, Γ2, double arrays of 2); leakages ``chi1``-``chi3``, ``iota1``-``iota3``;
+    ``theta_desired``; initial estimates ``k_hat0`` … ``d3_hat0``; ``control_period`` and
+    ``link_length`` (read only); ``project_inertia_estimates``. Every change is validated by
+    building a candidate ``ControllerGains`` in the on-set callback; a refused change keeps the
+    running gains and returns the ``ValueError`` text (parameter, value, allowed range) as the
+    reason. Accepted changes are swapped in by the *post*-set callback, which rclpy calls only
+    after every on-set callback accepted and the values were stored, so the running gains never
+    differ from what ``get_parameters`` reports. Gains and θd act from the next measurement on;
+    initial estimates act at the next reset of the estimates.
+
+Start (``start_subscribers``, read only, default 1)
+    The first measurement is answered only once ``command`` has that many matched
+    subscribers, so that a recorder or monitor started with the loop hears every command; a
+    lock-step plant re-sends the unanswered measurement.
+
+Idempotence (a lock-step plant re-sends a measurement whose answer did not arrive in time)
+    * stamp == last answered stamp: a re-send; the cached command and controller_state are
+      published again unchanged and the adaptive laws are *not* advanced again;
+    * stamp < last answered stamp: time went backwards, the plant was reset; the estimates go
+      back to ``initial_state(gains)`` (logged, counted), then the measurement is answered;
+    * a malformed measurement (wrong names or lengths, NaN, infinity) is refused: counted,
+      warned about (throttled), not answered, and the estimates are left untouched.
+
+Run: ``ros2 run timo_controller_node controller_node --ros-args --params-file
+paper_scenario.yaml`` (or ``python -m timo_controller_node.controller_node``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from collections.abc import Iterable
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+
+from timo_controller_node.core.gains import ControllerGains
+from timo_controller_node.core.laws import initial_state, update
+from timo_msgs_py import convert, runtime, topics
+
+#: Strictly positive parameters: the ROS range is inclusive, so it starts at 0 and the on-set
+#: callback refuses 0 itself (ControllerGains validation).
+_POSITIVE = FloatingPointRange(from_value=0.0, to_value=math.inf, step=0.0)
+
+#: name → (description with units and equation, range or None, read_only).
+_PARAMETERS: dict[str, tuple[str, FloatingPointRange | None, bool]] = {
+    'k1': ('k1, feedback gain on ζ1 in the tip force u (eq. 11), N s/m; > 0', _POSITIVE, False),
+    'k2': ('k2, feedback gain on ζ3 in the hub torque γ1 (eq. 12), N m s/rad; > 0',
+           _POSITIVE, False),
+    'k3': ('k3, feedback gain on e in the hub torque γ1 (eq. 12), N m/rad; > 0',
+           _POSITIVE, False),
+    'k4': ('k4, feedback gain on θ̇ in the hub torque γ1 (eq. 12), N m s/rad; > 0',
+           _POSITIVE, False),
+    'k5': ('k5, feedback gain on ζ2 in the tip torque γ2 (eq. 13), N m s/rad; > 0',
+           _POSITIVE, False),
+    'adaptation_gain1': ('Γ1, diagonal of the adaptation gain of P̂1 = [K̂, M̂] (eq. 22), '
+                         '2 entries, each > 0', None, False),
+    'adaptation_gain2': ('Γ2, diagonal of the adaptation gain of P̂2 = [EÎ, Ĵ] (eq. 24), '
+                         '2 entries, each > 0', None, False),
+    'chi1': ('χ1, leakage of the P̂1 law (eq. 22), 1/s; > 0', _POSITIVE, False),
+    'chi2': ('χ2, leakage of the P̂2 law (eq. 24), 1/s; > 0', _POSITIVE, False),
+    'chi3': ('χ3, leakage of the Îh law (eq. 23), 1/s; > 0', _POSITIVE, False),
+    'iota1': ('ι1, leakage of the D̂1 observer (eq. 25), 1/s; > 0', _POSITIVE, False),
+    'iota2': ('ι2, leakage of the D̂2 observer (eq. 26), 1/s; > 0', _POSITIVE, False),
+    'iota3': ('ι3, leakage of the D̂3 observer (eq. 27), 1/s; > 0', _POSITIVE, False),
+    'theta_desired': ('θd, desired hub angle (eq. 14), rad; finite; acts from the next sample',
+                      None, False),
+    'k_hat0': ('K̂(0), initial shear stiffness estimate (eq. 22), N; acts at the next reset',
+               None, False),
+    'm_hat0': ('M̂(0), initial tip mass estimate (eq. 22), kg; acts at the next reset',
+               None, False),
+    'ei_hat0': ('EÎ(0), initial bending stiffness estimate (eq. 24), N m²; acts at the next '
+                'reset', None, False),
+    'j_hat0': ('Ĵ(0), initial tip inertia estimate (eq. 24), kg m²; acts at the next reset',
+               None, False),
+    'ih_hat0': ('Îh(0), initial hub inertia estimate (eq. 23), kg m²; acts at the next reset',
+                None, False),
+    'd1_hat0': ('D̂1(0), initial bound on |d1| (eq. 25), N; acts at the next reset',
+                None, False),
+    'd2_hat0': ('D̂2(0), initial bound on |d2| (eq. 26), N m; acts at the next reset',
+                None, False),
+    'd3_hat0': ('D̂3(0), initial bound on |d3| (eq. 27), N m; acts at the next reset',
+                None, False),
+    'control_period': ('Tc, control period: the adaptive laws (22)-(27) advance by one forward '
+                       'Euler step of Tc per measurement, s; > 0; read only', _POSITIVE, True),
+    'link_length': ('l, link length in ẏ(l) = ω̇(l) + l θ̇ inside ζ1 (eq. 8), m; known '
+                    'geometry, not estimated; > 0; read only', _POSITIVE, True),
+    'project_inertia_estimates': ('clamp M̂ and Ĵ at >= 0 after each step (not in the paper, '
+                                  'SPEC.md)', None, False),
+}
+
+
+def _parameter_value(gains: ControllerGains, name: str) -> object:
+    value = getattr(gains, name)
+    return list(value) if isinstance(value, tuple) else value
+
+
+def gains_with(gains: ControllerGains, parameters: Iterable[Parameter]) -> ControllerGains:
+    """A validated copy of ``gains`` with the given ROS parameters applied.
+
+    :raises ValueError: from :class:`ControllerGains`, naming the parameter, value and range.
+    """
+    changes = {p.name: p.value for p in parameters if p.name in _PARAMETERS}
+    for name in ('adaptation_gain1', 'adaptation_gain2'):
+        if name in changes:
+            changes[name] = tuple(changes[name])
+    return dataclasses.replace(gains, **changes) if changes else gains
+
+
+class ControllerNode(Node):
+    """Thin shell: parameters → ControllerGains; boundary_state → ``update`` → command."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(topics.CONTROLLER_NODE, **kwargs)
+        assert set(_PARAMETERS) == {f.name for f in dataclasses.fields(ControllerGains)}
+        defaults = ControllerGains()
+        declared = self.declare_parameters('', [
+            (name, _parameter_value(defaults, name), ParameterDescriptor(
+                description=description, read_only=read_only,
+                floating_point_range=[] if fp_range is None else [fp_range]))
+            for name, (description, fp_range, read_only) in _PARAMETERS.items()
+        ])
+        # A bad value in the params file raises here (ValueError) and the node does not start.
+        self._gains = gains_with(defaults, declared)
+        self._start_subscribers = self.declare_parameter(
+            'start_subscribers', 1, ParameterDescriptor(
+                description='matched command subscribers (the plant, plus recorders or '
+                'monitors) to wait for before answering the first measurement; until then '
+                'measurements are left unanswered (a lock-step plant re-sends them)',
+                read_only=True,
+                integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)])).value
+        self._ready = False
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+
+        self._state = initial_state(self._gains)
+        self._last_stamp_ns: int | None = None
+        self._answered = 0
+        self._refused = 0
+        self._refused_at_last_report = 0
+        self._resends = 0
+        self._resets = 0
+        self._deferred = 0
+        # One message object per topic, refilled for every answer; after an answer they hold
+        # exactly what was published, which is what a re-send gets again.
+        self._command_msg = JointState()
+        self._state_msg = JointState()
+
+        self._command_pub = self.create_publisher(JointState, topics.COMMAND, topics.CONTROL_QOS)
+        self._state_pub = self.create_publisher(
+            JointState, topics.CONTROLLER_STATE, topics.CONTROL_QOS)
+        self._diagnostics_pub = self.create_publisher(
+            DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self._measurement_sub = self.create_subscription(
+            JointState, topics.BOUNDARY_STATE, self._on_measurement, topics.CONTROL_QOS)
+        # Wall time on purpose: with use_sim_time a paused or lock-stepped plant must not stop
+        # the health report.
+        self._diagnostics_timer = self.create_timer(
+            1.0, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(
+            f'controller ready: Tc = {self._gains.control_period} s, '
+            f'θd = {self._gains.theta_desired} rad')
+
+    @property
+    def gains(self) -> ControllerGains:
+        """The running gains (frozen)."""
+        return self._gains
+
+    # --- parameters ------------------------------------------------------------------------
+
+    def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """On-set callback: accept only if the changed gains construct; store nothing here."""
+        try:
+            gains_with(self._gains, parameters)
+        except (ValueError, TypeError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        """Post-set callback: the change passed validation and is stored; swap the gains in."""
+        self._gains = gains_with(self._gains, parameters)
+        self.get_logger().info(
+            'parameters changed: ' + ', '.join(f'{p.name} = {p.value!r}' for p in parameters))
+
+    # --- hot path ----------------------------------------------------------------------------
+
+    def _on_measurement(self, msg: JointState) -> None:
+        try:
+            measurement, stamp_ns = convert.measurement_from_msg(msg)
+        except convert.MalformedMessage as exc:
+            self._refused += 1
+            self.get_logger().warning(f'refused measurement: {exc}', throttle_duration_sec=5.0)
+            return
+        if not self._ready:
+            if self._command_pub.get_subscription_count() < self._start_subscribers:
+                self._deferred += 1
+                return
+            self._ready = True
+        last = self._last_stamp_ns
+        if last is not None:
+            if stamp_ns == last:
+                self._resends += 1
+                self._command_pub.publish(self._command_msg)
+                self._state_pub.publish(self._state_msg)
+                return
+            if stamp_ns < last:
+                self._reset_estimates(stamp_ns, last)
+        gains = self._gains
+        state = self._state
+        command, new_state, errors = update(state, measurement, gains, gains.control_period)
+        self._command_pub.publish(convert.command_to_msg(command, stamp_ns, self._command_msg))
+        self._state_pub.publish(
+            convert.controller_state_to_msg(state, errors, stamp_ns, self._state_msg))
+        self._state = new_state
+        self._last_stamp_ns = stamp_ns
+        self._answered += 1
+
+    def _reset_estimates(self, stamp_ns: int, last_ns: int) -> None:
+        self._state = initial_state(self._gains)
+        self._resets += 1
+        self.get_logger().info(
+            f'measurement stamp {stamp_ns * 1e-9:.6f} s is older than the last answered '
+            f'{last_ns * 1e-9:.6f} s: plant reset, estimates back to their initial values')
+
+    # --- diagnostics -------------------------------------------------------------------------
+
+    def _publish_diagnostics(self) -> None:
+        refused_now = self._refused - self._refused_at_last_report
+        self._refused_at_last_report = self._refused
+        if refused_now:
+            level = DiagnosticStatus.WARN
+            message = f'{refused_now} malformed measurement(s) refused in the last report period'
+        else:
+            level = DiagnosticStatus.OK
+            message = 'ok'
+        last = self._last_stamp_ns
+        self._diagnostics_pub.publish(convert.diagnostics_to_msg(
+            name=topics.CONTROLLER_NODE, hardware_id=self.get_fully_qualified_name(),
+            level=level, message=message,
+            values={
+                'answered': self._answered,
+                'refused_measurements': self._refused,
+                'resends_answered': self._resends,
+                'resets': self._resets,
+                'deferred_before_start': self._deferred,
+                'last_stamp_s': '' if last is None else last * 1e-9,
+                'theta_desired': self._gains.theta_desired,
+            },
+            stamp_ns=self.get_clock().now().nanoseconds))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``controller_node``; returns 0 on SIGINT, 1 on invalid start-up params."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ControllerNode()
+        runtime.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, ParameterException) as exc:
+        rclpy.logging.get_logger(topics.CONTROLLER_NODE).fatal(f'invalid parameters: {exc}')
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
