@@ -1,6 +1,12 @@
-"""Shared test set-up: floating-point trouble in numpy is a failure, not a warning."""
+"""Shared test set-up: floating-point trouble in numpy is a failure, not a warning; the test
+support modules of this folder (graph_support, exact_modes, ...) are importable."""
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 @pytest.fixture(autouse=True)

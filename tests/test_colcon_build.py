@@ -162,3 +162,13 @@ def test_timo_runs_from_the_install(install: Path) -> None:
     )
     assert origin.returncode == 0, origin.stderr
     assert Path(origin.stdout.strip()).is_relative_to(install), origin.stdout
+
+
+def test_bringup_installs_launch_file_and_scenario(install: Path) -> None:
+    """`ros2 launch timo_bringup twin.launch.py` and `--params-file` find their files."""
+    share = install / 'timo_bringup' / 'share' / 'timo_bringup'
+    assert (share / 'launch' / 'twin.launch.py').is_file()
+    assert (share / 'config' / 'paper_scenario.yaml').is_file()
+    for package, exe in (('timo_sim_node', 'plant_node'),
+                         ('timo_controller_node', 'controller_node')):
+        assert (install / package / 'lib' / package / exe).is_file()

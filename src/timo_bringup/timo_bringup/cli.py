@@ -34,6 +34,7 @@ from timo_bringup import __version__
 VERBS: list[str] = [
     'timo_bringup.verbs.sim:add_sim_parser',
     'timo_bringup.verbs.stability:add_stability_parser',
+    'timo_bringup.verbs.twin:add_twin_parser',
     'timo_bringup.cli:add_info_parser',
 ]
 

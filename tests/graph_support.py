@@ -1,0 +1,124 @@
+"""Support for the ROS graph tests: a domain per test, a probe node, parameter and service calls.
+
+Everything here talks to real processes over DDS; nothing is mocked.
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+import rclpy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue  # noqa: E402
+from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
+
+from timo_bringup.twin import LoopMonitor  # noqa: E402
+from timo_msgs_py import topics  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+_DOMAINS = itertools.count(10 + (os.getpid() % 8) * 25)
+
+
+def next_domain_id() -> int:
+    """A ROS_DOMAIN_ID of its own for each test (valid ids are 0..232)."""
+    return next(_DOMAINS) % 230 + 1
+
+
+def graph_env(domain_id: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env['AMENT_PREFIX_PATH'] = os.environ['AMENT_PREFIX_PATH']
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+class Probe(LoopMonitor):
+    """The test's own node: loop streams, diagnostics by node, parameter and service calls."""
+
+    def __init__(self, namespace: str | None = None) -> None:
+        super().__init__(namespace)
+        self.namespace = namespace or ''
+        self.diagnostics: dict[str, list] = {}
+        self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diag,
+                                      topics.DIAGNOSTICS_QOS)
+
+    def _on_diag(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            self.diagnostics.setdefault(status.name, []).append(
+                (status.level, status.message, values))
+
+    def command_publishers(self) -> int:
+        return self.command_subscription.get_publisher_count()
+
+    def last_diagnostics(self, name: str):
+        entries = self.diagnostics.get(name)
+        return entries[-1] if entries else None
+
+    def spin(self, seconds: float) -> None:
+        self.spin_until(lambda: False, seconds)
+
+    def call(self, srv_type, name: str, request, timeout: float = 10.0):
+        client = self.node.create_client(srv_type, name)
+        try:
+            if not self.spin_until(client.service_is_ready, timeout):
+                raise TimeoutError(f'service {name} not available')
+            future = client.call_async(request)
+            if not self.spin_until(future.done, timeout):
+                raise TimeoutError(f'service {name} did not answer')
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def set_parameter(self, node_name: str, name: str, value):
+        request = SetParameters.Request(parameters=[Parameter(name=name,
+                                                              value=_parameter_value(value))])
+        return self.call(SetParameters, f'{self._prefix()}{node_name}/set_parameters',
+                         request).results[0]
+
+    def get_parameter(self, node_name: str, name: str):
+        response = self.call(GetParameters, f'{self._prefix()}{node_name}/get_parameters',
+                             GetParameters.Request(names=[name]))
+        value = response.values[0]
+        return {ParameterType.PARAMETER_DOUBLE: value.double_value,
+                ParameterType.PARAMETER_INTEGER: value.integer_value,
+                ParameterType.PARAMETER_STRING: value.string_value,
+                ParameterType.PARAMETER_BOOL: value.bool_value}.get(value.type)
+
+    def _prefix(self) -> str:
+        return f'{self.namespace.rstrip("/")}/' if self.namespace else '/'
+
+
+def _parameter_value(value) -> ParameterValue:
+    if isinstance(value, bool):
+        return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    if isinstance(value, int):
+        return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    if isinstance(value, float):
+        return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
+
+
+def wait_for(condition, timeout: float, interval: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(interval)
+    return condition()
+
+
+def init_rclpy(domain_id: int) -> None:
+    os.environ['ROS_DOMAIN_ID'] = str(domain_id)
+    rclpy.init()
+
+
+def shutdown_rclpy() -> None:
+    rclpy.try_shutdown()
