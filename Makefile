@@ -51,10 +51,11 @@ bench: setup
 colcon: setup
 	cd ros2_ws && $(VENV)/bin/colcon build
 
-# The paper's scenario, closed and open loop, in one process (the ROS graph and the MCAP
-# recorder replace this with `timo demo` once they land), plus the stability check.
+# The paper's scenario over the ROS graph (lock-step), then closed and open loop in one
+# process, and the stability check.
 DEMO_DIR := bags/paper_offline
 demo: setup
+	$(VENV)/bin/timo twin --log-dir bags/paper_twin/logs --outcome bags/paper_twin/outcome.json
 	$(VENV)/bin/timo sim --out $(DEMO_DIR)/closed_loop.npz
 	$(VENV)/bin/timo sim --open-loop --out $(DEMO_DIR)/open_loop.npz
 	$(VENV)/bin/timo stability | tee $(DEMO_DIR)/stability.txt

@@ -55,9 +55,10 @@ for name, (type_name, qos) in topics.TOPICS.items():
     node.create_subscription(types[type_name], name,
                              lambda m, n=name: counts.__setitem__(n, counts[n] + 1), deep)
 print('READY', flush=True)
+from rclpy.executors import ExternalShutdownException
 try:
     runtime.spin(node)
-except KeyboardInterrupt:
+except (KeyboardInterrupt, ExternalShutdownException):
     pass
 print(counts, flush=True)
 '''

@@ -30,6 +30,7 @@ def add_twin_parser(subparsers: argparse._SubParsersAction) -> None:
                         help='wall-clock limit (default: generous, from the scenario)')
     parser.add_argument('--log-dir', metavar='DIR', help='where the nodes write their logs')
     parser.add_argument('--json', action='store_true', help='print the outcome as JSON')
+    parser.add_argument('--outcome', metavar='FILE.json', help='also write the outcome here')
     parser.add_argument('--quiet', action='store_true', help='no progress line')
     parser.set_defaults(func=_run)
 
@@ -57,6 +58,9 @@ def _run(args: argparse.Namespace) -> int:
                    if section == CONTROLLER_SECTION}
     if args.mode:
         plant_params['mode'] = args.mode
+    # the monitor of this command listens too: both nodes wait for it before t = 0
+    plant_params.setdefault('start_subscribers', 2)
+    ctrl_params.setdefault('start_subscribers', 2)
     mode = plant_params.get('mode', 'lockstep')
     final_stamp = round(scenario.duration * 1e9)
     timeout = args.timeout or (60.0 + (20.0 if mode == 'lockstep' else 2.0) * scenario.duration)
@@ -98,6 +102,9 @@ def _run(args: argparse.Namespace) -> int:
     result.update(completed=completed, mode=mode, wall_s=round(wall, 3),
                   cycles_per_s=round(len(t) / wall, 1) if wall > 0 else 0.0,
                   exit_codes=codes, logs=str(log_dir), duplicates=monitor.duplicates)
+    if args.outcome:
+        Path(args.outcome).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.outcome).write_text(json.dumps(result, indent=2) + '\n')
     if args.json:
         print(json.dumps(result, indent=2))
     else:
