@@ -57,10 +57,12 @@ def _reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _launch(probe: Probe, path: Path, env, tmp_path: Path, procs: list,
-            namespace: str | None = None, **plant_parameters):
+            namespace: str | None = None, controller_parameters: dict | None = None,
+            **plant_parameters):
     """Controller first; once the probe hears its command publisher, the plant, told to wait
     for the controller and the probe: the probe then sees every message from t = 0."""
-    controller, _ = start_node('controller', path, namespace, {'start_subscribers': 2},
+    controller, _ = start_node('controller', path, namespace,
+                               {'start_subscribers': 2, **(controller_parameters or {})},
                                env=env, log_dir=tmp_path / (namespace or 'root').strip('/'))
     procs.append(controller)
     assert probe.spin_until(lambda: probe.command_publishers() > 0, 30.0)
@@ -110,6 +112,20 @@ def test_parameter_files_override(domain) -> None:
     assert not np.array_equal(reference_measurement, paper_measurement)
     assert np.array_equal(measurement, reference_measurement)
     assert np.array_equal(command, reference_command)
+
+
+def test_open_loop_over_the_graph_equals_the_in_process_open_loop(domain) -> None:
+    """controller_node with open_loop: every command is zero, and the plant's trajectory is
+    the one-process open loop (paper figs. 2-3) bit for bit."""
+    _, env, procs, tmp_path = domain
+    path = _scenario_file(tmp_path, timo_plant__duration=0.5)
+    probe = Probe()
+    _launch(probe, path, env, tmp_path, procs, controller_parameters={'open_loop': True})
+    _run_to_end(probe, 0.5, timeout=60.0)
+    _, measurement, command = probe.arrays()
+    record = run_scenario(load_scenario(path), open_loop=True)
+    assert np.array_equal(measurement, record['measurement'])
+    assert not np.any(command)
 
 
 def test_invalid_runtime_parameters_are_refused(domain) -> None:

@@ -35,6 +35,10 @@ Start (``start_subscribers``, read only, default 1)
     subscribers, so that a recorder or monitor started with the loop hears every command; a
     lock-step plant re-sends the unanswered measurement.
 
+Open loop (``open_loop``, read only, default false)
+    Every measurement is answered with u = γ1 = γ2 = 0 and the estimates stay at their initial
+    values, as in the one-process open-loop run; e and ζ are still published.
+
 Idempotence (a lock-step plant re-sends a measurement whose answer did not arrive in time)
     * stamp == last answered stamp: a re-send; the cached command and controller_state are
       published again unchanged and the adaptive laws are *not* advanced again;
@@ -141,6 +145,9 @@ def gains_with(gains: ControllerGains, parameters: Iterable[Parameter]) -> Contr
     return dataclasses.replace(gains, **changes) if changes else gains
 
 
+_ZERO_COMMAND = (0.0, 0.0, 0.0)
+
+
 class ControllerNode(Node):
     """Thin shell: parameters → ControllerGains; boundary_state → ``update`` → command."""
 
@@ -164,6 +171,11 @@ class ControllerNode(Node):
                 read_only=True,
                 integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)])).value
         self._ready = False
+        self._open_loop = self.declare_parameter(
+            'open_loop', False, ParameterDescriptor(
+                description='answer every measurement with u = γ1 = γ2 = 0 and leave the '
+                'estimates at their initial values (the paper\'s open-loop run, figs. 2-3)',
+                read_only=True)).value
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
@@ -242,6 +254,8 @@ class ControllerNode(Node):
         gains = self._gains
         state = self._state
         command, new_state, errors = update(state, measurement, gains, gains.control_period)
+        if self._open_loop:
+            command, new_state = _ZERO_COMMAND, state
         self._command_pub.publish(convert.command_to_msg(command, stamp_ns, self._command_msg))
         self._state_pub.publish(
             convert.controller_state_to_msg(state, errors, stamp_ns, self._state_msg))
