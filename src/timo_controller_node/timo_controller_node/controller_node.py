@@ -170,6 +170,11 @@ class ControllerNode(Node):
                 'measurements are left unanswered (a lock-step plant re-sends them)',
                 read_only=True,
                 integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)])).value
+        self._start_listeners = self.declare_parameter(
+            'start_listeners', 0, ParameterDescriptor(
+                description='matched controller_state subscribers (a recorder) to wait for '
+                'before answering the first measurement', read_only=True,
+                integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)])).value
         self._ready = False
         self._open_loop = self.declare_parameter(
             'open_loop', False, ParameterDescriptor(
@@ -238,7 +243,8 @@ class ControllerNode(Node):
             self.get_logger().warning(f'refused measurement: {exc}', throttle_duration_sec=5.0)
             return
         if not self._ready:
-            if self._command_pub.get_subscription_count() < self._start_subscribers:
+            if (self._command_pub.get_subscription_count() < self._start_subscribers
+                    or self._state_pub.get_subscription_count() < self._start_listeners):
                 self._deferred += 1
                 return
             self._ready = True

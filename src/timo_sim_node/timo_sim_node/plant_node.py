@@ -106,9 +106,12 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     'give_up_timeout': (0.0, 'lockstep: wall s of silence after which the node exits with '
                         'status 3 (0: wait for ever)', _float_range(0.0, 1e7)),
     'frame_id': ('hub', 'frame of the link marker (the hub, rotating with θ = 0 along x)', None),
-    'start_subscribers': (1, 'lockstep: matched boundary_state subscribers (the controller, '
-                          'plus recorders or monitors) to wait for before t = 0',
+    'start_subscribers': (1, 'matched boundary_state subscribers (the controller, plus '
+                          'recorders or monitors) to wait for before t = 0',
                           [IntegerRange(from_value=1, to_value=1000, step=1)]),
+    'start_listeners': (0, 'matched subscribers to wait for on every telemetry topic '
+                        '(disturbance, clock, profiles, energy, marker) before t = 0: 1 with '
+                        'a recorder', [IntegerRange(from_value=0, to_value=1000, step=1)]),
 }
 READ_ONLY = ('mode',)
 PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
@@ -126,6 +129,7 @@ class NodeSettings:
     give_up_timeout: float = 0.0
     frame_id: str = 'hub'
     start_subscribers: int = 1
+    start_listeners: int = 0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -321,14 +325,24 @@ class PlantNode(Node):
         with self._lock:
             self._integrate(command)
 
-    def _controller_present(self, subscribers: int = 1) -> bool:
-        return (self._pub_state.get_subscription_count() >= subscribers
-                and self._sub_command.get_publisher_count() > 0)
+    def _controller_present(self, subscribers: int = 1, listeners: int = 0) -> bool:
+        """A controller is matched, ``subscribers`` readers on boundary_state and
+        ``listeners`` on every telemetry topic (a recorder that must see everything)."""
+        if (self._pub_state.get_subscription_count() < subscribers
+                or self._sub_command.get_publisher_count() == 0):
+            return False
+        return all(pub.get_subscription_count() >= listeners
+                   for pub in self._telemetry_publishers())
+
+    def _telemetry_publishers(self) -> tuple:
+        return (self._pub_disturbance, self._pub_clock, self._pub_deflection,
+                self._pub_rotation, self._pub_energy, self._pub_marker)
 
     def _lockstep_watchdog(self) -> None:
         now = time.monotonic()
         if not self._started:
-            if self._controller_present(self.settings.start_subscribers):
+            if self._controller_present(self.settings.start_subscribers,
+                                        self.settings.start_listeners):
                 self._started = True
                 self._last_command_wall = now
                 self.get_logger().info('controller matched: starting the run')
@@ -363,7 +377,7 @@ class PlantNode(Node):
     def _realtime_loop(self) -> None:
         """Pace the periods at Tc / real_time_factor of wall time (own thread)."""
         while not self._stop.is_set() and not self._controller_present(
-                self.settings.start_subscribers):
+                self.settings.start_subscribers, self.settings.start_listeners):
             time.sleep(0.02)
         self._started = True
         self.get_logger().info('controller matched: starting the run')
