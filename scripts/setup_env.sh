@@ -15,7 +15,7 @@ set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${VENV:-$repo/.venv}"
 stamp="$venv/.timo-setup.stamp"
-packages=(timo_msgs_py timo_sim_node timo_controller_node timo_bringup)
+packages=(timo_msgs_py timo_sim_node timo_controller_node timo_recorder timo_bringup)
 
 is_py311() { "$1" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' >/dev/null 2>&1; }
 

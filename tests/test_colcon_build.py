@@ -27,7 +27,8 @@ import setuptools
 
 REPO = Path(__file__).resolve().parents[1]
 WORKSPACE = REPO / 'ros2_ws'
-PACKAGES = ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_bringup')
+PACKAGES = ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_recorder',
+            'timo_bringup')
 BUILD_TIMEOUT_S = 120.0
 
 pytestmark = pytest.mark.colcon

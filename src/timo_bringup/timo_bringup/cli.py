@@ -35,6 +35,8 @@ VERBS: list[str] = [
     'timo_bringup.verbs.sim:add_sim_parser',
     'timo_bringup.verbs.stability:add_stability_parser',
     'timo_bringup.verbs.twin:add_twin_parser',
+    'timo_bringup.verbs.record:add_record_parser',
+    'timo_bringup.verbs.bag:add_bag_parser',
     'timo_bringup.cli:add_info_parser',
 ]
 
@@ -55,7 +57,8 @@ def _run_info(args: argparse.Namespace) -> int:
 
     print(f'timo {__version__}')
     status = 0
-    for package in ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_bringup'):
+    for package in ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_recorder',
+                    'timo_bringup'):
         try:
             share = get_package_share_directory(package)
         except (PackageNotFoundError, ValueError) as error:

@@ -1,0 +1,196 @@
+"""Benchmark of the recorder (timo_recorder): throughput and what it costs the loop.
+
+Sections (each in a DDS domain and a namespace of its own, real processes):
+
+1. lock-step loop, full rate: plant + controller alone (start_subscribers 1), then with the
+   recorder started first (start_subscribers 2), alternated ``--repeats`` times; the loop's
+   cycles/s from the plant's log stamps ("starting the run" → "run finished"), the recorder's
+   messages/s and MB/s (payload bytes over the run's wall time), drops from its report.
+2. flood: one publisher sends ``--flood`` small JointState messages as fast as rclpy can on a
+   reliable twin topic; the recorder's receive rate (first to last receive wall time in the bag)
+   and how many arrived.
+
+Ends with ``RESULT record_msgs_per_s=<x> loop_slowdown=<ratio>`` where record_msgs_per_s is
+the recorder's rate at full lock-step rate (best run) and loop_slowdown = cycles/s without /
+cycles/s with the recorder (best of each).  Targets: no drops at full rate, slowdown <= 1.10.
+Usage: ``.venv/bin/python bench/recorder.py [--duration 2] [--repeats 2] [--flood 50000]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+for sub in ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_bringup',
+            'timo_recorder'):
+    sys.path.insert(0, str(REPO / 'src' / sub))
+os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+
+from timo_bringup.scenario import PAPER_SCENARIO  # noqa: E402
+from timo_bringup.twin import start_node, stop_process  # noqa: E402
+
+STAMP = re.compile(r'\[(\d+\.\d+)\]')
+
+
+def _env(domain: int) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               PYTHONUNBUFFERED='1')
+    return env
+
+
+def _wait(path: Path, text: str, timeout: float) -> str | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists():
+            for line in path.read_text(errors='replace').splitlines():
+                if text in line:
+                    return line
+        time.sleep(0.02)
+    return None
+
+
+def _recorder(bag: Path, env, log: Path, ns: str) -> subprocess.Popen:
+    exe = shutil.which('recorder') or str(Path(sys.executable).parent / 'recorder')
+    extra = os.environ.get('BENCH_RECORDER_PARAMS', '').split()
+    proc = subprocess.Popen([exe, '--ros-args', '-r', f'__ns:={ns}', '-p', f'output:={bag}']
+                            + [a for p in extra for a in ('-p', p)],
+                            stdout=open(log, 'w'), stderr=subprocess.STDOUT, env=env)
+    if _wait(log, 'recording', 30) is None:
+        raise RuntimeError(log.read_text())
+    return proc
+
+
+def _report(log: Path) -> dict:
+    line = _wait(log, 'RECORDER_REPORT ', 30)
+    if line is None:
+        raise RuntimeError(log.read_text())
+    return json.loads(line.split(' ', 1)[1])
+
+
+def loop_run(tmp: Path, domain: int, duration: float, record: bool) -> dict:
+    env, ns = _env(domain), f'/bench{domain}'
+    tmp.mkdir(parents=True, exist_ok=True)
+    procs = []
+    rec = None
+    try:
+        if record:
+            rec = _recorder(tmp / 'bag', env, tmp / 'recorder.log', ns)
+        subs = 2 if record else 1
+        ctl, _ = start_node('controller', PAPER_SCENARIO, ns, {'start_subscribers': subs},
+                            env=env, log_dir=tmp)
+        plant, plant_log = start_node('plant', PAPER_SCENARIO, ns,
+                                      {'start_subscribers': subs, 'duration': duration},
+                                      env=env, log_dir=tmp)
+        procs += [ctl, plant]
+        start = _wait(plant_log, 'starting the run', 60)
+        end = _wait(plant_log, 'run finished', 60 + 30 * duration)
+        if start is None or end is None:
+            raise RuntimeError(plant_log.read_text())
+        wall = float(STAMP.search(end).group(1)) - float(STAMP.search(start).group(1))
+        out = {'wall_s': wall, 'cycles_per_s': round(duration / 5e-4) / wall}
+        if rec is not None:
+            rec.send_signal(signal.SIGINT)
+            rec.wait(timeout=30)
+            report = _report(tmp / 'recorder.log')
+            from timo_recorder.bag_reader import open_bag
+            with open_bag(tmp / 'bag') as bag:
+                payload = sum(len(m.data) for m in bag.messages())
+            out.update(messages=report['message_count'], drops=report['drops'],
+                       msgs_per_s=report['message_count'] / wall,
+                       mb_per_s=payload / wall / 1e6, counts=report['counts'])
+        return out
+    finally:
+        for proc in ([rec] if rec else []) + procs:
+            stop_process(proc, timeout=5)
+
+
+def flood_run(tmp: Path, domain: int, count: int) -> dict:
+    env, ns = _env(domain), f'/flood{domain}'
+    tmp.mkdir(parents=True, exist_ok=True)
+    rec = _recorder(tmp / 'bag', env, tmp / 'recorder.log', ns)
+    code = f'''
+import time, rclpy
+from sensor_msgs.msg import JointState
+from timo_msgs_py import topics
+rclpy.init()
+node = rclpy.create_node('flood', namespace={ns!r})
+pub = node.create_publisher(JointState, topics.DISTURBANCE, topics.CONTROL_QOS)
+deadline = time.monotonic() + 20
+while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+    time.sleep(0.01)
+msg = JointState(name=['a'], effort=[0.0])
+t0 = time.perf_counter()
+for k in range({count}):
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * 500000, 1000000000)
+    pub.publish(msg)
+print('PUBLISHED', {count} / (time.perf_counter() - t0), flush=True)
+time.sleep(1.0)
+'''
+    try:
+        out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
+                             text=True, timeout=120)
+        published_rate = float(out.stdout.split('PUBLISHED')[1].split()[0])
+        time.sleep(0.5)
+        rec.send_signal(signal.SIGINT)
+        rec.wait(timeout=60)
+        report = _report(tmp / 'recorder.log')
+        from timo_recorder.bag_reader import open_bag
+        with open_bag(tmp / 'bag') as bag:
+            arrivals = [m.publish_time_ns for m in bag.messages(topics=[f'{ns}/disturbance'])]
+            payload = sum(len(m.data) for m in bag.messages(topics=[f'{ns}/disturbance']))
+        span = (max(arrivals) - min(arrivals)) / 1e9 if len(arrivals) > 1 else float('nan')
+        return {'published': count, 'publish_rate': published_rate,
+                'received': len(arrivals), 'msgs_per_s': len(arrivals) / span,
+                'mb_per_s': payload / span / 1e6, 'lost_events': report['lost_events']}
+    finally:
+        stop_process(rec, timeout=5)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--duration', type=float, default=2.0, help='simulated s per loop run')
+    parser.add_argument('--repeats', type=int, default=2)
+    parser.add_argument('--flood', type=int, default=50_000)
+    parser.add_argument('--domain', type=int, default=60 + os.getpid() % 5)
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix='timo_bench_recorder_'))
+    print(f'recorder benchmark: lock-step {args.duration} s simulated '
+          f'({round(args.duration / 5e-4)} periods) x {args.repeats}, flood {args.flood}; '
+          f'cpus {os.cpu_count()}')
+    without, with_ = [], []
+    for k in range(args.repeats):
+        a = loop_run(tmp / f'plain{k}', args.domain, args.duration, record=False)
+        b = loop_run(tmp / f'rec{k}', args.domain, args.duration, record=True)
+        without.append(a)
+        with_.append(b)
+        print(f'  run {k}: without recorder {a["cycles_per_s"]:8.0f} cycles/s | with '
+              f'{b["cycles_per_s"]:8.0f} cycles/s, recorder {b["msgs_per_s"]:8.0f} msg/s '
+              f'{b["mb_per_s"]:6.2f} MB/s, {b["messages"]} messages, drops {b["drops"]}')
+    best_without = max(r['cycles_per_s'] for r in without)
+    best_with = max(with_, key=lambda r: r['cycles_per_s'])
+    slowdown = best_without / best_with['cycles_per_s']
+    drops = sum(r['drops'] for r in with_)
+    print(f'loop: {best_without:.0f} cycles/s without, {best_with["cycles_per_s"]:.0f} with the '
+          f'recorder: slowdown {slowdown:.3f} ({"PASS" if slowdown <= 1.10 else "MISS"} '
+          f'<= 1.10); drops at full rate {drops} ({"PASS" if drops == 0 else "MISS"})')
+    print(f'topic mix of one recorded run: {best_with["counts"]}')
+    flood = flood_run(tmp / 'flood', args.domain, args.flood)
+    print(f'flood: published {flood["published"]} at {flood["publish_rate"]:.0f} msg/s, '
+          f'recorded {flood["received"]} at {flood["msgs_per_s"]:.0f} msg/s '
+          f'({flood["mb_per_s"]:.2f} MB/s), lost events {flood["lost_events"]}')
+    shutil.rmtree(tmp, ignore_errors=True)
+    print(f'RESULT record_msgs_per_s={best_with["msgs_per_s"]:.0f} loop_slowdown={slowdown:.3f}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

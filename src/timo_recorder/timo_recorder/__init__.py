@@ -1,0 +1,1 @@
+"""Recorder of the twin: rosbag2-compatible MCAP bags, repair, and reading them back."""

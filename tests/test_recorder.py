@@ -1,0 +1,331 @@
+"""The recorder: real processes over DDS, the bag read back with mcap-ros2-support (not ours).
+
+One short lock-step run (0.5 s) is recorded once for the module: the recorder is started
+first, then controller and plant with start_subscribers = 2 (they wait for it), so the bag
+holds the run from t = 0.  The oracle is the in-process closed loop (bit for bit).
+A second, longer run is SIGKILLed mid-way to check what is left and its repair.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from graph_support import graph_env, next_domain_id
+from timo_recorder.bag_reader import format_info, open_bag
+
+from timo_bringup.scenario import PAPER_SCENARIO
+from timo_bringup.twin import start_node, stop_process
+from timo_msgs_py import convert, topics
+from timo_recorder import bag_writer
+
+DURATION = 0.5
+PERIODS = 1000
+#: A namespace of this test process: DDS domains are shared with whatever else runs on the
+#: host, a namespace keeps foreign endpoints from matching (and from counting as the plant's
+#: start_subscribers).
+NS = f'/rec{os.getpid()}'
+
+
+def _exe(name: str) -> str:
+    found = shutil.which(name) or str(Path(sys.executable).parent / name)
+    assert Path(found).is_file(), f'{name} is not installed'
+    return found
+
+
+def _wait_for_text(path: Path, text: str, timeout: float, proc=None) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors='replace'):
+            return True
+        if proc is not None and proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def _start_recorder(output: Path, env, log: Path, **params) -> subprocess.Popen:
+    cmd = [_exe('recorder'), '--ros-args', '-r', f'__ns:={NS}', '-p', f'output:={output}']
+    for key, value in params.items():
+        cmd += ['-p', f'{key}:={value}']
+    proc = subprocess.Popen(cmd, stdout=open(log, 'w'), stderr=subprocess.STDOUT, env=env,
+                            stdin=subprocess.DEVNULL)
+    assert _wait_for_text(log, 'recording', 30.0, proc), log.read_text()
+    return proc
+
+
+def _start_twin(tmp: Path, env, duration: float):
+    controller, _ = start_node('controller', PAPER_SCENARIO, NS, {'start_subscribers': 2},
+                               env=env, log_dir=tmp)
+    plant, plant_log = start_node('plant', PAPER_SCENARIO, NS,
+                                  {'start_subscribers': 2, 'duration': duration},
+                                  env=env, log_dir=tmp)
+    return controller, plant, plant_log
+
+
+def _report(log: Path) -> dict:
+    for line in log.read_text().splitlines():
+        if line.startswith('RECORDER_REPORT '):
+            return json.loads(line.split(' ', 1)[1])
+    raise AssertionError(f'no report in the recorder log:\n{log.read_text()}')
+
+
+@pytest.fixture(scope='module')
+def recorded(tmp_path_factory):
+    """(bag directory, recorder report) of one recorded 0.5 s lock-step run."""
+    tmp = tmp_path_factory.mktemp('recorded')
+    env = graph_env(next_domain_id())
+    bag = tmp / 'run1'
+    recorder = _start_recorder(bag, env, tmp / 'recorder.log')
+    controller, plant, plant_log = _start_twin(tmp, env, DURATION)
+    try:
+        assert _wait_for_text(plant_log, 'run finished', 60.0, plant), plant_log.read_text()
+        recorder.send_signal(signal.SIGINT)
+        assert recorder.wait(timeout=20) == 0
+    finally:
+        for proc in (recorder, controller, plant):
+            stop_process(proc, timeout=5.0)
+    return bag, _report(tmp / 'recorder.log')
+
+
+def _reference():
+    from timo_bringup.closed_loop import run_scenario
+    from timo_bringup.scenario import load_scenario
+    record = run_scenario(load_scenario(overrides=(f'timo_plant.duration={DURATION}',)))
+    return record['measurement'], np.column_stack([record['u'], record['gamma1'],
+                                                   record['gamma2']])
+
+
+def _decoded(path: Path, topic_names=None):
+    """(channel, message, decoded) in log-time order, decoded by mcap-ros2-support."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, channel, message, decoded in reader.iter_decoded_messages(
+                topics=topic_names, log_time_order=True):
+            yield channel, message, decoded
+
+
+def _mcap(bag: Path) -> Path:
+    return bag / f'{bag.name}_0.mcap'
+
+
+@pytest.mark.ros
+def test_bag_holds_exactly_what_the_nodes_published(recorded) -> None:
+    """Decoded by mcap-ros2-support: every boundary_state and command of the run, in order,
+    bit-equal to the in-process loop; log_time = the simulation stamp."""
+    bag, _ = recorded
+    measurements, commands, stamps = [], [], {f'{NS}/boundary_state': [], f'{NS}/command': []}
+    for channel, message, decoded in _decoded(_mcap(bag), list(stamps)):
+        if channel.topic == f'{NS}/boundary_state':
+            values, stamp = convert.measurement_from_msg(decoded)
+            measurements.append(values)
+        else:
+            values, stamp = convert.command_from_msg(decoded)
+            commands.append(values)
+        assert message.log_time == stamp
+        stamps[channel.topic].append(stamp)
+    reference_measurement, reference_command = _reference()
+    assert np.array_equal(np.array(measurements), reference_measurement)
+    assert np.array_equal(np.array(commands), reference_command)
+    for topic_stamps in stamps.values():
+        assert topic_stamps == [k * 500_000 for k in range(PERIODS + 1)]
+
+
+@pytest.mark.ros
+def test_schemas_channels_statistics_and_metadata_follow_rosbag2(recorded) -> None:
+    from mcap.reader import make_reader
+    bag, _ = recorded
+    with open(_mcap(bag), 'rb') as stream:
+        reader = make_reader(stream)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        counted: dict[int, int] = {}
+        for _, channel, _ in reader.iter_messages():
+            counted[channel.id] = counted.get(channel.id, 0) + 1
+    assert header.profile == 'ros2'
+    schemas = {s.name: s for s in summary.schemas.values()}
+    assert set(schemas) == {t for t, _ in topics.TOPICS.values()}
+    for schema in schemas.values():
+        assert schema.encoding == 'ros2msg'
+    joint_state = schemas['sensor_msgs/msg/JointState'].data.decode()
+    assert joint_state.startswith(Path(bag_writer._default_msg_locator(
+        'sensor_msgs', 'JointState')).read_text())
+    assert '\n' + '=' * 80 + '\nMSG: std_msgs/Header\n' in joint_state
+    assert '\n' + '=' * 80 + '\nMSG: builtin_interfaces/Time\n' in joint_state
+    assert joint_state.count('MSG: builtin_interfaces/Time') == 1
+    assert all(c.message_encoding == 'cdr' for c in summary.channels.values())
+    assert {c.compression for c in summary.chunk_indexes} == {'zstd'}
+    assert all(c.message_index_offsets for c in summary.chunk_indexes)
+    assert summary.statistics.channel_message_counts == counted
+    assert summary.statistics.message_count == sum(counted.values())
+    by_topic = {}
+    for channel in summary.channels.values():
+        relative = channel.topic[len(NS) + 1:]
+        _, qos = topics.TOPICS[relative]
+        profiles = yaml.safe_load(channel.metadata['offered_qos_profiles'])
+        assert profiles == [bag_writer.qos_dict(qos)]
+        assert profiles[0]['depth'] == qos.depth
+        assert profiles[0]['reliability'] == qos.reliability.name.lower()
+        assert profiles[0]['durability'] == qos.durability.name.lower()
+        assert profiles[0]['history'] == 'keep_last'
+        assert channel.metadata['topic_type_hash'].startswith('RIHS01_')
+        by_topic[channel.topic] = (profiles, summary.statistics.channel_message_counts[channel.id],
+                                   summary.schemas[channel.schema_id].name)
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert info['version'] == 9 and info['storage_identifier'] == 'mcap'
+    assert info['ros_distro'] == 'jazzy'
+    assert info['relative_file_paths'] == [_mcap(bag).name]
+    assert info['message_count'] == summary.statistics.message_count
+    assert info['starting_time']['nanoseconds_since_epoch'] == 0
+    assert info['duration']['nanoseconds'] == round(DURATION * 1e9)
+    assert info['files'][0]['message_count'] == summary.statistics.message_count
+    for entry in info['topics_with_message_count']:
+        meta = entry['topic_metadata']
+        profiles, count, type_name = by_topic[meta['name']]
+        assert meta['serialization_format'] == 'cdr'
+        assert meta['type'] == type_name
+        assert meta['offered_qos_profiles'] == profiles
+        assert entry['message_count'] == count
+
+
+@pytest.mark.ros
+def test_counts_equal_what_was_published_and_nothing_is_dropped(recorded) -> None:
+    bag, report = recorded
+    counts = report['counts']
+    for name in ('boundary_state', 'command', 'disturbance', 'controller_state', 'clock'):
+        assert counts[f'{NS}/{name}'] == PERIODS + 1, name
+    for name in ('deflection_profile', 'rotation_profile', 'energy', 'link_marker'):
+        assert counts[f'{NS}/{name}'] == PERIODS // 20 + 1, name          # profile_decimation 20
+    assert counts[f'{NS}/diagnostics'] >= 1
+    assert report['drops'] == 0 and report['lost_events'] == 0
+    assert report['stamp_gaps'] == {'boundary_state': 0, 'command': 0}
+    with open_bag(bag) as reader:
+        summary = reader.summary()
+        assert {t: i.count for t, i in summary.topics.items()} == counts
+        assert summary.has_summary and summary.duration_ns == round(DURATION * 1e9)
+        times = [m.log_time_ns for m in reader.messages()]
+        assert times == sorted(times) and len(times) == sum(counts.values())
+
+
+@pytest.mark.ros
+def test_bag_info_prints_the_ros2_bag_info_layout(recorded) -> None:
+    bag, report = recorded
+    out = subprocess.run([_exe('timo'), 'bag', 'info', str(bag)], capture_output=True,
+                         text=True, check=True).stdout
+    for label in ('Files:', 'Bag size:', 'Storage id:        mcap', 'Duration:          0.5',
+                  'Start:', 'End:', f"Messages:          {report['message_count']}"):
+        assert label in out, out
+    line = next(li for li in out.splitlines() if f'Topic: {NS}/boundary_state ' in li)
+    assert line.startswith(f'Topic information: Topic: {NS}/boundary_state')
+    assert [part.strip() for part in line.split('|')][1:] == [
+        'Type: sensor_msgs/msg/JointState', 'Count: 1001', 'Serialization Format: cdr']
+    with open_bag(_mcap(bag)) as reader:                    # the bare file opens too
+        bare = format_info(reader.summary()).splitlines()
+
+    def same(lines):
+        return [li for li in lines if not li.startswith('Bag size:')]   # + metadata.yaml
+    assert same(out.rstrip('\n').splitlines()) == same(bare)
+
+
+@pytest.mark.ros
+def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) -> None:
+    from mcap.reader import make_reader
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+    env = graph_env(next_domain_id())
+    bag = tmp_path / 'killed'
+    recorder = _start_recorder(bag, env, tmp_path / 'recorder.log', chunk_interval=0.2,
+                               chunk_size=65536)
+    controller, plant, _ = _start_twin(tmp_path, env, 30.0)
+    mcap_path = _mcap(bag)
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and (not mcap_path.exists()
+                                               or mcap_path.stat().st_size < 200_000):
+            time.sleep(0.05)
+        assert mcap_path.stat().st_size >= 200_000
+        recorder.send_signal(signal.SIGKILL)
+        recorder.wait()
+    finally:
+        for proc in (recorder, controller, plant):
+            stop_process(proc, timeout=5.0)
+    assert not (bag / 'metadata.yaml').exists()
+    recoverable = 0
+    with open(mcap_path, 'rb') as stream:
+        try:
+            for record in StreamReader(stream).records:
+                recoverable += isinstance(record, Message)
+        except Exception:  # noqa: BLE001 - the torn end of the file
+            pass
+    assert recoverable > 1000
+    with open(mcap_path, 'rb') as stream:
+        with pytest.raises(Exception):  # noqa: B017 - any reader error: no summary, torn end
+            make_reader(stream).get_summary()
+    result = subprocess.run([_exe('timo'), 'bag', 'repair', str(bag)], capture_output=True,
+                            text=True)
+    assert result.returncode == 0, result.stderr
+    with open(mcap_path, 'rb') as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and summary.statistics.message_count == recoverable
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert info['message_count'] == recoverable
+    assert sum(t['message_count'] for t in info['topics_with_message_count']) == recoverable
+    stamps = [m.log_time_ns for m in open_bag(bag).messages(topics=[f'{NS}/boundary_state'])]
+    assert stamps == [k * 500_000 for k in range(len(stamps))]     # a gap-free prefix
+
+
+# --- the ROS-free parts -----------------------------------------------------------------------
+
+def test_message_definition_parses_with_mcap_ros2_and_decodes_our_bytes(tmp_path) -> None:
+    """Writer → mcap-ros2-support's decoder, no ROS graph: a hand-made CDR JointState."""
+    names = [b'a', b'bc']
+    body = struct.pack('<iI', 3, 250)                                  # header.stamp
+    body += struct.pack('<I', 4) + b'hub\x00'                          # header.frame_id
+    body += struct.pack('<I', len(names))
+    for n in names:
+        body += struct.pack('<I', len(n) + 1) + n + b'\x00' + b'\x00' * ((-len(n) - 1) % 4)
+    body += b'\x00' * ((-len(body)) % 4)
+    body += struct.pack('<I', 2)
+    body += b'\x00' * ((-len(body)) % 8) + struct.pack('<2d', 1.5, -2.0)   # align 8
+    body += struct.pack('<I', 0) + struct.pack('<I', 0)
+    data = b'\x00\x01\x00\x00' + body
+    assert bag_writer.cdr_stamp_ns(data) == 3_000_000_250
+    with bag_writer.BagWriter(tmp_path / 'unit') as writer:
+        channel = writer.add_topic('/js', 'sensor_msgs/msg/JointState', topics.CONTROL_QOS)
+        assert writer.stamped(channel)
+        writer.write(channel, data, publish_time=123)
+    ((_, message, decoded),) = list(_decoded(tmp_path / 'unit' / 'unit_0.mcap'))
+    assert message.log_time == 3_000_000_250 and message.publish_time == 123
+    assert list(decoded.name) == ['a', 'bc']
+    assert list(decoded.position) == [1.5, -2.0]
+    assert decoded.header.frame_id == 'hub'
+
+
+def test_qos_text_and_gaps() -> None:
+    text = bag_writer.qos_yaml([bag_writer.qos_dict(topics.CLOCK_QOS)])
+    assert text.splitlines()[0] == '- history: keep_last'
+    assert yaml.safe_load(text)[0]['reliability'] == 'best_effort'
+    assert yaml.safe_load(text)[0]['deadline'] == {'sec': 0, 'nsec': 0}
+    gaps = bag_writer.GapCounter()
+    for stamp in (0, 5, 10, 10, 25, 30):
+        gaps.add(stamp)
+    assert gaps.missing() == 2
+    assert bag_writer.stamp_is_first_field(
+        bag_writer.message_definition('rosgraph_msgs/msg/Clock'), 'rosgraph_msgs/msg/Clock')
+    assert bag_writer.stamp_is_first_field(
+        bag_writer.message_definition('diagnostic_msgs/msg/DiagnosticArray'),
+        'diagnostic_msgs/msg/DiagnosticArray')
+
+
+os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
