@@ -11,6 +11,8 @@
   <exec_depend>timo_msgs_py</exec_depend>
   <exec_depend>timo_sim_node</exec_depend>
   <exec_depend>timo_controller_node</exec_depend>
+  <exec_depend>timo_recorder</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>

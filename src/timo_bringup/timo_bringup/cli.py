@@ -37,6 +37,7 @@ VERBS: list[str] = [
     'timo_bringup.verbs.twin:add_twin_parser',
     'timo_bringup.verbs.record:add_record_parser',
     'timo_bringup.verbs.bag:add_bag_parser',
+    'timo_bringup.verbs.report:add_report_parser',
     'timo_bringup.verbs.play:add_play_parser',
     'timo_bringup.verbs.topic:add_topic_parser',
     'timo_bringup.cli:add_info_parser',

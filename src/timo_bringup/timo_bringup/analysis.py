@@ -1,0 +1,579 @@
+"""Read a twin bag (rosbag2 MCAP) into named numpy arrays, for reports and notebooks.
+
+Quick start (a notebook, with ``AMENT_PREFIX_PATH`` set so that rclpy finds the messages)::
+
+    from timo_bringup.analysis import load_bag
+    run = load_bag('bags/paper_closed')          # a bag directory or one .mcap file
+    run.topics                                    # ['boundary_state', 'command', ...]
+    bs = run['boundary_state']                    # a TopicArrays
+    bs.t, bs.names                                # (K,) s from header stamps; entry names
+    bs.position[:, 0]                             # θ (rad); bs.value('hub_angle') is the same
+    a = run.arrays()                              # the names of closed_loop.ARRAY_DOCS
+    a['theta'], a['u'], a['w_profile']
+
+What is read
+------------
+Every ``sensor_msgs/JointState`` topic of the twin (:mod:`timo_msgs_py.topics`) becomes a
+:class:`TopicArrays`: one row per message, sorted by header stamp, with ``position``,
+``velocity`` and ``effort`` as 2-D float64 arrays (columns = ``names``; a field the messages
+leave empty has zero columns).  Messages with the same stamp are de-duplicated, keeping the
+first one recorded (a lock-step plant may re-send a measurement with the same stamp).  Times
+are ``stamp_ns / 1e9`` (simulation time; exact to the nanosecond, so ``t`` may differ from
+``k * Tc`` of an in-process run in the last bit; :attr:`TopicArrays.stamp_ns` holds the exact
+integers).  Other topics (``link_marker``, ``clock``, ``diagnostics``) are kept as raw CDR
+and decoded on demand with :meth:`Run.messages`.
+
+Topic names are matched by their last component, so ``/boundary_state`` and
+``/arm2/boundary_state`` are both ``boundary_state``; pass ``namespace='/arm2'`` to
+:func:`load_bag` to pick one twin out of a bag that holds several.
+
+:meth:`Run.arrays` maps the topics to the array names of
+:data:`timo_bringup.closed_loop.ARRAY_DOCS`, aligned on the stamps of ``boundary_state``
+(``t``); rows for which a topic has no message of that stamp are NaN.  Differences from an
+in-process run, all documented in :data:`BAG_ARRAY_NOTES`: the plant publishes the energy only
+with the profiles, so ``energy`` and ``beam_energy`` come with their own times ``t_energy``;
+``z`` is parsed from the profile entry names (``w_z0.050``: 1 mm resolution); an open-loop bag
+without ``command``/``controller_state`` topics has no ``u``, ``gamma1``, ``gamma2``,
+estimates, ``e`` or ``zeta``.
+
+:func:`write_run_bag` does the reverse for tests and demos: it writes an in-process run
+(:func:`timo_bringup.closed_loop.run_scenario`) as the bag the ROS graph would record.
+"""
+from __future__ import annotations
+
+import re
+import struct
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from timo_msgs_py import layout
+from timo_msgs_py import topics as twin_topics
+
+#: Notes on the arrays of :meth:`Run.arrays` that differ from an in-process run's.
+BAG_ARRAY_NOTES: dict[str, str] = {
+    't': 'stamp_ns / 1e9 of boundary_state (equal to k Tc to the nanosecond)',
+    't_energy': '(P,) s, stamps of the energy topic (published with the profiles)',
+    'energy': '(P,) J, total energy E at t_energy (the in-process run has it every period)',
+    'beam_energy': '(P,) J, V_e at t_energy',
+    'energy_parts': '(P, 7) J, the seven parts of E (convert.ENERGY_NAMES[2:])',
+    'energy_part_names': '(7,) names of the energy_parts columns',
+    'z': '(N+1,) m, parsed from the profile entry names (1 mm resolution)',
+    'w_rate_profile': '(P, N+1) m/s, ω̇(z, t) (velocity of deflection_profile)',
+    'phi_rate_profile': '(P, N+1) rad/s, φ̇(z, t) (velocity of rotation_profile)',
+    'open_loop': '() bool, True when the bag has no command or only all-zero commands',
+}
+
+_JOINT_STATE = 'sensor_msgs/msg/JointState'
+_HEADER_RE = re.compile(r'_z(-?[0-9.]+)$')
+_EMPTY = np.empty(0)
+
+
+# --- reading -------------------------------------------------------------------------------
+
+@dataclass
+class TopicArrays:
+    """The messages of one JointState topic as arrays, one row per (de-duplicated) stamp.
+
+    :ivar topic: the recorded topic name (e.g. ``/boundary_state``).
+    :ivar names: the entry names (``msg.name``) of the first message.
+    :ivar stamp_ns: (K,) int64 header stamps, ns of simulation time, strictly increasing.
+    :ivar t: (K,) float64 s, ``stamp_ns / 1e9``.
+    :ivar log_time_ns: (K,) int64 MCAP log times of the kept messages.
+    :ivar position, velocity, effort: (K, n) float64 (n = 0 if the field is empty).
+    :ivar duplicates: how many messages were dropped because their stamp was already seen.
+    """
+
+    topic: str
+    names: tuple[str, ...]
+    stamp_ns: NDArray[np.int64]
+    t: NDArray[np.float64]
+    log_time_ns: NDArray[np.int64]
+    position: NDArray[np.float64]
+    velocity: NDArray[np.float64]
+    effort: NDArray[np.float64]
+    duplicates: int = 0
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.size)
+
+    def column(self, name: str) -> int:
+        """Index of the entry ``name`` in :attr:`names` (KeyError if absent)."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f'{self.topic}: no entry {name!r}; entries: {self.names}') from None
+
+    def value(self, name: str) -> NDArray[np.float64]:
+        """The ``position`` column of entry ``name`` (e.g. ``'hub_angle'``, ``'e'``)."""
+        return self.position[:, self.column(name)]
+
+    def rate(self, name: str) -> NDArray[np.float64]:
+        """The ``velocity`` column of entry ``name``."""
+        return self.velocity[:, self.column(name)]
+
+    def effort_of(self, name: str) -> NDArray[np.float64]:
+        """The ``effort`` column of entry ``name`` (e.g. ``'tip_force'``)."""
+        return self.effort[:, self.column(name)]
+
+
+@dataclass
+class Run:
+    """A loaded bag: :class:`TopicArrays` by relative topic name, plus raw other topics.
+
+    ``run['boundary_state']`` (or ``run.boundary_state``) is a :class:`TopicArrays`;
+    ``'command' in run`` tells whether the bag has that topic; :meth:`arrays` gives the
+    twin's array names.
+    """
+
+    path: Path
+    joint_states: dict[str, TopicArrays]
+    raw: dict[str, tuple[str, str, list[tuple[int, bytes]]]] = field(default_factory=dict)
+    message_counts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def topics(self) -> list[str]:
+        """Relative names of every topic in the bag."""
+        return sorted(set(self.joint_states) | set(self.raw))
+
+    def __getitem__(self, topic: str) -> TopicArrays:
+        return self.joint_states[topic.rsplit('/', 1)[-1]]
+
+    def __contains__(self, topic: object) -> bool:
+        return isinstance(topic, str) and topic.rsplit('/', 1)[-1] in self.joint_states
+
+    def __getattr__(self, name: str) -> TopicArrays:
+        joint_states = self.__dict__.get('joint_states', {})
+        if name in joint_states:
+            return joint_states[name]
+        raise AttributeError(name)
+
+    def keys(self) -> list[str]:
+        return sorted(self.joint_states)
+
+    def messages(self, topic: str) -> Iterator[tuple[int, Any]]:
+        """Decode a non-JointState topic on demand: yields (log_time_ns, message object)."""
+        from rclpy.serialization import deserialize_message
+        from rosidl_runtime_py.utilities import get_message
+
+        _, type_name, records = self.raw[topic.rsplit('/', 1)[-1]]
+        msg_type = get_message(type_name)
+        for log_time, data in records:
+            yield log_time, deserialize_message(data, msg_type)
+
+    @property
+    def open_loop(self) -> bool:
+        """True when the bag has no command topic or every command is exactly zero."""
+        command = self.joint_states.get(twin_topics.COMMAND)
+        if command is None or len(command) == 0:
+            return True
+        return bool(np.all(command.effort == 0.0))
+
+    def arrays(self) -> dict[str, NDArray]:
+        """The run as the arrays of :data:`timo_bringup.closed_loop.ARRAY_DOCS`.
+
+        Only the names the bag has data for are present; see :data:`BAG_ARRAY_NOTES` for the
+        extra names and for what differs from an in-process run.  Rows are the stamps of
+        ``boundary_state``; other control-rate topics are aligned on them by stamp.
+        """
+        out: dict[str, NDArray] = {}
+        js = self.joint_states
+        base = js.get(twin_topics.BOUNDARY_STATE)
+        if base is not None:
+            n = len(layout.BOUNDARY_QUANTITIES)
+            if base.position.shape[1] != n or base.velocity.shape[1] != n:
+                raise ValueError(f'{base.topic}: expected {n} positions and velocities')
+            measurement = np.empty((len(base), 2 * n))
+            measurement[:, 0::2] = base.position
+            measurement[:, 1::2] = base.velocity
+            out['t'] = base.t.copy()
+            out['theta'] = measurement[:, layout.HUB_ANGLE].copy()
+            out['theta_dot'] = measurement[:, layout.HUB_ANGLE_RATE].copy()
+            out['w_tip'] = measurement[:, layout.TIP_DEFLECTION].copy()
+            out['phi_tip'] = measurement[:, layout.TIP_ROTATION].copy()
+            out['measurement'] = measurement
+            out['measurement_fields'] = np.array(layout.MEASUREMENT_FIELDS)
+            stamps = base.stamp_ns
+            command = js.get(twin_topics.COMMAND)
+            if command is not None and command.effort.shape[1] == layout.COMMAND_SIZE:
+                c = _align(stamps, command.stamp_ns, command.effort)
+                out['u'] = c[:, layout.TIP_FORCE].copy()
+                out['gamma1'] = c[:, layout.HUB_TORQUE].copy()
+                out['gamma2'] = c[:, layout.TIP_TORQUE].copy()
+            state = js.get(twin_topics.CONTROLLER_STATE)
+            if state is not None and state.position.shape[1] == 12:
+                s = _align(stamps, state.stamp_ns, state.position)
+                for i, name in enumerate(('K_hat', 'M_hat', 'EI_hat', 'J_hat', 'Ih_hat')):
+                    out[name] = s[:, i].copy()
+                out['D_hat'] = s[:, 5:8].copy()
+                out['e'] = s[:, 8].copy()
+                out['zeta'] = s[:, 9:12].copy()
+            disturbance = js.get(twin_topics.DISTURBANCE)
+            if disturbance is not None and disturbance.effort.shape[1] == 3:
+                out['disturbance'] = _align(stamps, disturbance.stamp_ns, disturbance.effort)
+        energy = js.get(twin_topics.ENERGY)
+        if energy is not None and energy.position.shape[1] >= 2:
+            out['t_energy'] = energy.t.copy()
+            out['energy'] = energy.position[:, 0].copy()
+            out['beam_energy'] = energy.position[:, 1].copy()
+            out['energy_parts'] = energy.position[:, 2:].copy()
+            out['energy_part_names'] = np.array(energy.names[2:])
+        deflection = js.get(twin_topics.DEFLECTION_PROFILE)
+        rotation = js.get(twin_topics.ROTATION_PROFILE)
+        if deflection is not None:
+            out['z'] = np.array([_node_position(name) for name in deflection.names])
+            out['t_profile'] = deflection.t.copy()
+            out['w_profile'] = deflection.position.copy()
+            out['w_rate_profile'] = deflection.velocity.copy()
+            if rotation is not None:
+                out['phi_profile'] = _align(deflection.stamp_ns, rotation.stamp_ns,
+                                            rotation.position)
+                out['phi_rate_profile'] = _align(deflection.stamp_ns, rotation.stamp_ns,
+                                                 rotation.velocity)
+        elif rotation is not None:
+            out['z'] = np.array([_node_position(name) for name in rotation.names])
+            out['t_profile'] = rotation.t.copy()
+            out['phi_profile'] = rotation.position.copy()
+            out['phi_rate_profile'] = rotation.velocity.copy()
+        out['open_loop'] = np.array(self.open_loop)
+        return out
+
+
+def _node_position(name: str) -> float:
+    match = _HEADER_RE.search(name)
+    if match is None:
+        raise ValueError(f'profile entry {name!r} does not end in _z<position>')
+    return float(match.group(1))
+
+
+def _align(base: NDArray[np.int64], stamps: NDArray[np.int64], values: NDArray) -> NDArray:
+    """Rows of ``values`` (at sorted unique ``stamps``) placed on ``base`` stamps; NaN gaps."""
+    out = np.full((base.size,) + values.shape[1:], np.nan)
+    if stamps.size == 0 or base.size == 0:
+        return out
+    index = np.searchsorted(base, stamps)
+    inside = index < base.size
+    hit = np.zeros(stamps.size, dtype=bool)
+    hit[inside] = base[index[inside]] == stamps[inside]
+    out[index[hit]] = values[hit]
+    return out
+
+
+def _mcap_files(path: Path) -> list[Path]:
+    if path.is_dir():
+        files = sorted(path.glob('*.mcap'))
+        if not files:
+            raise FileNotFoundError(f'{path}: no .mcap file in this directory')
+        metadata = path / 'metadata.yaml'
+        if metadata.exists():
+            # rosbag2's metadata lists the files in order; use it when it is readable.
+            try:
+                import yaml
+                info = yaml.safe_load(metadata.read_text())['rosbag2_bagfile_information']
+                listed = [path / f for f in info.get('relative_file_paths', [])]
+                if listed and all(f.exists() for f in listed):
+                    files = listed
+            except Exception:   # noqa: BLE001 - a broken metadata file: fall back to glob
+                pass
+        return files
+    if path.exists():
+        return [path]
+    raise FileNotFoundError(f'{path}: no such bag')
+
+
+class _JointStateParser:
+    """A CDR (little/big-endian XCDR1) parser for sensor_msgs/JointState, ~20x faster than
+    generic deserialisation; falls back to rclpy for anything unexpected."""
+
+    def __init__(self) -> None:
+        self._names_cache: dict[bytes, tuple[str, ...]] = {}
+        self._f64 = {0: np.dtype('>f8'), 1: np.dtype('<f8')}
+
+    def parse(self, data: bytes | memoryview
+              ) -> tuple[int, tuple[str, ...], NDArray, NDArray, NDArray]:
+        """(stamp ns, names, position, velocity, effort) of one serialised JointState."""
+        kind = data[1]
+        if data[0] != 0 or kind not in (0, 1):     # 0x0000 CDR_BE, 0x0001 CDR_LE
+            raise ValueError('unsupported CDR encapsulation')
+        order = '<' if kind == 1 else '>'
+        f64 = self._f64[kind]
+        unpack = struct.unpack_from
+        sec, nsec, length = unpack(order + 'iII', data, 4)
+        pos = 16 + length                         # CDR alignment is relative to byte 4
+        pos = ((pos - 4 + 3) & ~3) + 4
+        count, = unpack(order + 'I', data, pos)
+        pos += 4
+        start = pos
+        for _ in range(count):
+            pos = ((pos - 4 + 3) & ~3) + 4
+            length, = unpack(order + 'I', data, pos)
+            pos += 4 + length
+        key = bytes(data[start:pos])
+        names = self._names_cache.get(key)
+        if names is None:
+            names, p = [], start
+            for _ in range(count):
+                p = ((p - 4 + 3) & ~3) + 4
+                length, = unpack(order + 'I', data, p)
+                names.append(bytes(data[p + 4:p + 3 + length]).decode())
+                p += 4 + length
+            names = tuple(names)
+            self._names_cache[key] = names
+        arrays = []
+        for _ in range(3):
+            pos = ((pos - 4 + 3) & ~3) + 4
+            count, = unpack(order + 'I', data, pos)
+            pos += 4
+            if count:
+                pos = ((pos - 4 + 7) & ~7) + 4
+                arrays.append(np.frombuffer(data, f64, count, pos))
+                pos += 8 * count
+            else:
+                arrays.append(_EMPTY)
+        if pos > len(data):
+            raise ValueError('truncated JointState')
+        return sec * 1_000_000_000 + nsec, names, arrays[0], arrays[1], arrays[2]
+
+
+def _stack(rows: list[NDArray], what: str, topic: str) -> NDArray:
+    if not rows:
+        return np.empty((0, 0))
+    widths = {r.size for r in rows}
+    if len(widths) != 1:
+        raise ValueError(f'{topic}: {what} has varying lengths {sorted(widths)}')
+    return np.array(rows, dtype=np.float64).reshape(len(rows), widths.pop())
+
+
+def load_bag(path: str | Path, namespace: str | None = None,
+             topics: Iterable[str] | None = None) -> Run:
+    """Load a twin bag: a rosbag2 directory (``<run>_0.mcap`` + ``metadata.yaml``) or a file.
+
+    :param path: the bag directory or one ``.mcap`` file.
+    :param namespace: keep only topics in this namespace (e.g. ``'/arm2'``); default: any,
+        but a bag with the same relative topic in two namespaces is an error.
+    :param topics: relative topic names to read (default: all).
+    :return: a :class:`Run`; ``run.arrays()`` gives the names of ``closed_loop.ARRAY_DOCS``.
+    """
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    wanted = None if topics is None else {t.rsplit('/', 1)[-1] for t in topics}
+    prefix = None if namespace is None else '/' + namespace.strip('/')
+    parser = _JointStateParser()
+    # relative topic -> (full name, type, [(log_time, stamp, names, pos, vel, eff)])
+    collected: dict[str, tuple[str, list]] = {}
+    raw: dict[str, tuple[str, str, list[tuple[int, bytes]]]] = {}
+    counts: dict[str, int] = {}
+    fallback = None
+    for file in _mcap_files(path):
+        with open(file, 'rb') as stream:
+            reader = make_reader(stream)
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                full = channel.topic
+                parent, _, relative = full.rpartition('/')
+                if prefix is not None and (parent or '/') != prefix:
+                    continue
+                if wanted is not None and relative not in wanted:
+                    continue
+                type_name = schema.name if schema is not None else ''
+                counts[relative] = counts.get(relative, 0) + 1
+                if _normal_type(type_name) != _JOINT_STATE:
+                    entry = raw.setdefault(relative, (full, _normal_type(type_name), []))
+                    _same_topic(entry[0], full)
+                    entry[2].append((message.log_time, message.data))
+                    continue
+                entry = collected.setdefault(relative, (full, []))
+                _same_topic(entry[0], full)
+                try:
+                    parsed = parser.parse(message.data)
+                except (ValueError, IndexError):
+                    if fallback is None:
+                        fallback = _rclpy_joint_state()
+                    parsed = fallback(message.data)
+                entry[1].append((message.log_time,) + parsed)
+    joint_states = {}
+    for relative, (full, rows) in collected.items():
+        joint_states[relative] = _topic_arrays(full, rows)
+    return Run(path=path, joint_states=joint_states, raw=raw, message_counts=counts)
+
+
+def _normal_type(name: str) -> str:
+    # 'sensor_msgs/JointState' (ROS 1 style) and 'sensor_msgs/msg/JointState' are the same.
+    parts = name.split('/')
+    if len(parts) == 2:
+        return f'{parts[0]}/msg/{parts[1]}'
+    return name
+
+
+def _same_topic(first: str, other: str) -> None:
+    if first != other:
+        raise ValueError(f'the bag has both {first} and {other}: pass namespace= to choose')
+
+
+def _rclpy_joint_state():
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+
+    def parse(data: bytes):
+        msg = deserialize_message(bytes(data), JointState)
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        return (stamp, tuple(msg.name), np.array(msg.position, dtype=np.float64),
+                np.array(msg.velocity, dtype=np.float64), np.array(msg.effort, dtype=np.float64))
+    return parse
+
+
+def _topic_arrays(topic: str, rows: list) -> TopicArrays:
+    stamps = np.array([r[1] for r in rows], dtype=np.int64)
+    order = np.argsort(stamps, kind='stable')
+    sorted_stamps = stamps[order]
+    keep = np.ones(order.size, dtype=bool)
+    keep[1:] = sorted_stamps[1:] != sorted_stamps[:-1]   # first recorded of each stamp
+    chosen = order[keep]
+    kept = [rows[i] for i in chosen]
+    names = kept[0][2] if kept else ()
+    for r in kept:
+        if r[2] != names:
+            raise ValueError(f'{topic}: entry names change from {names} to {r[2]}')
+    stamp_ns = sorted_stamps[keep]
+    return TopicArrays(
+        topic=topic, names=tuple(names), stamp_ns=stamp_ns, t=stamp_ns / 1e9,
+        log_time_ns=np.array([r[0] for r in kept], dtype=np.int64),
+        position=_stack([r[3] for r in kept], 'position', topic),
+        velocity=_stack([r[4] for r in kept], 'velocity', topic),
+        effort=_stack([r[5] for r in kept], 'effort', topic),
+        duplicates=int(order.size - chosen.size))
+
+
+def load_arrays(path: str | Path, namespace: str | None = None) -> dict[str, NDArray]:
+    """The arrays of a bag (``load_bag(path).arrays()``) or of a ``timo sim`` ``.npz``."""
+    path = Path(path)
+    if path.suffix == '.npz':
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files}
+    return load_bag(path, namespace=namespace).arrays()
+
+
+# --- writing (tests, demos) ----------------------------------------------------------------
+
+_PRIMITIVES = {'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16',
+               'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring'}
+
+
+class BagWriter:
+    """Write ROS message objects into a bag with the recorder's writer
+    (:class:`timo_recorder.bag_writer.BagWriter`: rosbag2 layout, ``metadata.yaml``), with
+    log time = the given stamp; relative topics are put into ``namespace``.  For tests and
+    for turning an in-process run into the bag the graph would have recorded.
+    """
+
+    def __init__(self, directory: str | Path, namespace: str = '/') -> None:
+        from timo_recorder.bag_writer import BagWriter as RecorderWriter
+
+        self._bag = RecorderWriter(directory, overwrite=True)
+        self.directory = self._bag.directory
+        self._namespace = '/' + namespace.strip('/')
+        self._channels: dict[str, int] = {}
+
+    def write(self, topic: str, type_name: str, message: Any, log_time_ns: int) -> None:
+        from rclpy.serialization import serialize_message
+
+        from timo_msgs_py import topics as contract
+        full = topic if topic.startswith('/') else (
+            self._namespace.rstrip('/') + '/' + topic)
+        channel = self._channels.get(full)
+        if channel is None:
+            qos = contract.TOPICS.get(full.rsplit('/', 1)[-1], (None, contract.CONTROL_QOS))[1]
+            channel = self._channels[full] = self._bag.add_topic(full, type_name, qos)
+        self._bag.write(channel, serialize_message(message), log_time=int(log_time_ns),
+                        publish_time=int(log_time_ns))
+
+    def close(self) -> None:
+        self._bag.close()
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
+                  namespace: str = '/', controller: bool | None = None,
+                  frame_id: str = 'hub') -> Path:
+    """Write an in-process run (``closed_loop.run_scenario``) as the bag the ROS graph records.
+
+    The messages are those the plant and controller nodes publish, built with
+    :mod:`timo_msgs_py.convert`: boundary_state, disturbance and clock every period;
+    command and controller_state when ``controller`` (default: not ``record['open_loop']``);
+    profiles, energy and link_marker at the rows of ``t_profile``; one diagnostics message
+    per simulated second.  What a run record does not hold is written as zeros: the profile
+    rates and the seven energy parts.  Stamps are ``round(t * 1e9)`` ns.
+
+    :return: the bag directory.
+    """
+    from builtin_interfaces.msg import Time  # noqa: F401  (ensures the message package loads)
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from sensor_msgs.msg import JointState
+
+    from timo_msgs_py import convert
+
+    if controller is None:
+        controller = not bool(np.asarray(record.get('open_loop', False)))
+    t = np.asarray(record['t'])
+    stamps = np.rint(t * 1e9).astype(np.int64)
+    measurement = np.asarray(record['measurement'])
+    command = np.column_stack([record['u'], record['gamma1'], record['gamma2']])
+    estimates = np.column_stack([record['K_hat'], record['M_hat'], record['EI_hat'],
+                                 record['J_hat'], record['Ih_hat'], record['D_hat']])
+    errors = np.column_stack([record['e'], record['zeta']])
+    t_profile = np.rint(np.asarray(record['t_profile']) * 1e9).astype(np.int64)
+    profile_row = {int(s): i for i, s in enumerate(t_profile)}
+    z = np.asarray(record['z'])
+    w_names, phi_names = convert.node_names('w', z), convert.node_names('phi', z)
+    zeros = [0.0] * z.size
+    row_of_stamp = {int(s): k for k, s in enumerate(stamps)}
+    T = twin_topics
+
+    def kind(topic: str) -> str:
+        return T.TOPICS[topic][0]
+
+    js = kind(T.BOUNDARY_STATE)
+    with BagWriter(directory, namespace) as bag:
+        next_diagnostics = 0
+        for k, stamp in enumerate(stamps.tolist()):
+            bag.write(T.BOUNDARY_STATE, js,
+                      convert.measurement_to_msg(measurement[k].tolist(), stamp), stamp)
+            bag.write(T.DISTURBANCE, js,
+                      convert.disturbance_to_msg(record['disturbance'][k].tolist(), stamp),
+                      stamp)
+            bag.write(T.CLOCK, kind(T.CLOCK), convert.clock_to_msg(stamp), stamp)
+            p = profile_row.get(stamp)
+            if p is not None:
+                bag.write(T.DEFLECTION_PROFILE, js, convert.profile_to_msg(
+                    w_names, record['w_profile'][p].tolist(), zeros, stamp), stamp)
+                bag.write(T.ROTATION_PROFILE, js, convert.profile_to_msg(
+                    phi_names, record['phi_profile'][p].tolist(), zeros, stamp), stamp)
+                k_e = row_of_stamp.get(stamp, k)
+                bag.write(T.ENERGY, js, convert.energy_to_msg(
+                    float(record['energy'][k_e]), float(record['beam_energy'][k_e]),
+                    [0.0] * 7, stamp), stamp)
+                bag.write(T.LINK_MARKER, kind(T.LINK_MARKER), convert.link_marker(
+                    z.tolist(), record['w_profile'][p].tolist(), float(measurement[k, 0]),
+                    stamp, frame_id), stamp)
+            if controller:
+                bag.write(T.COMMAND, js, convert.command_to_msg(command[k].tolist(), stamp,
+                                                                JointState()), stamp)
+                bag.write(T.CONTROLLER_STATE, js, convert.controller_state_to_msg(
+                    estimates[k].tolist(), errors[k].tolist(), stamp), stamp)
+            if stamp >= next_diagnostics:
+                bag.write(T.DIAGNOSTICS, kind(T.DIAGNOSTICS),
+                          convert.diagnostics_to_msg(
+                              'timo_plant: loop', 'timo_twin', DiagnosticStatus.OK,
+                              'written by analysis.write_run_bag', {'t': stamp / 1e9}, stamp),
+                          stamp)
+                next_diagnostics += 1_000_000_000
+    return Path(directory)

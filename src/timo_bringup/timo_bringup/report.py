@@ -1,0 +1,516 @@
+"""The paper's figures 2-12 and a metrics table, from bags or in-process runs.
+
+:func:`metrics_from_arrays` takes the arrays of a run, either
+``timo_bringup.analysis.load_bag(path).arrays()`` or ``closed_loop.run_scenario(...)``, and
+returns the same numbers for the same scenario (times are compared as integer nanoseconds, so
+the 1-ulp difference between ``k Tc`` and ``stamp / 1e9`` never moves a sample across a window
+edge).  :func:`write_report` writes the figures and ``metrics.md`` / ``metrics.json``.
+
+Metric definitions (also in :data:`METRIC_DOCS` and at the top of ``metrics.md``):
+
+* **Windows.**  ``whole`` = every sample of the run.  ``late`` = [10 s, t_end] when the run
+  lasts at least 19 s (the paper's 19 s run: [10, 19] s, after the transient), otherwise the
+  second half [t0 + (t_end − t0)/2, t_end].
+* **Tip deflection** |ω(l, t)| from the boundary measurement (every control period): maximum
+  and RMS over both windows; the profile maximum max_z |ω(z, t)| over the late window from the
+  recorded profiles.
+* **Settling time of e** = θ − θd: the first sample time after which |e| stays within the band
+  for the rest of the run; bands 2 % of |e(0)| (``settling_time_2pct``) and 0.01 rad
+  (``settling_time_0p01rad``).  ``null`` when the last sample is outside the band.  e comes from
+  the controller (``controller_state``); an open-loop run has none, and e = θ − θd is used when
+  θd is given (``theta_desired``).
+* **Commands** u, γ1, γ2: peak |·| over the whole run and RMS over the late window and the whole
+  run.  u and γ2 jump at the travelling fronts of the paper's initial shape (SPEC.md): their
+  peaks depend on the grid; compare them through the RMS values.  Absent commands (an open-loop
+  bag without a command topic) count as zero.
+* **Energy** E and V_e on the samples where both a bag and an in-process run have them (the
+  profile instants): initial, final, RMS of V_e over the late window.
+* **Estimates** K̂, M̂, EÎ, Ĵ, Îh at the last sample (closed loop only).
+
+Samples that are not finite (a missing message in a bag) are left out of every statistic.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: Runs at least this long use the paper's late window [10 s, t_end].
+PAPER_DURATION_NS = 19_000_000_000
+PAPER_LATE_START_NS = 10_000_000_000
+#: The paper's θd (rad), used for an open-loop run's e when nothing better is known.
+PAPER_THETA_DESIRED = math.pi / 3
+
+#: Every metric: (unit, description).  Order = row order of metrics.md.
+METRIC_DOCS: dict[str, tuple[str, str]] = {
+    'open_loop': ('', 'u = γ1 = γ2 = 0 (no or all-zero commands)'),
+    'duration': ('s', 't_end − t0'),
+    'samples': ('', 'control instants'),
+    'late_window_start': ('s', 'start of the late window (10 s for a ≥ 19 s run, else the '
+                          'second half)'),
+    'tip_deflection_max_abs': ('m', 'max |ω(l)|, whole run'),
+    'tip_deflection_rms': ('m', 'RMS ω(l), whole run'),
+    'tip_deflection_max_abs_late': ('m', 'max |ω(l)|, late window'),
+    'tip_deflection_rms_late': ('m', 'RMS ω(l), late window'),
+    'deflection_profile_max_abs_late': ('m', 'max over z of |ω(z,t)|, late window (profiles)'),
+    'tip_rotation_rms_late': ('rad', 'RMS φ(l), late window'),
+    'theta_final': ('rad', 'θ at the last sample'),
+    'e_source': ('', 'controller_state, theta - theta_desired, or none'),
+    'e_initial_abs': ('rad', '|e(0)|'),
+    'e_final_abs': ('rad', '|e| at the last sample'),
+    'e_rms_late': ('rad', 'RMS e, late window'),
+    'settling_band_2pct': ('rad', '2 % of |e(0)|'),
+    'settling_time_2pct': ('s', 'first time after which |e| ≤ 2 % |e(0)| for good'),
+    'settling_time_0p01rad': ('s', 'first time after which |e| ≤ 0.01 rad for good'),
+    'u_peak_abs': ('N', 'max |u|, whole run (grid-dependent, see SPEC.md)'),
+    'u_rms': ('N', 'RMS u, whole run'),
+    'u_rms_late': ('N', 'RMS u, late window'),
+    'gamma1_peak_abs': ('N m', 'max |γ1|, whole run'),
+    'gamma1_rms': ('N m', 'RMS γ1, whole run'),
+    'gamma1_rms_late': ('N m', 'RMS γ1, late window'),
+    'gamma2_peak_abs': ('N m', 'max |γ2|, whole run (grid-dependent, see SPEC.md)'),
+    'gamma2_rms': ('N m', 'RMS γ2, whole run'),
+    'gamma2_rms_late': ('N m', 'RMS γ2, late window'),
+    'energy_initial': ('J', 'E at the first energy sample'),
+    'energy_final': ('J', 'E at the last energy sample'),
+    'beam_energy_rms_late': ('J', 'RMS V_e, late window (energy samples)'),
+    'K_hat_final': ('N', 'K̂ at the last sample'),
+    'M_hat_final': ('kg', 'M̂ at the last sample'),
+    'EI_hat_final': ('N m²', 'EÎ at the last sample'),
+    'J_hat_final': ('kg m²', 'Ĵ at the last sample'),
+    'Ih_hat_final': ('kg m²', 'Îh at the last sample'),
+}
+
+
+def _ns(t: NDArray) -> NDArray[np.int64]:
+    return np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
+
+
+def late_window_start_ns(t_ns: NDArray[np.int64]) -> int:
+    """Start (ns) of the late window of a run sampled at ``t_ns`` (see the module doc)."""
+    t0, end = int(t_ns[0]), int(t_ns[-1])
+    if end - t0 >= PAPER_DURATION_NS:
+        return t0 + PAPER_LATE_START_NS
+    return t0 + (end - t0) // 2
+
+
+def _finite(x: NDArray) -> NDArray:
+    x = np.asarray(x, dtype=np.float64)
+    return x[np.isfinite(x)]
+
+
+def _max_abs(x: NDArray) -> float | None:
+    x = _finite(x)
+    return float(np.max(np.abs(x))) if x.size else None
+
+
+def _rms(x: NDArray) -> float | None:
+    x = _finite(x)
+    return float(np.sqrt(np.mean(x * x))) if x.size else None
+
+
+def _last_finite(x: NDArray) -> float | None:
+    x = _finite(x)
+    return float(x[-1]) if x.size else None
+
+
+def settling_time(t_ns: NDArray[np.int64], e: NDArray, band: float) -> float | None:
+    """First sample time (s) after which |e| ≤ band for the rest of the run (non-finite
+    samples are skipped); None if the last finite sample is outside the band."""
+    finite = np.isfinite(e)
+    t_ns, e = t_ns[finite], np.asarray(e)[finite]
+    if e.size == 0:
+        return None
+    outside = np.nonzero(np.abs(e) > band)[0]
+    if outside.size == 0:
+        return float(t_ns[0] / 1e9)
+    last = int(outside[-1])
+    if last + 1 >= e.size:
+        return None
+    return float(t_ns[last + 1] / 1e9)
+
+
+def is_open_loop(arrays: Mapping[str, NDArray]) -> bool:
+    """True when the run has no commands or only exactly-zero commands."""
+    commands = [np.asarray(arrays[k]) for k in ('u', 'gamma1', 'gamma2') if k in arrays]
+    if not commands:
+        return True
+    values = np.concatenate([_finite(c) for c in commands])
+    return bool(np.all(values == 0.0))
+
+
+def _energy_samples(arrays: Mapping[str, NDArray]) -> tuple[NDArray, NDArray, NDArray] | None:
+    """(t_ns, E, V_e) on the energy instants a bag and an in-process run share."""
+    if 'energy' not in arrays:
+        return None
+    energy = np.asarray(arrays['energy'])
+    beam = np.asarray(arrays.get('beam_energy', np.full(energy.shape, np.nan)))
+    if 't_energy' in arrays:
+        return _ns(arrays['t_energy']), energy, beam
+    t_ns = _ns(arrays['t'])
+    if 't_profile' in arrays:
+        rows = np.isin(t_ns, _ns(arrays['t_profile']))
+        return t_ns[rows], energy[rows], beam[rows]
+    return t_ns, energy, beam
+
+
+def metrics_from_arrays(arrays: Mapping[str, NDArray],
+                        theta_desired: float | None = None) -> dict[str, Any]:
+    """The metrics of :data:`METRIC_DOCS` for one run (bag arrays or in-process arrays).
+
+    :param arrays: ``load_bag(path).arrays()`` or ``closed_loop.run_scenario(...)``.
+    :param theta_desired: θd (rad) for e = θ − θd when the run has no controller e (open
+        loop); None leaves the e metrics of such a run undefined.
+    :return: metric name → float, int, bool, str or None (JSON-ready).
+    """
+    t_ns = _ns(arrays['t'])
+    late = t_ns >= late_window_start_ns(t_ns)
+    open_loop = is_open_loop(arrays)
+    m: dict[str, Any] = {name: None for name in METRIC_DOCS}
+    m['open_loop'] = open_loop
+    m['duration'] = float((t_ns[-1] - t_ns[0]) / 1e9)
+    m['samples'] = int(t_ns.size)
+    m['late_window_start'] = float(late_window_start_ns(t_ns) / 1e9)
+
+    w = np.asarray(arrays['w_tip'])
+    m['tip_deflection_max_abs'] = _max_abs(w)
+    m['tip_deflection_rms'] = _rms(w)
+    m['tip_deflection_max_abs_late'] = _max_abs(w[late])
+    m['tip_deflection_rms_late'] = _rms(w[late])
+    if 'phi_tip' in arrays:
+        m['tip_rotation_rms_late'] = _rms(np.asarray(arrays['phi_tip'])[late])
+    if 'w_profile' in arrays and 't_profile' in arrays:
+        tp = _ns(arrays['t_profile'])
+        rows = tp >= late_window_start_ns(t_ns)
+        m['deflection_profile_max_abs_late'] = _max_abs(np.asarray(arrays['w_profile'])[rows])
+    theta = np.asarray(arrays['theta'])
+    m['theta_final'] = _last_finite(theta)
+
+    e = np.asarray(arrays['e']) if 'e' in arrays else None
+    if e is not None and np.isfinite(e).any():
+        m['e_source'] = 'controller_state'
+    elif theta_desired is not None:
+        e = theta - theta_desired
+        m['e_source'] = 'theta - theta_desired'
+    else:
+        e = None
+        m['e_source'] = 'none'
+    if e is not None:
+        e0 = _finite(e)[0]
+        m['e_initial_abs'] = float(abs(e0))
+        m['e_final_abs'] = float(abs(_finite(e)[-1]))
+        m['e_rms_late'] = _rms(e[late])
+        band = 0.02 * abs(float(e0))
+        m['settling_band_2pct'] = band
+        m['settling_time_2pct'] = settling_time(t_ns, e, band) if band > 0 else None
+        m['settling_time_0p01rad'] = settling_time(t_ns, e, 0.01)
+
+    zero = np.zeros(t_ns.size)
+    for name in ('u', 'gamma1', 'gamma2'):
+        x = np.asarray(arrays[name]) if name in arrays else zero
+        m[f'{name}_peak_abs'] = _max_abs(x)
+        m[f'{name}_rms'] = _rms(x)
+        m[f'{name}_rms_late'] = _rms(x[late])
+
+    energy = _energy_samples(arrays)
+    if energy is not None and energy[0].size:
+        te, total, beam = energy
+        m['energy_initial'] = float(total[0])
+        m['energy_final'] = float(total[-1])
+        m['beam_energy_rms_late'] = _rms(beam[te >= late_window_start_ns(t_ns)])
+    if not open_loop:
+        for name in ('K_hat', 'M_hat', 'EI_hat', 'J_hat', 'Ih_hat'):
+            if name in arrays:
+                m[f'{name}_final'] = _last_finite(arrays[name])
+    return m
+
+
+# --- runs and roles ------------------------------------------------------------------------
+
+@dataclass
+class ReportRun:
+    """One run of a report: its label, arrays, role and source."""
+
+    label: str
+    arrays: Mapping[str, NDArray]
+    open_loop: bool
+    source: str = ''
+    metrics: dict[str, Any] = field(default_factory=dict)
+    index: int = 0
+
+    @property
+    def slug(self) -> str:
+        return re.sub(r'[^A-Za-z0-9]+', '_', self.label).strip('_').lower()
+
+
+def label_runs(arrays_list: Sequence[Mapping[str, NDArray]],
+               names: Sequence[str] | None = None) -> list[ReportRun]:
+    """Label runs 'open loop' / 'closed loop' from their commands (:func:`is_open_loop`).
+
+    Two runs detected as the same kind keep that kind and get their source name added to the
+    label ('closed loop (bag_b)'), so nothing is mislabelled.
+    """
+    names = list(names) if names is not None else [f'run {i + 1}' for i in
+                                                    range(len(arrays_list))]
+    roles = [is_open_loop(a) for a in arrays_list]
+    runs = []
+    for index, (arrays, role, name) in enumerate(zip(arrays_list, roles, names, strict=True)):
+        label = 'open loop' if role else 'closed loop'
+        if roles.count(role) > 1:
+            label = f'{label} ({name})'
+            if [n for n, r in zip(names, roles, strict=True) if r == role].count(name) > 1:
+                label = f'{label} #{index + 1}'
+        runs.append(ReportRun(label=label, arrays=arrays, open_loop=role, source=name,
+                              index=index))
+    runs.sort(key=lambda r: not r.open_loop)       # open loop first, like the paper
+    return runs
+
+
+def infer_theta_desired(runs: Sequence[ReportRun]) -> float | None:
+    """θd from a closed-loop run (median of θ − e), else None."""
+    for run in runs:
+        a = run.arrays
+        if 'e' in a and np.isfinite(a['e']).any():
+            d = np.asarray(a['theta']) - np.asarray(a['e'])
+            return float(np.median(d[np.isfinite(d)]))
+    return None
+
+
+# --- figures -------------------------------------------------------------------------------
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _surface(path: Path, title: str, arrays: Mapping[str, NDArray], key: str,
+             zlabel: str) -> Path:
+    plt = _pyplot()
+    t = np.asarray(arrays['t_profile'])
+    z = np.asarray(arrays['z'])
+    values = np.asarray(arrays[key])
+    stride = max(1, t.size // 250)
+    T, Z = np.meshgrid(t[::stride], z, indexing='ij')
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(projection='3d')
+    ax.plot_surface(T, Z, values[::stride], cmap='viridis', linewidth=0, antialiased=True,
+                    rcount=T.shape[0], ccount=T.shape[1])
+    ax.set_xlabel('t (s)')
+    ax.set_ylabel('z (m)')
+    ax.set_zlabel(zlabel)
+    ax.set_title(title)
+    ax.view_init(elev=25, azim=-125)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _lines(path: Path, title: str, ylabel: str,
+           series: Sequence[tuple[NDArray, NDArray, str]],
+           reference: tuple[float, str] | None = None, logy: bool = False) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for t, y, label in series:
+        ax.plot(t, y, linewidth=0.9, label=label)
+    if reference is not None:
+        ax.axhline(reference[0], color='k', linestyle='--', linewidth=0.8, label=reference[1])
+    if logy:
+        ax.set_yscale('log')
+    ax.set_xlabel('t (s)')
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    if len(series) > 1 or reference is not None:
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def make_figures(runs: Sequence[ReportRun], out: Path,
+                 theta_desired: float | None = None) -> list[Path]:
+    """Write the paper's figures 2-12 (those the runs have data for), the energy and the
+    tip deflection into ``out``; returns the paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for kind in (True, False):
+        same = [r for r in runs if r.open_loop == kind]
+        for run in same:
+            a = run.arrays
+            suffix = f'_{run.slug}' if len(same) > 1 else ''
+            numbers = (2, 3) if kind else (4, 5)
+            role = 'open_loop' if kind else 'closed_loop'
+            what = 'without control' if kind else 'with proposed control'
+            if 'w_profile' in a and 'z' in a:
+                written.append(_surface(
+                    out / f'fig{numbers[0]:02d}_{role}_deflection{suffix}.png',
+                    f'Fig. {numbers[0]}: deflection ω(z,t) {what}' + (
+                        f' [{run.label}]' if suffix else ''), a, 'w_profile', 'ω (m)'))
+            if 'phi_profile' in a and 'z' in a:
+                written.append(_surface(
+                    out / f'fig{numbers[1]:02d}_{role}_rotation{suffix}.png',
+                    f'Fig. {numbers[1]}: rotation φ(z,t) {what}' + (
+                        f' [{run.label}]' if suffix else ''), a, 'phi_profile', 'φ (rad)'))
+    reference = None if theta_desired is None else (theta_desired, 'θd')
+    written.append(_lines(out / 'fig06_hub_angle.png', 'Fig. 6: angular position θ(t)',
+                          'θ (rad)', [(r.arrays['t'], r.arrays['theta'], r.label)
+                                      for r in runs], reference))
+    closed = [r for r in runs if not r.open_loop]
+    signals = [
+        (7, 'u', 'Fig. 7: control input force u(t)', 'u (N)'),
+        (8, 'gamma1', 'Fig. 8: control input torque γ1(t)', 'γ1 (N m)'),
+        (9, 'gamma2', 'Fig. 9: control input torque γ2(t)', 'γ2 (N m)'),
+        (10, 'EI_hat', 'Fig. 10: estimate of EI', 'EÎ (N m²)'),
+        (11, 'J_hat', 'Fig. 11: estimate of J', 'Ĵ (kg m²)'),
+    ]
+    for number, key, title, ylabel in signals:
+        series = [(r.arrays['t'], r.arrays[key], r.label) for r in closed if key in r.arrays]
+        if series:
+            written.append(_lines(out / f'fig{number:02d}_{key}.png', title, ylabel, series))
+    series = []
+    for r in closed:
+        for key, name in (('K_hat', 'K̂ (N)'), ('M_hat', 'M̂ (kg)'), ('Ih_hat', 'Îh (kg m²)')):
+            if key in r.arrays:
+                label = name if len(closed) == 1 else f'{name}, {r.label}'
+                series.append((r.arrays['t'], r.arrays[key], label))
+    if series:
+        written.append(_lines(out / 'fig12_K_M_Ih_hat.png', 'Fig. 12: estimates of K, M and Ih',
+                              'estimate (N, kg, kg m²)', series))
+    series = []
+    for r in runs:
+        a = r.arrays
+        if 'energy' in a:
+            t = a.get('t_energy', a['t'])
+            series.append((t, np.asarray(a['energy']), f'E, {r.label}'))
+            if 'beam_energy' in a:
+                series.append((t, np.asarray(a['beam_energy']), f'V_e, {r.label}'))
+    if series:
+        positive = all(np.all(np.asarray(y)[np.isfinite(y)] > 0) for _, y, _ in series)
+        written.append(_lines(out / 'energy.png', 'Energy E(t) and beam energy V_e(t) (eq. 29)',
+                              'energy (J)', series, logy=positive))
+    written.append(_lines(out / 'tip_deflection.png', 'Tip deflection ω(l, t)', 'ω(l) (m)',
+                          [(r.arrays['t'], r.arrays['w_tip'], r.label) for r in runs]))
+    return written
+
+
+# --- tables --------------------------------------------------------------------------------
+
+def _format(value: Any) -> str:
+    if value is None:
+        return '—'
+    if isinstance(value, bool):
+        return 'yes' if value else 'no'
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return f'{value:.4g}'
+    return str(value)
+
+
+def metrics_markdown(runs: Sequence[ReportRun], figures: Sequence[Path] = ()) -> str:
+    """``metrics.md``: the definitions, then one column per run."""
+    lines = ['# Timoshenko twin: run metrics', '',
+             'Windows: *whole* = every control instant; *late* = [10 s, t_end] for a run of '
+             'at least 19 s (the paper\'s [10, 19] s), otherwise the second half of the run. '
+             'Settling time of e = θ − θd: first time after which |e| stays within the band '
+             '(2 % of |e(0)|, or 0.01 rad) until the end; — when it never settles. u and γ2 '
+             'jump at the travelling fronts of the initial shape, so their peaks depend on the '
+             'grid: compare their RMS values. Energy metrics use the profile instants.', '']
+    header = '| metric | unit | ' + ' | '.join(r.label for r in runs) + ' |'
+    lines += [header, '|' + ' --- |' * (2 + len(runs))]
+    for name, (unit, _) in METRIC_DOCS.items():
+        lines.append(f'| `{name}` | {unit} | '
+                     + ' | '.join(_format(r.metrics.get(name)) for r in runs) + ' |')
+    lines += ['', '## Definitions', '']
+    lines += [f'- `{name}` ({unit or "-"}): {doc}' for name, (unit, doc) in METRIC_DOCS.items()]
+    lines += ['', '## Sources', '']
+    lines += [f'- {r.label}: `{r.source}`' for r in runs]
+    if figures:
+        lines += ['', '## Figures', '']
+        lines += [f'- [{p.name}]({p.name})' for p in figures]
+    return '\n'.join(lines) + '\n'
+
+
+@dataclass
+class Report:
+    """What :func:`write_report` wrote."""
+
+    out: Path
+    runs: list[ReportRun]
+    figures: list[Path]
+    metrics_md: Path
+    metrics_json: Path
+    theta_desired: float | None
+
+
+def write_report(sources: Sequence[str | Path | Mapping[str, NDArray]],
+                 out: str | Path | None = None, names: Sequence[str] | None = None,
+                 theta_desired: float | None = None, namespace: str | None = None
+                 ) -> Report:
+    """Write the figures and the metrics of one or two runs into ``out``.
+
+    :param sources: bag directories, ``.mcap`` files, ``timo sim`` ``.npz`` files or arrays.
+    :param out: output directory; default ``<first bag>/report`` (a directory bag) or
+        ``<file stem>_report`` next to a file.
+    :param names: source names for labels (default: the paths' names).
+    :param theta_desired: θd for the open-loop e and the θ(t) reference; default: inferred
+        from a closed-loop run (θ − e), else the paper's π/3.
+    """
+    from timo_bringup.analysis import load_arrays
+
+    arrays_list, source_names = [], []
+    for i, source in enumerate(sources):
+        if isinstance(source, Mapping):
+            arrays_list.append(source)
+            source_names.append(f'run {i + 1}')
+        else:
+            arrays_list.append(load_arrays(source, namespace=namespace))
+            source_names.append(str(source))
+    if names is None:
+        names = [Path(n).name if not n.startswith('run ') else n for n in source_names]
+    if out is None:
+        first = sources[0]
+        if isinstance(first, Mapping):
+            raise ValueError('write_report: out is required when the first source is arrays')
+        first = Path(first)
+        out = first / 'report' if first.is_dir() else first.with_name(f'{first.stem}_report')
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = label_runs(arrays_list, names)
+    for run in runs:
+        run.source = source_names[run.index]
+    if theta_desired is None:
+        theta_desired = infer_theta_desired(runs)
+        if theta_desired is None:
+            theta_desired = PAPER_THETA_DESIRED
+    for run in runs:
+        run.metrics = metrics_from_arrays(run.arrays, theta_desired)
+    figures = make_figures(runs, out, theta_desired)
+    md = out / 'metrics.md'
+    md.write_text(metrics_markdown(runs, figures))
+    document = {
+        'theta_desired': theta_desired,
+        'windows': {'whole': 'every control instant',
+                    'late': '[10 s, t_end] for runs of at least 19 s, else the second half'},
+        'settling_bands': {'settling_time_2pct': '2 % of |e(0)|',
+                           'settling_time_0p01rad': '0.01 rad'},
+        'definitions': {k: {'unit': u, 'description': d} for k, (u, d) in METRIC_DOCS.items()},
+        'runs': {r.label: r.metrics for r in runs},
+        'sources': {r.label: r.source for r in runs},
+        'figures': [p.name for p in figures],
+    }
+    js = out / 'metrics.json'
+    js.write_text(json.dumps(document, indent=2, allow_nan=False) + '\n')
+    return Report(out=out, runs=runs, figures=figures, metrics_md=md, metrics_json=js,
+                  theta_desired=theta_desired)
