@@ -6,7 +6,7 @@
 #   make format  ruff format
 #   make bench   setup + every bench/*.py
 #   make colcon  colcon build of ros2_ws (build/, install/, log/ under ros2_ws/)
-#   make demo    the paper's scenario, closed and open loop, and the stability check
+#   make demo    the main job: paper scenario over ROS, recorded to bags/, with its report
 #   make freeze  rewrite requirements/constraints.txt from .venv
 #   make clean   remove build outputs (keeps .venv)
 
@@ -51,15 +51,10 @@ bench: setup
 colcon: setup
 	cd ros2_ws && $(VENV)/bin/colcon build
 
-# The paper's scenario over the ROS graph (lock-step), then closed and open loop in one
-# process, and the stability check.
-DEMO_DIR := bags/paper_offline
+# The main job: the paper's scenario over the ROS graph, open and closed loop, plant,
+# controller and recorder as separate processes, recorded to bags/ and reported.
 demo: setup
-	$(VENV)/bin/timo twin --log-dir bags/paper_twin/logs --outcome bags/paper_twin/outcome.json
-	$(VENV)/bin/timo sim --out $(DEMO_DIR)/closed_loop.npz
-	$(VENV)/bin/timo sim --open-loop --out $(DEMO_DIR)/open_loop.npz
-	$(VENV)/bin/timo stability | tee $(DEMO_DIR)/stability.txt
-	@echo "demo: runs and stability report in $(DEMO_DIR)/"
+	$(VENV)/bin/timo demo --out bags
 
 freeze: setup
 	$(PY) scripts/freeze_constraints.py > requirements/constraints.txt

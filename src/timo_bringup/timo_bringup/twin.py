@@ -22,11 +22,13 @@ from pathlib import Path
 
 EXECUTABLES = {'plant': ('timo_sim_node', 'plant_node'),
                'controller': ('timo_controller_node', 'controller_node')}
+#: Tools started beside the nodes (not by ``start_twin``).
+TOOLS = {'recorder': ('timo_recorder', 'recorder')}
 
 
 def executable(role: str) -> list[str]:
     """Command line that starts the ``role`` node ('plant' or 'controller')."""
-    package, name = EXECUTABLES[role]
+    package, name = EXECUTABLES.get(role) or TOOLS[role]
     for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
         candidate = Path(prefix) / 'lib' / package / name
         if prefix and candidate.is_file() and os.access(candidate, os.X_OK):
