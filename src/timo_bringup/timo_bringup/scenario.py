@@ -174,6 +174,16 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section, name, yaml.safe_load(value)
 
 
+def node_overrides(texts: tuple[str, ...] | list[str]) -> dict[str, dict[str, Any]]:
+    """``section.name=value`` overrides grouped by node section, as ``-p name:=value`` for
+    that node: ``{'timo_plant': {...}, 'timo_controller': {...}}`` (both keys always there)."""
+    grouped: dict[str, dict[str, Any]] = {PLANT_SECTION: {}, CONTROLLER_SECTION: {}}
+    for text in texts:
+        section, name, value = parse_override(text)
+        grouped[section][name] = value
+    return grouped
+
+
 def load_scenario(path: str | Path | None = None, overrides: tuple[str, ...] = ()) -> Scenario:
     """Read a scenario file (default: the paper's) and apply ``section.name=value`` overrides."""
     path = Path(path) if path is not None else PAPER_SCENARIO

@@ -86,17 +86,14 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
 
 def _run(args: argparse.Namespace) -> int:
     from timo_bringup.report import write_report
-    from timo_bringup.scenario import PAPER_SCENARIO, load_scenario, parse_override
+    from timo_bringup.scenario import PAPER_SCENARIO, load_scenario, node_overrides
 
     try:
         scenario = load_scenario(args.scenario, tuple(args.overrides))
-        parsed = [parse_override(text) for text in args.overrides]
+        overrides = node_overrides(args.overrides)
     except (OSError, ValueError, TypeError) as error:
         print(f'timo demo: {error}', file=sys.stderr)
         return 2
-    overrides: dict[str, dict[str, object]] = {}
-    for section, name, value in parsed:
-        overrides.setdefault(section, {})[name] = value
     path = Path(args.scenario) if args.scenario else PAPER_SCENARIO
     out = Path(args.out)
     domain = args.domain if args.domain is not None else 100 + os.getpid() % 100

@@ -42,20 +42,19 @@ def _run(args: argparse.Namespace) -> int:
         PAPER_SCENARIO,
         PLANT_SECTION,
         load_scenario,
-        parse_override,
+        node_overrides,
     )
     from timo_bringup.twin import LoopMonitor, outcome, start_node
 
     try:
         scenario = load_scenario(args.scenario, tuple(args.overrides))
-        overrides = [parse_override(text) for text in args.overrides]
+        overrides = node_overrides(args.overrides)
     except (OSError, ValueError, TypeError) as error:
         print(f'timo twin: {error}', file=sys.stderr)
         return 2
     path = Path(args.scenario) if args.scenario else PAPER_SCENARIO
-    plant_params = {name: value for section, name, value in overrides if section == PLANT_SECTION}
-    ctrl_params = {name: value for section, name, value in overrides
-                   if section == CONTROLLER_SECTION}
+    plant_params = overrides[PLANT_SECTION]
+    ctrl_params = overrides[CONTROLLER_SECTION]
     if args.mode:
         plant_params['mode'] = args.mode
     # the monitor of this command listens too: both nodes wait for it before t = 0
