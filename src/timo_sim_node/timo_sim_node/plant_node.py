@@ -182,6 +182,7 @@ class PlantNode(Node):
         self.plant = Plant(self.params, self.run.initial_state(self.params),
                            self.run.disturbance)
         self._period_index = 0
+        self._progress_every = max(1, self.run.periods // 10)   # a log line per 10 % of the run
         self._pending_stamp = -1          # stamp (ns) of the measurement awaiting its answer
         self._started = False
         self._finished = False
@@ -292,6 +293,9 @@ class PlantNode(Node):
         self._period_index += 1
         if self._period_index >= self.run.periods:
             self._finished = True
+        elif self._period_index % self._progress_every == 0:
+            self.get_logger().info(f'progress: t = {self.plant.time:.6g} s ({self._period_index}'
+                                   f'/{self.run.periods} periods)')
         self._publish_sample()
         if self._finished:
             self.get_logger().info(f'run finished at t = {self.plant.time:.6g} s '
@@ -430,6 +434,7 @@ class PlantNode(Node):
             self._profile_names = (convert.node_names('w', self.plant.z),
                                    convert.node_names('phi', self.plant.z))
             self._period_index = 0
+            self._progress_every = max(1, self.run.periods // 10)
             self._finished = False
             self._latest_command = None
             self._last_command_wall = time.monotonic()

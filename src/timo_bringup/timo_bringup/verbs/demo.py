@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 FINISHED = re.compile(r'run finished at t = ')
+PROGRESS = re.compile(r'progress: t = ([0-9.e+-]+) s \((\d+)/(\d+) periods\)')
 
 
 def add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -59,7 +60,7 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
     start = time.monotonic()
     codes: dict[str, int] = {}
     try:
-        last = -1.0
+        last = -1
         while True:
             text = plant_log.read_text() if plant_log.exists() else ''
             if FINISHED.search(text):
@@ -69,13 +70,15 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
                 if proc.poll() is not None:
                     raise RuntimeError(f'{name} exited early ({proc.returncode}); see {log_dir}')
             elapsed = time.monotonic() - start
-            if elapsed - last >= 2.0:
-                last = elapsed
-                print(f'\r{label}: running over ROS, {elapsed:5.1f} s', end='', file=sys.stderr,
-                      flush=True)
+            marks = PROGRESS.findall(text)
+            done = int(marks[-1][1]) if marks else 0
+            if done != last:
+                last = done
+                print(f'{label}: {100 * done // periods:3d}% ({done}/{periods} periods over ROS, '
+                      f'{elapsed:.1f} s)', file=sys.stderr, flush=True)
             time.sleep(0.1)
-        print(f'\r{label}: {periods} periods over ROS in {time.monotonic() - start:.1f} s    ',
-              file=sys.stderr, flush=True)
+        print(f'{label}: 100% ({periods} periods over ROS in {time.monotonic() - start:.1f} s; '
+              'recorder finishing the bag)', file=sys.stderr, flush=True)
     finally:
         codes['plant'] = stop_process(plant)
         codes['controller'] = stop_process(controller)
