@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from timo_recorder.bag_reader import bag_files
 
 from timo_msgs_py import layout
 from timo_msgs_py import topics as twin_topics
@@ -263,27 +264,6 @@ def _align(base: NDArray[np.int64], stamps: NDArray[np.int64], values: NDArray) 
     return out
 
 
-def _mcap_files(path: Path) -> list[Path]:
-    if path.is_dir():
-        files = sorted(path.glob('*.mcap'))
-        if not files:
-            raise FileNotFoundError(f'{path}: no .mcap file in this directory')
-        metadata = path / 'metadata.yaml'
-        if metadata.exists():
-            # rosbag2's metadata lists the files in order; use it when it is readable.
-            try:
-                import yaml
-                info = yaml.safe_load(metadata.read_text())['rosbag2_bagfile_information']
-                listed = [path / f for f in info.get('relative_file_paths', [])]
-                if listed and all(f.exists() for f in listed):
-                    files = listed
-            except Exception:   # noqa: BLE001 - a broken metadata file: fall back to glob
-                pass
-        return files
-    if path.exists():
-        return [path]
-    raise FileNotFoundError(f'{path}: no such bag')
-
 
 class _JointStateParser:
     """A CDR (little/big-endian XCDR1) parser for sensor_msgs/JointState, ~20x faster than
@@ -369,7 +349,7 @@ def load_bag(path: str | Path, namespace: str | None = None,
     raw: dict[str, tuple[str, str, list[tuple[int, bytes]]]] = {}
     counts: dict[str, int] = {}
     fallback = None
-    for file in _mcap_files(path):
+    for file in bag_files(path):
         with open(file, 'rb') as stream:
             reader = make_reader(stream)
             for schema, channel, message in reader.iter_messages(log_time_order=False):

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
+from timo_recorder.bag_reader import bag_files
 
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 #: rmw's "infinite" duration as rosbag2 writes it in offered_qos_profiles.
@@ -44,36 +45,6 @@ class BagTopic:
     type_name: str
     offered_qos: list[dict] = field(default_factory=list)
     count: int = 0
-
-
-def bag_files(path: str | Path) -> list[Path]:
-    """The ``.mcap`` files of a bag directory (in recording order) or the file itself."""
-    path = Path(path)
-    if path.is_file():
-        return [path]
-    if not path.is_dir():
-        raise FileNotFoundError(f'no bag at {path}')
-    metadata = path / 'metadata.yaml'
-    if metadata.is_file():
-        try:
-            info = (yaml.safe_load(metadata.read_text()) or {}).get('rosbag2_bagfile_information',
-                                                                     {})
-            names = info.get('relative_file_paths') or []
-            files = [path / name for name in names if (path / name).is_file()]
-            if files:
-                return files
-        except yaml.YAMLError:
-            pass
-    files = sorted(path.glob('*.mcap'), key=_split_index)
-    if not files:
-        raise FileNotFoundError(f'no .mcap file in {path}')
-    return files
-
-
-def _split_index(path: Path) -> tuple[int, str]:
-    stem = path.stem
-    tail = stem.rsplit('_', 1)[-1]
-    return (int(tail) if tail.isdigit() else 0, path.name)
 
 
 def parse_offered_qos(text: str | None) -> list[dict]:

@@ -69,22 +69,40 @@ class BagSummary:
         return self.end_ns - self.start_ns
 
 
+def bag_files(path: str | Path) -> list[Path]:
+    """The ``.mcap`` files of a bag: a directory's files in recording order (as its
+    ``metadata.yaml`` lists them, else by split index ``<name>_<k>.mcap``), or the file itself.
+    """
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise FileNotFoundError(f'no bag at {path}')
+    metadata = path / 'metadata.yaml'
+    if metadata.is_file():
+        try:
+            info = (yaml.safe_load(metadata.read_text()) or {}).get(
+                'rosbag2_bagfile_information', {})
+            files = [path / name for name in info.get('relative_file_paths') or []
+                     if (path / name).is_file()]
+            if files:
+                return files
+        except (yaml.YAMLError, AttributeError):
+            pass                      # a broken metadata.yaml: fall back to the directory
+    files = sorted(path.glob('*.mcap'), key=_split_index)
+    if not files:
+        raise FileNotFoundError(f'no .mcap file in {path}')
+    return files
+
+
+def _split_index(path: Path) -> tuple[int, str]:
+    tail = path.stem.rsplit('_', 1)[-1]
+    return (int(tail) if tail.isdigit() else 0, path.name)
+
+
 def _resolve(path: str | Path) -> tuple[Path, Path | None]:
     path = Path(path)
-    if path.is_dir():
-        meta = path / 'metadata.yaml'
-        if meta.exists():
-            info = yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
-            files = info.get('relative_file_paths') or []
-            if files:
-                return path / files[0], path
-        candidates = sorted(path.glob('*.mcap'))
-        if not candidates:
-            raise FileNotFoundError(f'no .mcap file in {path}')
-        return candidates[0], path
-    if not path.exists():
-        raise FileNotFoundError(path)
-    return path, None
+    return bag_files(path)[0], (path if path.is_dir() else None)
 
 
 class Bag:
