@@ -33,7 +33,8 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--out', default='bags', metavar='DIR',
                         help='where the bags and the report go (default: bags/)')
     parser.add_argument('--domain', type=int, default=None, metavar='ID',
-                        help='ROS_DOMAIN_ID for the run (default: one derived from the pid)')
+                        help='ROS_DOMAIN_ID for the run (default: $ROS_DOMAIN_ID if set, '
+                        'else one derived from the pid)')
     parser.set_defaults(func=_run)
 
 
@@ -99,7 +100,9 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     path = Path(args.scenario) if args.scenario else PAPER_SCENARIO
     out = Path(args.out)
-    domain = args.domain if args.domain is not None else 100 + os.getpid() % 100
+    # a domain of its own (the run must not mix with another twin), unless one is given
+    domain = args.domain if args.domain is not None else int(
+        os.environ.get('ROS_DOMAIN_ID') or 100 + os.getpid() % 100)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
     env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
     start = time.monotonic()
