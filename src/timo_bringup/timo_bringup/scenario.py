@@ -11,7 +11,6 @@ errors (a typo must not silently run the paper's value).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,12 +51,13 @@ class Scenario:
 
     plant: PlantParameters = PlantParameters()
     gains: ControllerGains = ControllerGains()
-    duration: float = 19.0
-    control_period: float = 0.5e-3
-    initial_shape: str = 'paper'
-    initial_hub_angle: float = math.pi / 3 + 0.1
-    disturbance: str = 'paper'
-    profile_decimation: int = 20
+    # the run settings' own defaults (the paper's scenario), not a second copy of them
+    duration: float = RunSettings.duration
+    control_period: float = RunSettings.control_period
+    initial_shape: str = RunSettings.initial_shape
+    initial_hub_angle: float = RunSettings.initial_hub_angle
+    disturbance: str = RunSettings.disturbance
+    profile_decimation: int = RunSettings.profile_decimation
 
     def __post_init__(self) -> None:
         _ = self.run  # validates (the rules live in timo_sim_node.core.run)
