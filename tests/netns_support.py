@@ -212,6 +212,7 @@ def run_monitor(args: argparse.Namespace) -> int:
                  command_count=len(monitor.commands),
                  duplicates=monitor.duplicates, malformed=monitor.malformed, resets=resets,
                  status=status)
+        _say('SAVED')             # the result is on disk; what follows is only tear-down
         executor.shutdown()
         monitor.destroy()
         rclpy.try_shutdown(context=context)

@@ -162,7 +162,10 @@ def test_closed_loop_across_two_network_namespaces(two_hosts, tmp_path):
     shm = {role: netns.shm_segments(proc.pid)
            for role, proc in (('plant', plant), ('controller', controller),
                               ('monitor', monitor))}
-    monitor.wait(timeout=10.0)
+    # The result file is complete once the monitor says SAVED; its DDS tear-down has been seen
+    # to take more than 10 s on a loaded machine, so it is stopped rather than waited for.
+    assert lines.wait_for(('SAVED',), 30.0), f'monitor did not save its result: {lines.seen}'
+    stop_process(monitor, 10.0)
     codes = {'controller': stop_process(controller, 5.0), 'plant': stop_process(plant, 5.0)}
     assert status == 'DONE', (f'run did not complete in {RUN_TIMEOUT} s: {lines.seen}\n'
                               f'plant:\n{log("plant")}\ncontroller:\n{log("controller")}')
