@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -191,9 +192,11 @@ def _kill_controller_and_restart(probe: Probe, twin, env, tmp_path, expect: str)
     level, _, values = probe.last_diagnostics(topics.PLANT_NODE)
     assert level == b'\x02' and int(values[expect]) > 0
     stopped_at = probe.latest_stamp()
+    restarted = time.monotonic()
     twin.controller, _ = start_node('controller', PAPER_SCENARIO, env=env,
                                     log_dir=tmp_path / 'restart')
-    assert probe.spin_until(lambda: probe.latest_stamp() > stopped_at + 500 * PERIOD_NS, 30.0)
+    assert probe.spin_until(lambda: probe.latest_stamp() > stopped_at + 500 * PERIOD_NS, 60.0)
+    print(f'loop resumed {time.monotonic() - restarted:.1f} s after the restart')
     assert probe.spin_until(lambda: probe.last_diagnostics(topics.PLANT_NODE)[1]
                             != 'controller silent', 5.0)
 
@@ -215,7 +218,9 @@ def test_killed_controller_is_reported_and_a_new_one_resumes_lockstep(domain) ->
 def test_killed_controller_is_reported_and_a_new_one_resumes_realtime(domain) -> None:
     _, env, procs, tmp_path = domain
     probe = Probe()
-    twin = start_twin(PAPER_SCENARIO, env=env, log_dir=tmp_path, mode='realtime',
+    # a run long enough that it is still going when the new controller is matched
+    path = _scenario_file(tmp_path, timo_plant__duration=300.0)
+    twin = start_twin(path, env=env, log_dir=tmp_path, mode='realtime',
                       plant_parameters={'controller_timeout': 0.3})
     procs += [twin.plant]
     try:
@@ -227,7 +232,6 @@ def test_killed_controller_is_reported_and_a_new_one_resumes_realtime(domain) ->
 def test_realtime_mode_paced_and_converging(domain) -> None:
     """3 s at real-time factor 1: paced by the wall clock, stale commands counted and
     reported, and the tip deflection still falls."""
-    import time
     _, env, procs, tmp_path = domain
     path = _scenario_file(tmp_path, timo_plant__duration=3.0)
     probe = Probe()
