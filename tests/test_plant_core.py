@@ -166,6 +166,33 @@ def test_splitting_a_call_gives_the_same_bits() -> None:
     assert np.array_equal(whole.w, parts.w) and np.array_equal(whole.v, parts.v)
 
 
+def test_warm_up_loads_the_kernel_and_leaves_the_state() -> None:
+    """warm_up() compiles or loads the kernel (a fresh interpreter has no signature before it,
+    one after) and leaves state, clock and the following trajectory bit for bit unchanged."""
+    import subprocess
+    import sys
+    code = ('from timo_sim_node.core import Plant, PlantParameters, kernel\n'
+            'plant = Plant(PlantParameters())\n'
+            'before = len(kernel.advance.signatures)\n'
+            'plant.warm_up()\n'
+            'print(before, len(kernel.advance.signatures))\n')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    assert out.stdout.split() == ['0', '1'], out.stdout + out.stderr
+    warmed, cold = Plant(PAPER), Plant(PAPER)
+    command = np.array([0.4, 0.1, -0.2])
+    warmed.advance(37, command)
+    cold.advance(37, command)
+    snapshot = [getattr(warmed, name).copy() for name in ('w', 'phi', 'v', 'phid', 'hub')]
+    warmed.warm_up()
+    assert warmed.step_index == 37
+    for name, kept in zip(('w', 'phi', 'v', 'phid', 'hub'), snapshot, strict=True):
+        assert np.array_equal(getattr(warmed, name), kept), name
+    warmed.advance(50, command)
+    cold.advance(50, command)
+    assert np.array_equal(warmed.measurement(), cold.measurement())
+
+
 def test_paper_open_loop_scenario_is_finite() -> None:
     """The 38000-step open-loop paper scenario runs without NaN and stays near its energy."""
     plant = Plant(PAPER, disturbance='paper')

@@ -181,6 +181,8 @@ class PlantNode(Node):
         self._lock = threading.Lock()
         self.plant = Plant(self.params, self.run.initial_state(self.params),
                            self.run.disturbance)
+        # Load the compiled kernel before t = 0: otherwise the first period pays for it.
+        self.plant.warm_up()
         self._period_index = 0
         self._progress_every = max(1, self.run.periods // 10)   # a log line per 10 % of the run
         self._pending_stamp = -1          # stamp (ns) of the measurement awaiting its answer

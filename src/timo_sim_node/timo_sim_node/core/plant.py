@@ -149,6 +149,20 @@ class Plant:
         self.step_index += n_steps
         self.last_disturbance = dist[-1].copy()
 
+    def warm_up(self) -> None:
+        """Load (or compile) the kernel now, on copies of the state: the state is unchanged.
+
+        numba loads a cached kernel at its first call (about 0.2-0.5 s, more when it has to
+        compile); a node calls this before its run starts so that the first control period
+        does not pay for it.
+        """
+        p = self.params
+        hub = self.hub.copy()
+        self._advance(self.w.copy(), self.phi.copy(), self.v.copy(), self.phid.copy(), hub,
+                      self.z, self._inv_m, self._inv_j, self._inv_hub, self._dz,
+                      p.bending_stiffness, p.shear_stiffness, p.hub_clamped, p.time_step,
+                      np.zeros(3), np.zeros((2, 3)), self._acc.copy())
+
     def measurement(self) -> NDArray[np.float64]:
         """Boundary measurement in ``layout.MEASUREMENT_FIELDS`` order.
 
