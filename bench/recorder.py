@@ -2,18 +2,24 @@
 
 Sections (each in a DDS domain and a namespace of its own, real processes):
 
-1. lock-step loop, full rate: plant + controller alone (start_subscribers 1), then with the
-   recorder started first (start_subscribers 2), alternated ``--repeats`` times; the loop's
-   cycles/s from the plant's log stamps ("starting the run" → "run finished"), the recorder's
+1. lock-step loop, full rate, three set-ups run in turn ``--repeats`` times (interleaved, so a
+   burst of outside load hits all three): plant + controller alone (start_subscribers 1);
+   with the recorder at its default CPU priority ``idle`` (SCHED_IDLE), started first
+   (start_subscribers 2); with the recorder at ``cpu_priority:=normal``.  The loop's cycles/s
+   from the plant's log stamps ("starting the run" → "run finished"), the recorder's
    messages/s and MB/s (payload bytes over the run's wall time), drops from its report.
 2. flood: one publisher sends ``--flood`` small JointState messages as fast as rclpy can on a
    reliable twin topic; the recorder's receive rate (first to last receive wall time in the bag)
    and how many arrived.
 
-Ends with ``RESULT record_msgs_per_s=<x> loop_slowdown=<ratio>`` where record_msgs_per_s is
-the recorder's rate at full lock-step rate (best run) and loop_slowdown = cycles/s without /
-cycles/s with the recorder (best of each).  Targets: no drops at full rate, slowdown <= 1.10.
-Usage: ``.venv/bin/python bench/recorder.py [--duration 2] [--repeats 2] [--flood 50000]``.
+Two processes in lock-step on two cores run at a rate that varies by ±20 % from one start to
+the next (where the scheduler puts their threads), so the figures are medians over the
+repeats.  Ends with ``RESULT record_msgs_per_s=<x> loop_slowdown=<ratio>
+loop_slowdown_normal=<ratio>``: record_msgs_per_s is the median rate of the default recorder
+at full lock-step rate, loop_slowdown = median cycles/s without / median with the default
+recorder, loop_slowdown_normal the same for cpu_priority normal.  Targets: no drops at full
+rate, loop_slowdown <= 1.10.
+Usage: ``.venv/bin/python bench/recorder.py [--duration 3] [--repeats 5] [--flood 50000]``.
 """
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ import os
 import re
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -58,9 +65,9 @@ def _wait(path: Path, text: str, timeout: float) -> str | None:
     return None
 
 
-def _recorder(bag: Path, env, log: Path, ns: str) -> subprocess.Popen:
+def _recorder(bag: Path, env, log: Path, ns: str, priority: str = 'idle') -> subprocess.Popen:
     exe = shutil.which('recorder') or str(Path(sys.executable).parent / 'recorder')
-    extra = os.environ.get('BENCH_RECORDER_PARAMS', '').split()
+    extra = os.environ.get('BENCH_RECORDER_PARAMS', '').split() + [f'cpu_priority:={priority}']
     proc = subprocess.Popen([exe, '--ros-args', '-r', f'__ns:={ns}', '-p', f'output:={bag}']
                             + [a for p in extra for a in ('-p', p)],
                             stdout=open(log, 'w'), stderr=subprocess.STDOUT, env=env)
@@ -76,14 +83,15 @@ def _report(log: Path) -> dict:
     return json.loads(line.split(' ', 1)[1])
 
 
-def loop_run(tmp: Path, domain: int, duration: float, record: bool) -> dict:
+def loop_run(tmp: Path, domain: int, duration: float, record: str | None) -> dict:
+    """One lock-step run; ``record``: None (no recorder) or the recorder's cpu_priority."""
     env, ns = _env(domain), f'/bench{domain}'
     tmp.mkdir(parents=True, exist_ok=True)
     procs = []
     rec = None
     try:
         if record:
-            rec = _recorder(tmp / 'bag', env, tmp / 'recorder.log', ns)
+            rec = _recorder(tmp / 'bag', env, tmp / 'recorder.log', ns, record)
         subs = 2 if record else 1
         ctl, _ = start_node('controller', PAPER_SCENARIO, ns, {'start_subscribers': subs},
                             env=env, log_dir=tmp)
@@ -157,38 +165,50 @@ time.sleep(1.0)
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--duration', type=float, default=2.0, help='simulated s per loop run')
-    parser.add_argument('--repeats', type=int, default=2)
+    parser.add_argument('--duration', type=float, default=3.0, help='simulated s per loop run')
+    parser.add_argument('--repeats', type=int, default=5)
     parser.add_argument('--flood', type=int, default=50_000)
     parser.add_argument('--domain', type=int, default=60 + os.getpid() % 5)
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='timo_bench_recorder_'))
     print(f'recorder benchmark: lock-step {args.duration} s simulated '
-          f'({round(args.duration / 5e-4)} periods) x {args.repeats}, flood {args.flood}; '
-          f'cpus {os.cpu_count()}')
-    without, with_ = [], []
+          f'({round(args.duration / 5e-4)} periods) x {args.repeats} x 3 set-ups, flood '
+          f'{args.flood}; cpus {os.cpu_count()}', flush=True)
+    setups = {'without': None, 'idle': 'idle', 'normal': 'normal'}
+    runs: dict[str, list[dict]] = {name: [] for name in setups}
     for k in range(args.repeats):
-        a = loop_run(tmp / f'plain{k}', args.domain, args.duration, record=False)
-        b = loop_run(tmp / f'rec{k}', args.domain, args.duration, record=True)
-        without.append(a)
-        with_.append(b)
-        print(f'  run {k}: without recorder {a["cycles_per_s"]:8.0f} cycles/s | with '
-              f'{b["cycles_per_s"]:8.0f} cycles/s, recorder {b["msgs_per_s"]:8.0f} msg/s '
-              f'{b["mb_per_s"]:6.2f} MB/s, {b["messages"]} messages, drops {b["drops"]}')
-    best_without = max(r['cycles_per_s'] for r in without)
-    best_with = max(with_, key=lambda r: r['cycles_per_s'])
-    slowdown = best_without / best_with['cycles_per_s']
-    drops = sum(r['drops'] for r in with_)
-    print(f'loop: {best_without:.0f} cycles/s without, {best_with["cycles_per_s"]:.0f} with the '
-          f'recorder: slowdown {slowdown:.3f} ({"PASS" if slowdown <= 1.10 else "MISS"} '
-          f'<= 1.10); drops at full rate {drops} ({"PASS" if drops == 0 else "MISS"})')
-    print(f'topic mix of one recorded run: {best_with["counts"]}')
+        line = [f'  run {k}:']
+        for name, priority in setups.items():
+            result = loop_run(tmp / f'{name}{k}', args.domain, args.duration, record=priority)
+            runs[name].append(result)
+            line.append(f'{name} {result["cycles_per_s"]:5.0f}')
+            if priority:
+                line[-1] += f' ({result["msgs_per_s"]:5.0f} msg/s, drops {result["drops"]})'
+        print(' | '.join(line), flush=True)
+    median = {name: statistics.median(r['cycles_per_s'] for r in rs) for name, rs in runs.items()}
+    for name, rs in runs.items():
+        values = [r['cycles_per_s'] for r in rs]
+        print(f'loop {name:>7}: median {median[name]:5.0f} cycles/s (min {min(values):5.0f}, '
+              f'max {max(values):5.0f})' + ('' if name == 'without' else
+                                             f', slowdown {median["without"] / median[name]:.3f}'))
+    slowdown = median['without'] / median['idle']
+    slowdown_normal = median['without'] / median['normal']
+    drops = sum(r['drops'] for name in ('idle', 'normal') for r in runs[name])
+    rate = statistics.median(r['msgs_per_s'] for r in runs['idle'])
+    mb = statistics.median(r['mb_per_s'] for r in runs['idle'])
+    print(f'recorder (idle) at full rate: {rate:.0f} msg/s, {mb:.2f} MB/s, '
+          f'{runs["idle"][0]["messages"]} messages per run')
+    print(f'CHECK loop slowdown with the recorder {slowdown:.3f} <= 1.10: '
+          f'{"PASS" if slowdown <= 1.10 else "MISS"} (cpu_priority normal: {slowdown_normal:.3f})')
+    print(f'CHECK drops at full rate {drops} == 0: {"PASS" if drops == 0 else "MISS"}')
+    print(f'topic mix of one recorded run: {runs["idle"][0]["counts"]}')
     flood = flood_run(tmp / 'flood', args.domain, args.flood)
     print(f'flood: published {flood["published"]} at {flood["publish_rate"]:.0f} msg/s, '
           f'recorded {flood["received"]} at {flood["msgs_per_s"]:.0f} msg/s '
           f'({flood["mb_per_s"]:.2f} MB/s), lost events {flood["lost_events"]}')
     shutil.rmtree(tmp, ignore_errors=True)
-    print(f'RESULT record_msgs_per_s={best_with["msgs_per_s"]:.0f} loop_slowdown={slowdown:.3f}')
+    print(f'RESULT record_msgs_per_s={rate:.0f} loop_slowdown={slowdown:.3f} '
+          f'loop_slowdown_normal={slowdown_normal:.3f}')
     return 0
 
 

@@ -285,6 +285,43 @@ def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) 
     assert stamps == [k * 500_000 for k in range(len(stamps))]     # a gap-free prefix
 
 
+def _thread_policies(pid: int) -> set[int]:
+    policies = set()
+    for tid in os.listdir(f'/proc/{pid}/task'):
+        try:
+            policies.add(os.sched_getscheduler(int(tid)))
+        except ProcessLookupError:                                   # a thread that ended
+            pass
+    return policies
+
+
+@pytest.mark.ros
+@pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='SCHED_IDLE is Linux only')
+def test_cpu_priority_idle_by_default_normal_on_request_bad_value_named(tmp_path) -> None:
+    """Every thread of a running recorder (DDS's included) is SCHED_IDLE by default and
+    SCHED_OTHER with cpu_priority:=normal; a value out of the choices is refused by name."""
+    env = graph_env(next_domain_id())
+    seen = {}
+    for value in ('idle', 'normal'):
+        log = tmp_path / f'{value}.log'
+        recorder = _start_recorder(tmp_path / value, env, log, cpu_priority=value)
+        try:
+            seen[value] = _thread_policies(recorder.pid)
+            assert len(os.listdir(f'/proc/{recorder.pid}/task')) > 3      # rmw/DDS threads
+        finally:
+            recorder.send_signal(signal.SIGINT)
+            assert recorder.wait(timeout=20) == 0
+            stop_process(recorder, timeout=5.0)
+        assert f'CPU priority {"SCHED_IDLE" if value == "idle" else "normal"}' in log.read_text()
+    assert seen == {'idle': {os.SCHED_IDLE}, 'normal': {os.SCHED_OTHER}}
+    bad = subprocess.run([_exe('recorder'), '--ros-args', '-r', f'__ns:={NS}', '-p',
+                          f'output:={tmp_path / "bad"}', '-p', 'cpu_priority:=fast'],
+                         env=env, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2
+    assert "cpu_priority = 'fast' is not allowed: must be one of idle, normal" in bad.stderr
+    assert not (tmp_path / 'bad').exists()
+
+
 # --- the ROS-free parts -----------------------------------------------------------------------
 
 def test_message_definition_parses_with_mcap_ros2_and_decodes_our_bytes(tmp_path) -> None:

@@ -26,6 +26,12 @@ statistics) and metadata.yaml, and prints the counts per topic and the drops.  A
 stops at once (the file is still finished).  SIGKILL leaves the chunks already written
 (closed every ``chunk_size`` bytes or ``chunk_interval`` s): ``timo bag repair BAG``.
 
+CPU priority (parameter ``cpu_priority``, default ``idle``): the recorder puts all its
+threads under ``SCHED_IDLE`` (:mod:`timo_recorder.cpu_priority`), so it only uses CPU time the
+plant and the controller leave over and never delays a lock-step period; ``normal`` keeps the
+default policy.  On two cores this is the difference between a loop slowed 1.4x and one
+slowed by a few percent (bench/recorder.py).
+
 Drops: rmw "message lost" events (QoS event callbacks; parameter ``message_lost_events``, off
 by default under the EventsExecutor, which hangs at the first such event in this rclpy) plus
 the samples missing from the stamp sequences of ``boundary_state`` and ``command`` (gaps in
@@ -40,6 +46,7 @@ import signal
 import sys
 import time
 
+from timo_recorder import cpu_priority
 from timo_recorder.bag_writer import BagWriter, GapCounter
 
 NODE_NAME = 'timo_recorder'
@@ -94,6 +101,8 @@ class Recorder:
         self.drain_idle = float(node.declare_parameter('drain_idle', 0.3).value)
         self.drain_timeout = float(node.declare_parameter('drain_timeout', 5.0).value)
         depth = int(node.declare_parameter('depth', READER_DEPTH).value)
+        self.cpu_priority = cpu_priority.check(
+            str(node.declare_parameter('cpu_priority', 'idle').value))
         # rmw message-lost events: off by default under the EventsExecutor, because with it
         # this rclpy hangs the process at the first lost event (seen here in a 20000-message
         # flood); on with TIMO_EXECUTOR=single.  Stamp gaps are counted either way.
@@ -218,14 +227,19 @@ def main(args=None) -> int:
     recorder = None
     executor = None
     try:
-        recorder = Recorder()
+        try:
+            recorder = Recorder()
+        except ValueError as error:                     # a parameter out of its range
+            print(f'timo_recorder: error: {error}', file=sys.stderr, flush=True)
+            return 2
         # The twin's executor (timo_msgs_py.runtime: EventsExecutor unless TIMO_EXECUTOR says
         # otherwise); spun here rather than by runtime.spin so that a signal first drains
         # what DDS still holds instead of shutting the context down at once.
         executor = make_executor()
         executor.add_node(recorder.node)
+        applied = cpu_priority.apply(recorder.cpu_priority)
         print(f'timo_recorder: recording {len(recorder.subscriptions)} topics to '
-              f'{recorder.output}', flush=True)
+              f'{recorder.output} (CPU priority {applied})', flush=True)
         while not stop['requests'] and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
         drain_start = time.monotonic()

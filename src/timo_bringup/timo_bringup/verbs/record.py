@@ -22,6 +22,9 @@ def add_record_parser(subparsers: argparse._SubParsersAction) -> None:
                         help='close a chunk after this many bytes (default 1 MiB)')
     parser.add_argument('--chunk-interval', type=float, metavar='S',
                         help='close a chunk after this many wall seconds (default 1)')
+    parser.add_argument('--cpu-priority', choices=('idle', 'normal'),
+                        help='idle (default): SCHED_IDLE, the recorder only takes CPU time the '
+                        'twin leaves over; normal: the default scheduling')
     parser.set_defaults(func=_run)
 
 
@@ -39,4 +42,6 @@ def _run(args: argparse.Namespace) -> int:
         ros_args += ['-p', f'chunk_size:={args.chunk_size}']
     if args.chunk_interval is not None:
         ros_args += ['-p', f'chunk_interval:={float(args.chunk_interval)}']
+    if args.cpu_priority is not None:
+        ros_args += ['-p', f'cpu_priority:={args.cpu_priority}']
     return record_node.main(['timo_record'] + ros_args)

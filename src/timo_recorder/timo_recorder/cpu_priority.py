@@ -1,0 +1,62 @@
+"""The recorder's CPU priority: a background process that never takes a core from the loop.
+
+On two cores, a recorder at normal priority slows the lock-step loop by 1.3-1.5x although
+the machine is not saturated (bench/recorder.py): the scheduler places the recorder's
+threads where the plant's or the controller's thread is about to run, and the loop, whose
+period is a chain of hand-offs, waits.  Under ``SCHED_IDLE`` (Linux) the recorder runs only
+on a CPU that nothing else wants, and a waking loop thread preempts it at once.  Nothing is
+lost while the loop leaves CPU time over (it uses about one of two cores here): the readers
+are reliable with deep histories, and drops would be counted and reported.
+"""
+from __future__ import annotations
+
+import os
+
+#: Allowed values of the recorder parameter ``cpu_priority``.
+CPU_PRIORITIES = ('idle', 'normal')
+
+
+def check(value: str) -> str:
+    """``value`` if it is one of :data:`CPU_PRIORITIES`, else ValueError naming the choices."""
+    if value not in CPU_PRIORITIES:
+        raise ValueError(f'cpu_priority = {value!r} is not allowed: must be one of '
+                         f'{", ".join(CPU_PRIORITIES)}')
+    return value
+
+
+def _threads() -> list[int]:
+    try:
+        return [int(tid) for tid in os.listdir('/proc/self/task')]
+    except OSError:                                           # no procfs: the calling thread
+        return [0]
+
+
+def apply(value: str) -> str:
+    """Give every thread of this process the priority ``value``; return what was applied.
+
+    'idle': ``SCHED_IDLE`` for each thread that exists now (rmw's and DDS's threads are
+    started with the context); threads created later inherit it.  Where ``SCHED_IDLE`` is
+    not available, ``nice(19)``.  'normal': nothing is changed.
+    """
+    check(value)
+    if value == 'normal':
+        return 'normal'
+    if hasattr(os, 'sched_setscheduler') and hasattr(os, 'SCHED_IDLE'):
+        param = os.sched_param(0)
+        for tid in _threads():
+            try:
+                os.sched_setscheduler(tid, os.SCHED_IDLE, param)
+            except (ProcessLookupError, PermissionError):     # a thread that just ended
+                pass
+        return 'SCHED_IDLE'
+    os.nice(19 - os.nice(0))
+    return 'nice 19'
+
+
+def describe(pid: int = 0) -> str:
+    """The scheduling policy of ``pid`` (0: this process), e.g. 'SCHED_IDLE'."""
+    names = {getattr(os, name): name for name in ('SCHED_OTHER', 'SCHED_BATCH', 'SCHED_IDLE',
+                                                  'SCHED_FIFO', 'SCHED_RR') if hasattr(os, name)}
+    if not hasattr(os, 'sched_getscheduler'):
+        return f'nice {os.nice(0)}'
+    return names.get(os.sched_getscheduler(pid), 'unknown')
