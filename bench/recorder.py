@@ -2,12 +2,14 @@
 
 Sections (each in a DDS domain and a namespace of its own, real processes):
 
-1. lock-step loop, full rate, three set-ups run in turn ``--repeats`` times (interleaved, so a
-   burst of outside load hits all three): plant + controller alone (start_subscribers 1);
+1. lock-step loop, full rate, five set-ups run in turn ``--repeats`` times (interleaved, so a
+   burst of outside load hits all of them): plant + controller alone (start_subscribers 1);
    with the recorder at its default CPU priority ``idle`` (SCHED_IDLE), started first
-   (start_subscribers 2); with the recorder at ``cpu_priority:=normal``.  The loop's cycles/s
-   from the plant's log stamps ("starting the run" → "run finished"), the recorder's
-   messages/s and MB/s (payload bytes over the run's wall time), drops from its report.
+   (start_subscribers 2); with the recorder at ``cpu_priority:=normal``; and, in the pinned
+   layout (:data:`PINNED`, ``cpu_affinity`` of each process), the loop alone and with the
+   idle recorder.  The loop's cycles/s from the plant's log stamps ("starting the run" → "run
+   finished"), the recorder's messages/s and MB/s (payload bytes over the run's wall time),
+   drops from its report.
 2. flood: one publisher sends ``--flood`` small JointState messages as fast as rclpy can on a
    reliable twin topic; the recorder's receive rate (first to last receive wall time in the bag)
    and how many arrived.
@@ -15,10 +17,11 @@ Sections (each in a DDS domain and a namespace of its own, real processes):
 Two processes in lock-step on two cores run at a rate that varies by ±20 % from one start to
 the next (where the scheduler puts their threads), so the figures are medians over the
 repeats.  Ends with ``RESULT record_msgs_per_s=<x> loop_slowdown=<ratio>
-loop_slowdown_normal=<ratio>``: record_msgs_per_s is the median rate of the default recorder
-at full lock-step rate, loop_slowdown = median cycles/s without / median with the default
-recorder, loop_slowdown_normal the same for cpu_priority normal.  Targets: no drops at full
-rate, loop_slowdown <= 1.10.
+loop_slowdown_pinned=<ratio> loop_slowdown_normal=<ratio>``: record_msgs_per_s is the median
+rate of the default recorder at full lock-step rate, loop_slowdown = median cycles/s without /
+median with the default recorder, loop_slowdown_pinned the same in the pinned layout (both
+runs pinned), loop_slowdown_normal for cpu_priority normal.  Targets: no drops at full rate,
+loop_slowdown <= 1.10.
 Usage: ``.venv/bin/python bench/recorder.py [--duration 3] [--repeats 5] [--flood 50000]``.
 """
 from __future__ import annotations
@@ -46,6 +49,11 @@ from timo_bringup.scenario import PAPER_SCENARIO  # noqa: E402
 from timo_bringup.twin import start_node, stop_process  # noqa: E402
 
 STAMP = re.compile(r'\[(\d+\.\d+)\]')
+_CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else [0]
+#: The pinned layout: plant and controller on CPUs of their own, the (SCHED_IDLE) recorder on
+#: the controller's CPU, where its wake-ups by the controller are local and it fills the time
+#: the controller waits for the plant.
+PINNED = {'plant': str(_CPUS[0]), 'controller': str(_CPUS[-1]), 'recorder': str(_CPUS[-1])}
 
 
 def _env(domain: int) -> dict:
@@ -65,9 +73,12 @@ def _wait(path: Path, text: str, timeout: float) -> str | None:
     return None
 
 
-def _recorder(bag: Path, env, log: Path, ns: str, priority: str = 'idle') -> subprocess.Popen:
+def _recorder(bag: Path, env, log: Path, ns: str, priority: str = 'idle',
+              cpus: str = '') -> subprocess.Popen:
     exe = shutil.which('recorder') or str(Path(sys.executable).parent / 'recorder')
     extra = os.environ.get('BENCH_RECORDER_PARAMS', '').split() + [f'cpu_priority:={priority}']
+    if cpus:
+        extra.append(f'cpu_affinity:={cpus}')
     proc = subprocess.Popen([exe, '--ros-args', '-r', f'__ns:={ns}', '-p', f'output:={bag}']
                             + [a for p in extra for a in ('-p', p)],
                             stdout=open(log, 'w'), stderr=subprocess.STDOUT, env=env)
@@ -83,20 +94,26 @@ def _report(log: Path) -> dict:
     return json.loads(line.split(' ', 1)[1])
 
 
-def loop_run(tmp: Path, domain: int, duration: float, record: str | None) -> dict:
-    """One lock-step run; ``record``: None (no recorder) or the recorder's cpu_priority."""
+def loop_run(tmp: Path, domain: int, duration: float, record: str | None,
+             pinned: bool = False) -> dict:
+    """One lock-step run; ``record``: None (no recorder) or the recorder's cpu_priority;
+    ``pinned``: the layout of :data:`PINNED` (cpu_affinity of each process)."""
     env, ns = _env(domain), f'/bench{domain}'
     tmp.mkdir(parents=True, exist_ok=True)
+    layout = PINNED if pinned else {}
     procs = []
     rec = None
     try:
         if record:
-            rec = _recorder(tmp / 'bag', env, tmp / 'recorder.log', ns, record)
+            rec = _recorder(tmp / 'bag', env, tmp / 'recorder.log', ns, record,
+                            layout.get('recorder', ''))
         subs = 2 if record else 1
-        ctl, _ = start_node('controller', PAPER_SCENARIO, ns, {'start_subscribers': subs},
+        ctl, _ = start_node('controller', PAPER_SCENARIO, ns, {'start_subscribers': subs}
+                            | ({'cpu_affinity': layout['controller']} if layout else {}),
                             env=env, log_dir=tmp)
         plant, plant_log = start_node('plant', PAPER_SCENARIO, ns,
-                                      {'start_subscribers': subs, 'duration': duration},
+                                      {'start_subscribers': subs, 'duration': duration}
+                                      | ({'cpu_affinity': layout['plant']} if layout else {}),
                                       env=env, log_dir=tmp)
         procs += [ctl, plant]
         start = _wait(plant_log, 'starting the run', 60)
@@ -174,32 +191,38 @@ def main() -> int:
     print(f'recorder benchmark: lock-step {args.duration} s simulated '
           f'({round(args.duration / 5e-4)} periods) x {args.repeats} x 3 set-ups, flood '
           f'{args.flood}; cpus {os.cpu_count()}', flush=True)
-    setups = {'without': None, 'idle': 'idle', 'normal': 'normal'}
+    setups = {'without': (None, False), 'idle': ('idle', False), 'normal': ('normal', False),
+              'pinned': (None, True), 'pinned+idle': ('idle', True)}
     runs: dict[str, list[dict]] = {name: [] for name in setups}
     for k in range(args.repeats):
         line = [f'  run {k}:']
-        for name, priority in setups.items():
-            result = loop_run(tmp / f'{name}{k}', args.domain, args.duration, record=priority)
+        for name, (priority, pinned) in setups.items():
+            result = loop_run(tmp / f'{name}{k}', args.domain, args.duration, priority, pinned)
             runs[name].append(result)
             line.append(f'{name} {result["cycles_per_s"]:5.0f}')
             if priority:
-                line[-1] += f' ({result["msgs_per_s"]:5.0f} msg/s, drops {result["drops"]})'
+                line[-1] += f' (drops {result["drops"]})'
         print(' | '.join(line), flush=True)
     median = {name: statistics.median(r['cycles_per_s'] for r in rs) for name, rs in runs.items()}
+    reference = {'idle': 'without', 'normal': 'without', 'pinned+idle': 'pinned'}
     for name, rs in runs.items():
         values = [r['cycles_per_s'] for r in rs]
-        print(f'loop {name:>7}: median {median[name]:5.0f} cycles/s (min {min(values):5.0f}, '
-              f'max {max(values):5.0f})' + ('' if name == 'without' else
-                                             f', slowdown {median["without"] / median[name]:.3f}'))
+        base = reference.get(name)
+        print(f'loop {name:>11}: median {median[name]:5.0f} cycles/s (min {min(values):5.0f}, '
+              f'max {max(values):5.0f})' + ('' if base is None else
+                                             f', slowdown {median[base] / median[name]:.3f}'
+                                             f' vs {base}'))
     slowdown = median['without'] / median['idle']
     slowdown_normal = median['without'] / median['normal']
-    drops = sum(r['drops'] for name in ('idle', 'normal') for r in runs[name])
+    slowdown_pinned = median['pinned'] / median['pinned+idle']
+    drops = sum(r['drops'] for name in ('idle', 'normal', 'pinned+idle') for r in runs[name])
     rate = statistics.median(r['msgs_per_s'] for r in runs['idle'])
     mb = statistics.median(r['mb_per_s'] for r in runs['idle'])
     print(f'recorder (idle) at full rate: {rate:.0f} msg/s, {mb:.2f} MB/s, '
-          f'{runs["idle"][0]["messages"]} messages per run')
+          f'{runs["idle"][0]["messages"]} messages per run; pinned layout {PINNED}')
     print(f'CHECK loop slowdown with the recorder {slowdown:.3f} <= 1.10: '
-          f'{"PASS" if slowdown <= 1.10 else "MISS"} (cpu_priority normal: {slowdown_normal:.3f})')
+          f'{"PASS" if slowdown <= 1.10 else "MISS"} (pinned layout: {slowdown_pinned:.3f}; '
+          f'cpu_priority normal: {slowdown_normal:.3f})')
     print(f'CHECK drops at full rate {drops} == 0: {"PASS" if drops == 0 else "MISS"}')
     print(f'topic mix of one recorded run: {runs["idle"][0]["counts"]}')
     flood = flood_run(tmp / 'flood', args.domain, args.flood)
@@ -208,7 +231,7 @@ def main() -> int:
           f'({flood["mb_per_s"]:.2f} MB/s), lost events {flood["lost_events"]}')
     shutil.rmtree(tmp, ignore_errors=True)
     print(f'RESULT record_msgs_per_s={rate:.0f} loop_slowdown={slowdown:.3f} '
-          f'loop_slowdown_normal={slowdown_normal:.3f}')
+          f'loop_slowdown_pinned={slowdown_pinned:.3f} loop_slowdown_normal={slowdown_normal:.3f}')
     return 0
 
 

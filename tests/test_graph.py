@@ -197,8 +197,11 @@ def _kill_controller_and_restart(probe: Probe, twin, env, tmp_path, expect: str)
                                     log_dir=tmp_path / 'restart')
     assert probe.spin_until(lambda: probe.latest_stamp() > stopped_at + 500 * PERIOD_NS, 60.0)
     print(f'loop resumed {time.monotonic() - restarted:.1f} s after the restart')
+    # In real time the stamps advance without a controller too (zero-input fallback), so
+    # this is the check that the new controller is heard: its start-up and discovery under a
+    # loaded suite can take several seconds, the diagnostics come at 1 Hz.
     assert probe.spin_until(lambda: probe.last_diagnostics(topics.PLANT_NODE)[1]
-                            != 'controller silent', 5.0)
+                            != 'controller silent', 30.0)
 
 
 def test_killed_controller_is_reported_and_a_new_one_resumes_lockstep(domain) -> None:

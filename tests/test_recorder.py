@@ -209,7 +209,7 @@ def test_counts_equal_what_was_published_and_nothing_is_dropped(recorded) -> Non
         assert counts[f'{NS}/{name}'] == PERIODS // 20 + 1, name          # profile_decimation 20
     assert counts[f'{NS}/diagnostics'] >= 1
     assert report['drops'] == 0 and report['lost_events'] == 0
-    assert report['stamp_gaps'] == {'boundary_state': 0, 'command': 0}
+    assert report['stamp_gaps'] == {'boundary_state': 0, 'command': 0, 'clock': 0}
     with open_bag(bag) as reader:
         summary = reader.summary()
         assert {t: i.count for t, i in summary.topics.items()} == counts
@@ -283,6 +283,41 @@ def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) 
     assert sum(t['message_count'] for t in info['topics_with_message_count']) == recoverable
     stamps = [m.log_time_ns for m in open_bag(bag).messages(topics=[f'{NS}/boundary_state'])]
     assert stamps == [k * 500_000 for k in range(len(stamps))]     # a gap-free prefix
+
+
+@pytest.mark.ros
+def test_a_recorder_starved_of_cpu_loses_nothing_on_the_reliable_topics(tmp_path) -> None:
+    """CPU hogs at normal priority (one per CPU, 1 s) starve the SCHED_IDLE recorder in the
+    middle of a 3 s run.  Every reliable topic is still complete (the writers' CONTROL_QOS
+    histories, 2.5 s deep, repair what it missed); the best-effort clock's losses are counted
+    as stamp gaps and drops."""
+    env = graph_env(next_domain_id())
+    recorder = _start_recorder(tmp_path / 'starved', env, tmp_path / 'recorder.log')
+    controller, plant, plant_log = _start_twin(tmp_path, env, 3.0)
+    hog = 'import time\nend = time.monotonic() + 1.0\nwhile time.monotonic() < end:\n    pass\n'
+    try:
+        assert _wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
+        time.sleep(0.3)
+        hogs = [subprocess.Popen([sys.executable, '-c', hog]) for _ in range(os.cpu_count() or 2)]
+        for proc in hogs:
+            proc.wait(timeout=60)
+        assert _wait_for_text(plant_log, 'run finished', 120.0, plant), plant_log.read_text()
+        recorder.send_signal(signal.SIGINT)
+        assert recorder.wait(timeout=60) == 0
+    finally:
+        for proc in (recorder, controller, plant):
+            stop_process(proc, timeout=5.0)
+    report = _report(tmp_path / 'recorder.log')
+    counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
+    periods = 6001
+    clock_lost = periods - counts['clock']
+    assert clock_lost > 0, 'the hogs did not starve the recorder: the test shows nothing'
+    for name in ('boundary_state', 'command', 'disturbance', 'controller_state'):
+        assert counts[name] == periods, name
+    for name in ('deflection_profile', 'rotation_profile', 'energy', 'link_marker'):
+        assert counts[name] == periods // 20 + 1, name
+    assert report['stamp_gaps'] == {'boundary_state': 0, 'command': 0, 'clock': clock_lost}
+    assert report['drops'] == clock_lost
 
 
 def _thread_policies(pid: int) -> set[int]:

@@ -6,6 +6,12 @@ on-new-message events in C++ and runs the lock-step loop about three times faste
 (bench/pingpong.py: ~5,300 vs ~1,700 round trips/s here).  Rules for it: create every entity
 before spinning (creating one from another thread while it spins deadlocks), and no guard
 conditions on the node.  ``TIMO_EXECUTOR=single`` selects the standard executor instead.
+
+CPU placement (parameter ``cpu_affinity`` of every twin process, default '': unchanged): a
+lock-step period is a chain of hand-offs between processes, and where the scheduler puts
+their threads changes the loop's rate by ±20 % from one start to the next on two cores.
+:func:`apply_cpu_affinity` pins every thread of the calling process (rmw's and DDS's
+included) to the CPUs of a list in ``taskset -c`` form ('1', '0,2', '0-3').
 """
 from __future__ import annotations
 
@@ -15,6 +21,80 @@ from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 
 EXECUTORS = ('events', 'single')
+#: Name of the CPU-placement parameter of the plant, controller and recorder nodes.
+CPU_AFFINITY = 'cpu_affinity'
+CPU_AFFINITY_DESCRIPTION = ("CPUs for every thread of this process, as for taskset -c: '1', "
+                            "'0,2', '0-3' ('': leave the placement to the scheduler)")
+
+
+def process_threads() -> list[int]:
+    """Thread ids of this process (Linux ``/proc/self/task``; elsewhere [0]: the caller)."""
+    try:
+        return sorted(int(tid) for tid in os.listdir('/proc/self/task'))
+    except OSError:
+        return [0]
+
+
+def _ranges(cpus: list[int]) -> str:
+    parts, start = [], None
+    for k, cpu in enumerate(cpus):
+        if start is None:
+            start = cpu
+        if k + 1 == len(cpus) or cpus[k + 1] != cpu + 1:
+            parts.append(str(start) if start == cpu else f'{start}-{cpu}')
+            start = None
+    return ','.join(parts)
+
+
+def cpu_list_text(value: object) -> str:
+    """The ``cpu_affinity`` value as text: ``-p cpu_affinity:=1`` arrives as an integer and
+    ``[0, 1]`` as an integer array (the parameter is declared with dynamic typing)."""
+    if isinstance(value, (list, tuple)):
+        return ','.join(str(v) for v in value)
+    return str(value)
+
+
+def parse_cpu_list(text: object, name: str = CPU_AFFINITY) -> tuple[int, ...]:
+    """CPUs of a ``taskset -c`` list ('' → ()), each one this process may use.
+
+    Raises ValueError naming ``name``, the value and the CPUs allowed here.
+    """
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else []
+    where = f'CPUs allowed here: {_ranges(allowed)}' if allowed else 'no CPU affinity here'
+    text = cpu_list_text(text).strip()
+    if not text:
+        return ()
+    cpus: set[int] = set()
+    try:
+        for part in text.split(','):
+            low, _, high = part.partition('-')
+            first, last = int(low), int(high) if high else int(low)
+            if first > last:
+                raise ValueError
+            cpus.update(range(first, last + 1))
+    except ValueError:
+        raise ValueError(f"{name} = {text!r} is not a CPU list: must read like '1', '0,2' or "
+                         f"'0-3' ({where})") from None
+    outside = sorted(cpus - set(allowed))
+    if outside:
+        raise ValueError(f'{name} = {text!r} is out of range: CPU {_ranges(outside)} cannot '
+                         f'be used ({where})')
+    return tuple(sorted(cpus))
+
+
+def apply_cpu_affinity(text: object, name: str = CPU_AFFINITY) -> tuple[int, ...]:
+    """Pin every thread of this process to the CPUs of ``text``; return them (() : unchanged).
+
+    Threads started later inherit the placement of the thread that starts them.
+    """
+    cpus = parse_cpu_list(text, name)
+    if cpus:
+        for tid in process_threads():
+            try:
+                os.sched_setaffinity(tid, cpus)
+            except ProcessLookupError:                        # a thread that just ended
+                pass
+    return cpus
 
 
 def make_executor(kind: str | None = None) -> Executor:

@@ -49,13 +49,15 @@ PAUSE_SERVICE = 'pause'
 PLANT_NODE = 'timo_plant'
 CONTROLLER_NODE = 'timo_controller'
 
-#: The loop's own topics: reliable, so that lock-step never loses a sample, and deep enough
-#: that a recorder or a slow echo does not block the loop.
-CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+#: The loop's own topics: reliable, so that lock-step never loses a sample.  The depth is
+#: 2.5 s of samples at the 2 kHz control rate: a reader that falls behind (a recorder starved
+#: of CPU, a slow echo) is repaired from the writer's history instead of losing samples
+#: (tests/test_recorder.py starves the recorder for 1 s), and the loop never waits for it.
+CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-#: Lower-rate plant telemetry (profiles, energy, marker).
-TELEMETRY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+#: Lower-rate plant telemetry (profiles, energy, marker): 5 s of samples at 100 Hz.
+TELEMETRY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500,
                            reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.VOLATILE)
 #: /clock as ROS publishes it for simulators: best effort, only the newest matters.

@@ -24,13 +24,6 @@ def check(value: str) -> str:
     return value
 
 
-def _threads() -> list[int]:
-    try:
-        return [int(tid) for tid in os.listdir('/proc/self/task')]
-    except OSError:                                           # no procfs: the calling thread
-        return [0]
-
-
 def apply(value: str) -> str:
     """Give every thread of this process the priority ``value``; return what was applied.
 
@@ -38,12 +31,14 @@ def apply(value: str) -> str:
     started with the context); threads created later inherit it.  Where ``SCHED_IDLE`` is
     not available, ``nice(19)``.  'normal': nothing is changed.
     """
+    from timo_msgs_py.runtime import process_threads  # (rclpy is imported lazily)
+
     check(value)
     if value == 'normal':
         return 'normal'
     if hasattr(os, 'sched_setscheduler') and hasattr(os, 'SCHED_IDLE'):
         param = os.sched_param(0)
-        for tid in _threads():
+        for tid in process_threads():
             try:
                 os.sched_setscheduler(tid, os.SCHED_IDLE, param)
             except (ProcessLookupError, PermissionError):     # a thread that just ended

@@ -34,9 +34,12 @@ slowed by a few percent (bench/recorder.py).
 
 Drops: rmw "message lost" events (QoS event callbacks; parameter ``message_lost_events``, off
 by default under the EventsExecutor, which hangs at the first such event in this rclpy) plus
-the samples missing from the stamp sequences of ``boundary_state`` and ``command`` (gaps in
-the stamps; a re-sent stamp is not a gap).  Both are printed at the end and stored in
-metadata.yaml's ``custom_data``.
+the samples missing from the stamp sequences of ``boundary_state``, ``command`` and
+``clock`` (gaps in the stamps; a re-sent stamp is not a gap).  Both are printed at the end
+and stored in metadata.yaml's ``custom_data``.  A recorder that falls behind (starved of
+CPU) loses nothing on the reliable topics as long as the writers' histories still hold what
+it missed (CONTROL_QOS: 2.5 s at the control rate); ``clock`` is best effort, as ROS
+publishes it, so what it misses then is gone, and counted.
 """
 from __future__ import annotations
 
@@ -51,7 +54,8 @@ from timo_recorder.bag_writer import BagWriter, GapCounter
 
 NODE_NAME = 'timo_recorder'
 READER_DEPTH = 100_000
-GAP_TOPICS = ('boundary_state', 'command')
+#: Topics with one sample per control period: a gap in their stamps is a lost sample.
+GAP_TOPICS = ('boundary_state', 'command', 'clock')
 #: Topics stamped by the publishing node's clock rather than the simulation's.
 WALL_STAMPED_TOPICS = ('diagnostics',)
 
@@ -87,7 +91,7 @@ class Recorder:
         from rclpy.node import Node
         from rclpy.qos import HistoryPolicy, QoSProfile
 
-        from timo_msgs_py import topics
+        from timo_msgs_py import runtime, topics
 
         kwargs = {'context': context, 'start_parameter_services': False}
         if namespace:
@@ -103,6 +107,11 @@ class Recorder:
         depth = int(node.declare_parameter('depth', READER_DEPTH).value)
         self.cpu_priority = cpu_priority.check(
             str(node.declare_parameter('cpu_priority', 'idle').value))
+        from rcl_interfaces.msg import ParameterDescriptor
+        self.cpu_affinity = runtime.cpu_list_text(node.declare_parameter(
+            runtime.CPU_AFFINITY, '', ParameterDescriptor(
+                description=runtime.CPU_AFFINITY_DESCRIPTION, dynamic_typing=True)).value)
+        runtime.parse_cpu_list(self.cpu_affinity)
         # rmw message-lost events: off by default under the EventsExecutor, because with it
         # this rclpy hangs the process at the first lost event (seen here in a 20000-message
         # flood); on with TIMO_EXECUTOR=single.  Stamp gaps are counted either way.
@@ -215,6 +224,7 @@ def main(args=None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
+    from timo_msgs_py import runtime
     from timo_msgs_py.runtime import make_executor
 
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -238,6 +248,8 @@ def main(args=None) -> int:
         executor = make_executor()
         executor.add_node(recorder.node)
         applied = cpu_priority.apply(recorder.cpu_priority)
+        if runtime.apply_cpu_affinity(recorder.cpu_affinity):
+            applied += f', CPU {recorder.cpu_affinity}'
         print(f'timo_recorder: recording {len(recorder.subscriptions)} topics to '
               f'{recorder.output} (CPU priority {applied})', flush=True)
         while not stop['requests'] and rclpy.ok():

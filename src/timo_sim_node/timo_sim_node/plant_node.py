@@ -112,8 +112,9 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     'start_listeners': (0, 'matched subscribers to wait for on every telemetry topic '
                         '(disturbance, clock, profiles, energy, marker) before t = 0: 1 with '
                         'a recorder', [IntegerRange(from_value=0, to_value=1000, step=1)]),
+    runtime.CPU_AFFINITY: ('', runtime.CPU_AFFINITY_DESCRIPTION, None),
 }
-READ_ONLY = ('mode',)
+READ_ONLY = ('mode', runtime.CPU_AFFINITY)
 PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
 RUN_FIELDS = tuple(f.name for f in fields(RunSettings) if f.name != 'time_step')
 
@@ -130,8 +131,11 @@ class NodeSettings:
     frame_id: str = 'hub'
     start_subscribers: int = 1
     start_listeners: int = 0
+    cpu_affinity: str = ''
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, 'cpu_affinity', runtime.cpu_list_text(self.cpu_affinity))
+        runtime.parse_cpu_list(self.cpu_affinity)
         if self.mode not in MODES:
             raise ValueError(f'mode = {self.mode!r} is not known: must be one of {list(MODES)}')
         for name in ('real_time_factor', 'controller_timeout', 'resend_interval'):
@@ -167,7 +171,8 @@ class PlantNode(Node):
         super().__init__(topics.PLANT_NODE)
         for name, (default, description, value_range) in PARAMETERS.items():
             descriptor = ParameterDescriptor(description=description,
-                                             read_only=name in READ_ONLY)
+                                             read_only=name in READ_ONLY,
+                                             dynamic_typing=name == runtime.CPU_AFFINITY)
             if value_range and isinstance(value_range[0], FloatingPointRange):
                 descriptor.floating_point_range = value_range
             elif value_range:
@@ -231,8 +236,10 @@ class PlantNode(Node):
         else:
             self._realtime_thread = threading.Thread(target=self._realtime_loop, daemon=True)
             self._realtime_thread.start()
+        cpus = runtime.apply_cpu_affinity(self.settings.cpu_affinity)
         self.get_logger().info(
-            f'{self.settings.mode} plant: N = {self.params.segments}, Δt = '
+            ('' if not cpus else f'on CPU {self.settings.cpu_affinity}: ')
+            + f'{self.settings.mode} plant: N = {self.params.segments}, Δt = '
             f'{self.params.time_step} s, Tc = {self.run.control_period} s, '
             f'{self.run.periods} periods ({self.run.duration} s), disturbance '
             f'{self.run.disturbance!r}; waiting for a controller')

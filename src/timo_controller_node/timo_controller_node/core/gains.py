@@ -187,7 +187,7 @@ class ControllerGains:
 
 #: Controller-node settings that are not gains (the scenario loader accepts them in the
 #: controller section; the one-process loop ignores them).
-NODE_ONLY_KEYS = ('start_subscribers', 'start_listeners', 'open_loop')
+NODE_ONLY_KEYS = ('start_subscribers', 'start_listeners', 'open_loop', 'cpu_affinity')
 
 #: The paper's scenario (SPEC.md table): the default-constructed gains.
 PAPER_GAINS = ControllerGains()

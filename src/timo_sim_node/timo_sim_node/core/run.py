@@ -16,7 +16,8 @@ INITIAL_SHAPES = ('paper', 'rest')
 #: Plant-node settings that do not change the numbers of a run (mode, pacing, time-outs).  The
 #: scenario loader accepts them in the plant section and the one-process runner ignores them.
 NODE_ONLY_KEYS = ('mode', 'real_time_factor', 'controller_timeout', 'resend_interval',
-                  'give_up_timeout', 'frame_id', 'start_subscribers', 'start_listeners')
+                  'give_up_timeout', 'frame_id', 'start_subscribers', 'start_listeners',
+                  'cpu_affinity')
 
 
 @dataclass(frozen=True)
