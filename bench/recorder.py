@@ -189,7 +189,7 @@ def main() -> int:
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='timo_bench_recorder_'))
     print(f'recorder benchmark: lock-step {args.duration} s simulated '
-          f'({round(args.duration / 5e-4)} periods) x {args.repeats} x 3 set-ups, flood '
+          f'({round(args.duration / 5e-4)} periods) x {args.repeats} x 5 set-ups, flood '
           f'{args.flood}; cpus {os.cpu_count()}', flush=True)
     setups = {'without': (None, False), 'idle': ('idle', False), 'normal': ('normal', False),
               'pinned': (None, True), 'pinned+idle': ('idle', True)}

@@ -287,14 +287,14 @@ def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) 
 
 @pytest.mark.ros
 def test_a_recorder_starved_of_cpu_loses_nothing_on_the_reliable_topics(tmp_path) -> None:
-    """CPU hogs at normal priority (one per CPU, 1 s) starve the SCHED_IDLE recorder in the
+    """CPU hogs at normal priority (one per CPU, 0.3 s) starve the SCHED_IDLE recorder in the
     middle of a 3 s run.  Every reliable topic is still complete (the writers' CONTROL_QOS
-    histories, 2.5 s deep, repair what it missed); the best-effort clock's losses are counted
-    as stamp gaps and drops."""
+    histories, 0.5 s deep, repair what it missed; with depth 100 ~200 samples per topic were
+    lost); the best-effort clock's losses are counted as stamp gaps and drops."""
     env = graph_env(next_domain_id())
     recorder = _start_recorder(tmp_path / 'starved', env, tmp_path / 'recorder.log')
     controller, plant, plant_log = _start_twin(tmp_path, env, 3.0)
-    hog = 'import time\nend = time.monotonic() + 1.0\nwhile time.monotonic() < end:\n    pass\n'
+    hog = 'import time\nend = time.monotonic() + 0.3\nwhile time.monotonic() < end:\n    pass\n'
     try:
         assert _wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
         time.sleep(0.3)

@@ -50,10 +50,12 @@ PLANT_NODE = 'timo_plant'
 CONTROLLER_NODE = 'timo_controller'
 
 #: The loop's own topics: reliable, so that lock-step never loses a sample.  The depth is
-#: 2.5 s of samples at the 2 kHz control rate: a reader that falls behind (a recorder starved
+#: 0.5 s of samples at the 2 kHz control rate: a reader that falls behind (a recorder starved
 #: of CPU, a slow echo) is repaired from the writer's history instead of losing samples
-#: (tests/test_recorder.py starves the recorder for 1 s), and the loop never waits for it.
-CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
+#: (tests/test_recorder.py starves the recorder for 0.3 s), and the loop never waits for it.
+#: Deeper histories (2000, 5000) broke the loop over UDP between two hosts (test_two_hosts:
+#: the monitor received the first sample only; not understood yet).
+CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 #: Lower-rate plant telemetry (profiles, energy, marker): 5 s of samples at 100 Hz.
