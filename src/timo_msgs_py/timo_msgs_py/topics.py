@@ -53,8 +53,9 @@ CONTROLLER_NODE = 'timo_controller'
 #: 0.5 s of samples at the 2 kHz control rate: a reader that falls behind (a recorder starved
 #: of CPU, a slow echo) is repaired from the writer's history instead of losing samples
 #: (tests/test_recorder.py starves the recorder for 0.3 s), and the loop never waits for it.
-#: Deeper histories (2000, 5000) broke the loop over UDP between two hosts (test_two_hosts:
-#: the monitor received the first sample only; not understood yet).
+#: With 2000 and 5000, test_two_hosts failed three times in a row (the monitor, over UDP,
+#: got the first sample only), then 5000 passed five times: not understood, so the depth
+#: stays at the value that never failed.
 CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
