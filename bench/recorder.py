@@ -10,7 +10,10 @@ Sections (each in a DDS domain and a namespace of its own, real processes):
    idle recorder.  The loop's cycles/s from the plant's log stamps ("starting the run" → "run
    finished"), the recorder's messages/s and MB/s (payload bytes over the run's wall time),
    drops from its report.
-2. flood: one publisher sends ``--flood`` small JointState messages as fast as rclpy can on a
+2. publish cost: one process publishes a disturbance message every 0.4 ms (about the loop's
+   period) with 0, 1 and 2 idle-priority reader processes; the mean time of ``publish()``
+   tells what a first and a further reader cost the writer.
+3. flood: one publisher sends ``--flood`` small JointState messages as fast as rclpy can on a
    reliable twin topic; the recorder's receive rate (first to last receive wall time in the bag)
    and how many arrived.
 
@@ -180,6 +183,69 @@ time.sleep(1.0)
         stop_process(rec, timeout=5)
 
 
+_READER = r"""
+import os, sys, time
+if hasattr(os, 'SCHED_IDLE'):
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))       # as the recorder
+import rclpy
+from rclpy.experimental import EventsExecutor
+from sensor_msgs.msg import JointState
+from timo_msgs_py import topics
+rclpy.init()
+node = rclpy.create_node(f'reader{os.getpid()}', namespace=sys.argv[1])
+node.create_subscription(JointState, topics.DISTURBANCE, lambda data: None,
+                         topics.CONTROL_QOS, raw=True)
+executor = EventsExecutor()
+executor.add_node(node)
+print('ready', flush=True)
+end = time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    executor.spin_once(timeout_sec=0.1)
+"""
+_WRITER = r"""
+import sys, time, rclpy
+from sensor_msgs.msg import JointState
+from timo_msgs_py import convert, topics
+rclpy.init()
+node = rclpy.create_node('writer', namespace=sys.argv[1])
+pub = node.create_publisher(JointState, topics.DISTURBANCE, topics.CONTROL_QOS)
+readers = int(sys.argv[2])
+deadline = time.monotonic() + 20
+while pub.get_subscription_count() < readers and time.monotonic() < deadline:
+    time.sleep(0.01)
+time.sleep(0.5)
+msg = JointState()
+spent = 0.0
+count = 6000
+for k in range(count):
+    convert.disturbance_to_msg([0.1, 0.2, 0.3], k * 500000, msg)
+    start = time.perf_counter()
+    pub.publish(msg)
+    spent += time.perf_counter() - start
+    while time.perf_counter() - start < 0.0004:                      # about the loop's period
+        pass
+print(spent / count * 1e6, flush=True)
+"""
+
+
+def publish_cost(domain: int, readers: int) -> float:
+    """Mean µs of one publish() of a disturbance message (CONTROL_QOS) every 0.4 ms, with
+    ``readers`` idle-priority reader processes."""
+    env, ns = _env(domain), f'/cost{domain}'
+    procs = [subprocess.Popen([sys.executable, '-c', _READER, ns, '40'], env=env,
+                              stdout=subprocess.PIPE, text=True) for _ in range(readers)]
+    try:
+        for proc in procs:
+            proc.stdout.readline()
+        out = subprocess.run([sys.executable, '-c', _WRITER, ns, str(readers)], env=env,
+                             capture_output=True, text=True, timeout=120)
+        return float(out.stdout.split()[0])
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait()
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--duration', type=float, default=3.0, help='simulated s per loop run')
@@ -225,6 +291,19 @@ def main() -> int:
           f'cpu_priority normal: {slowdown_normal:.3f})')
     print(f'CHECK drops at full rate {drops} == 0: {"PASS" if drops == 0 else "MISS"}')
     print(f'topic mix of one recorded run: {runs["idle"][0]["counts"]}')
+    costs: dict[int, list[float]] = {0: [], 1: [], 2: []}
+    for _ in range(3):
+        for readers in costs:
+            costs[readers].append(publish_cost(args.domain, readers))
+    cost = {k: statistics.median(v) for k, v in costs.items()}
+    first, further = cost[1] - cost[0], cost[2] - cost[1]
+    print(f'publish() of one message every 0.4 ms: {cost[0]:.1f} us with no reader, '
+          f'{cost[1]:.1f} with one, {cost[2]:.1f} with two (idle-priority reader processes): '
+          f'the first reader costs the writer {first:.1f} us, a further one {further:.1f} us')
+    per_period = 3 * first + 2 * further
+    print(f'  the recorder is the only reader of disturbance, clock and controller_state and a '
+          f'second reader of boundary_state and command: ~{per_period:.0f} us more per period; '
+          f'measured {1e6 / median["idle"] - 1e6 / median["without"]:.0f} us')
     flood = flood_run(tmp / 'flood', args.domain, args.flood)
     print(f'flood: published {flood["published"]} at {flood["publish_rate"]:.0f} msg/s, '
           f'recorded {flood["received"]} at {flood["msgs_per_s"]:.0f} msg/s '
