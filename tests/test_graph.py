@@ -152,6 +152,28 @@ def test_invalid_runtime_parameters_are_refused(domain) -> None:
     assert probe.get_parameter(topics.PLANT_NODE, 'tip_mass') == 3.0
 
 
+def test_a_diverging_real_time_plant_stops_with_its_error(domain) -> None:
+    """A command of 1e300 N (finite, so accepted) blows the state up: the real-time thread's
+    overflow is logged as fatal and the plant exits with status 4, instead of the thread
+    dying while the node goes on reporting a silent controller."""
+    from sensor_msgs.msg import JointState
+
+    from timo_sim_node.plant_node import REALTIME_ERROR_EXIT_CODE
+    _, env, procs, tmp_path = domain
+    plant_proc, plant_log = start_node('plant', PAPER_SCENARIO, None, {'mode': 'realtime'},
+                                       env=env, log_dir=tmp_path)
+    procs.append(plant_proc)
+    probe = Probe()
+    publisher = probe.node.create_publisher(JointState, topics.COMMAND, topics.CONTROL_QOS)
+    assert probe.spin_until(lambda: bool(probe.measurements), 30.0)
+    deadline = time.monotonic() + 30.0
+    while plant_proc.poll() is None and time.monotonic() < deadline:
+        publisher.publish(convert.command_to_msg([1e300, 0.0, 0.0], probe.latest_stamp()))
+        probe.spin(0.01)
+    assert plant_proc.poll() == REALTIME_ERROR_EXIT_CODE, plant_log.read_text()[-2000:]
+    assert 'real-time loop stopped at t = ' in plant_log.read_text()
+
+
 def test_malformed_commands_are_refused_and_counted(domain) -> None:
     """The test plays the controller: a NaN command and a short command are refused (counted
     in diagnostics); the valid command that follows is the only one integrated."""

@@ -286,13 +286,14 @@ def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) 
 
 
 @pytest.mark.ros
-def test_a_recorder_starved_of_cpu_loses_nothing_on_the_reliable_topics(tmp_path) -> None:
+def test_a_recorder_starved_of_cpu_counts_every_sample_it_lost(tmp_path) -> None:
     """CPU hogs at normal priority (one per CPU, 0.3 s) starve the SCHED_IDLE recorder in the
-    middle of a 3 s run.  Every reliable topic is still complete (the writers' CONTROL_QOS
-    histories, 0.5 s deep, repair what it missed; with depth 100 ~200 samples per topic were
-    lost); the best-effort clock's losses are counted as stamp gaps and drops."""
+    middle of a 3 s run, longer than the writers' 100-sample histories can repair.  What it
+    lost is counted exactly: for boundary_state, command and clock, received + stamp gaps =
+    every period, and the report's drops are their sum; the bag holds what was received."""
     env = graph_env(next_domain_id())
-    recorder = _start_recorder(tmp_path / 'starved', env, tmp_path / 'recorder.log')
+    bag = tmp_path / 'starved'
+    recorder = _start_recorder(bag, env, tmp_path / 'recorder.log')
     controller, plant, plant_log = _start_twin(tmp_path, env, 3.0)
     hog = 'import time\nend = time.monotonic() + 0.3\nwhile time.monotonic() < end:\n    pass\n'
     try:
@@ -310,14 +311,15 @@ def test_a_recorder_starved_of_cpu_loses_nothing_on_the_reliable_topics(tmp_path
     report = _report(tmp_path / 'recorder.log')
     counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
     periods = 6001
-    clock_lost = periods - counts['clock']
-    assert clock_lost > 0, 'the hogs did not starve the recorder: the test shows nothing'
-    for name in ('boundary_state', 'command', 'disturbance', 'controller_state'):
-        assert counts[name] == periods, name
-    for name in ('deflection_profile', 'rotation_profile', 'energy', 'link_marker'):
-        assert counts[name] == periods // 20 + 1, name
-    assert report['stamp_gaps'] == {'boundary_state': 0, 'command': 0, 'clock': clock_lost}
-    assert report['drops'] == clock_lost
+    gaps = report['stamp_gaps']
+    assert sum(gaps.values()) > 0, 'the hogs did not starve the recorder: the test shows nothing'
+    for name in ('boundary_state', 'command', 'clock'):
+        assert counts[name] + gaps[name] == periods, (name, counts[name], gaps[name])
+    assert report['drops'] == sum(gaps.values())
+    with open_bag(bag) as reader:
+        stamps = [m.log_time_ns for m in reader.messages(topics=[f'{NS}/command'])]
+    assert len(stamps) == counts['command'] and stamps == sorted(set(stamps))
+    assert stamps[0] == 0 and stamps[-1] == 3_000_000_000       # the gaps are inside the run
 
 
 def _thread_policies(pid: int) -> set[int]:

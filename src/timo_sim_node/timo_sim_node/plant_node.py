@@ -62,6 +62,7 @@ from timo_sim_node.core.run import RunSettings
 
 MODES = ('lockstep', 'realtime')
 GIVE_UP_EXIT_CODE = 3
+REALTIME_ERROR_EXIT_CODE = 4
 
 
 def _float_range(low: float, high: float) -> list[FloatingPointRange]:
@@ -202,6 +203,7 @@ class PlantNode(Node):
         self._rate_mark = (time.monotonic(), 0)
         self._measured_rtf = 0.0
         self._give_up: GiveUp | None = None
+        self.realtime_error: Exception | None = None
 
         self._msg_state = JointState()
         self._msg_disturbance = JointState()
@@ -388,7 +390,19 @@ class PlantNode(Node):
     # --- real time -----------------------------------------------------------------------------
 
     def _realtime_loop(self) -> None:
-        """Pace the periods at Tc / real_time_factor of wall time (own thread)."""
+        """The real-time thread: on an error (e.g. a diverged state overflowing) it logs it,
+        keeps it for :func:`main` (exit status 4) and shuts the node's context down, instead
+        of dying silently while the node goes on reporting a silent controller."""
+        try:
+            self._realtime_periods()
+        except Exception as error:  # noqa: BLE001 - reported, then the process ends
+            self.realtime_error = error
+            self.get_logger().fatal(f'real-time loop stopped at t = {self.plant.time:.6g} s: '
+                                    f'{type(error).__name__}: {error}')
+            self.context.try_shutdown()
+
+    def _realtime_periods(self) -> None:
+        """Pace the periods at Tc / real_time_factor of wall time."""
         while not self._stop.is_set() and not self._controller_present(
                 self.settings.start_subscribers, self.settings.start_listeners):
             time.sleep(0.02)
@@ -540,6 +554,8 @@ def main(args: list[str] | None = None) -> int:
         code = 2
     finally:
         if node is not None:
+            if node.realtime_error is not None:
+                code = REALTIME_ERROR_EXIT_CODE
             node.destroy_node()
         rclpy.try_shutdown()
     return code
