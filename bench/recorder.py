@@ -111,11 +111,12 @@ def loop_run(tmp: Path, domain: int, duration: float, record: str | None,
             rec = _recorder(tmp / 'bag', env, tmp / 'recorder.log', ns, record,
                             layout.get('recorder', ''))
         subs = 2 if record else 1
-        ctl, _ = start_node('controller', PAPER_SCENARIO, ns, {'start_subscribers': subs}
+        wait = {'start_subscribers': subs, 'start_listeners': 1 if record else 0}
+        ctl, _ = start_node('controller', PAPER_SCENARIO, ns, wait
                             | ({'cpu_affinity': layout['controller']} if layout else {}),
                             env=env, log_dir=tmp)
         plant, plant_log = start_node('plant', PAPER_SCENARIO, ns,
-                                      {'start_subscribers': subs, 'duration': duration}
+                                      {**wait, 'duration': duration}
                                       | ({'cpu_affinity': layout['plant']} if layout else {}),
                                       env=env, log_dir=tmp)
         procs += [ctl, plant]

@@ -64,10 +64,13 @@ def _start_recorder(output: Path, env, log: Path, **params) -> subprocess.Popen:
 
 
 def _start_twin(tmp: Path, env, duration: float):
-    controller, _ = start_node('controller', PAPER_SCENARIO, NS, {'start_subscribers': 2},
+    # start_listeners: t = 0 waits until the recorder is matched on every topic (the clock's
+    # reader included), as `timo demo` does; otherwise the first samples may go unrecorded.
+    wait = {'start_subscribers': 2, 'start_listeners': 1}
+    controller, _ = start_node('controller', PAPER_SCENARIO, NS, wait,
                                env=env, log_dir=tmp)
     plant, plant_log = start_node('plant', PAPER_SCENARIO, NS,
-                                  {'start_subscribers': 2, 'duration': duration},
+                                  {**wait, 'duration': duration},
                                   env=env, log_dir=tmp)
     return controller, plant, plant_log
 
@@ -286,11 +289,12 @@ def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) 
 
 
 @pytest.mark.ros
-def test_a_recorder_starved_of_cpu_counts_every_sample_it_lost(tmp_path) -> None:
+def test_a_starved_recorder_loses_nothing_reliable_and_counts_clock_gaps(tmp_path) -> None:
     """CPU hogs at normal priority (one per CPU, 0.3 s) starve the SCHED_IDLE recorder in the
-    middle of a 3 s run, longer than the writers' 100-sample histories can repair.  What it
-    lost is counted exactly: for boundary_state, command and clock, received + stamp gaps =
-    every period, and the report's drops are their sum; the bag holds what was received."""
+    middle of a 3 s run.  The reliable topics are complete (the writers' CONTROL_QOS
+    histories, 0.5 s deep, repair what it missed; with depth 100 ~200 samples per topic were
+    lost); what the best-effort clock lost is counted exactly: received + stamp gaps = every
+    period, and the report's drops are the gaps."""
     env = graph_env(next_domain_id())
     bag = tmp_path / 'starved'
     recorder = _start_recorder(bag, env, tmp_path / 'recorder.log')
@@ -312,10 +316,17 @@ def test_a_recorder_starved_of_cpu_counts_every_sample_it_lost(tmp_path) -> None
     counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
     periods = 6001
     gaps = report['stamp_gaps']
-    assert sum(gaps.values()) > 0, 'the hogs did not starve the recorder: the test shows nothing'
+    with open_bag(bag) as reader:
+        received = [m.publish_time_ns for m in reader.messages(topics=[f'{NS}/command'])]
+    pause = max(b - a for a, b in zip(received, received[1:], strict=False)) * 1e-9
+    assert pause > 0.15, f'the hogs did not starve the recorder (longest pause {pause:.3f} s)'
     for name in ('boundary_state', 'command', 'clock'):
         assert counts[name] + gaps[name] == periods, (name, counts[name], gaps[name])
     assert report['drops'] == sum(gaps.values())
+    for name in ('boundary_state', 'command', 'disturbance', 'controller_state'):
+        assert counts[name] == periods, name
+    for name in ('deflection_profile', 'rotation_profile', 'energy', 'link_marker'):
+        assert counts[name] == periods // 20 + 1, name
     with open_bag(bag) as reader:
         stamps = [m.log_time_ns for m in reader.messages(topics=[f'{NS}/command'])]
     assert len(stamps) == counts['command'] and stamps == sorted(set(stamps))

@@ -6,8 +6,9 @@ for bit. Topic names, QoS profiles and field orders come from :mod:`timo_msgs_py
 relative, so ``-r __ns:=/arm2`` moves the node with its twin).
 
 Topics
-    * subscribes ``boundary_state`` (sensor_msgs/JointState, CONTROL_QOS): the measurement
-      θ, θ̇, ω(l), ω̇(l), ω'(l), ω̇'(l), φ(l), φ̇(l), φ'(l), φ̇'(l), stamped in simulation time;
+    * subscribes ``boundary_state`` (sensor_msgs/JointState, MEASUREMENT_READER_QOS): the
+      measurement θ, θ̇, ω(l), ω̇(l), ω'(l), ω̇'(l), φ(l), φ̇(l), φ'(l), φ̇'(l), stamped in
+      simulation time;
     * publishes ``command`` (sensor_msgs/JointState, CONTROL_QOS): (u, γ1, γ2) as effort, one per
       answered measurement and stamped with that measurement's stamp;
     * publishes ``controller_state`` (sensor_msgs/JointState, CONTROL_QOS): the estimates used
@@ -209,7 +210,8 @@ class ControllerNode(Node):
         self._diagnostics_pub = self.create_publisher(
             DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self._measurement_sub = self.create_subscription(
-            JointState, topics.BOUNDARY_STATE, self._on_measurement, topics.CONTROL_QOS)
+            JointState, topics.BOUNDARY_STATE, self._on_measurement,
+            topics.MEASUREMENT_READER_QOS)
         # Wall time on purpose: with use_sim_time a paused or lock-stepped plant must not stop
         # the health report.
         self._diagnostics_timer = self.create_timer(

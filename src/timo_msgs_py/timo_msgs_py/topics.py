@@ -49,19 +49,25 @@ PAUSE_SERVICE = 'pause'
 PLANT_NODE = 'timo_plant'
 CONTROLLER_NODE = 'timo_controller'
 
-#: The loop's own topics: reliable, so that lock-step never loses a sample, and deep enough
-#: that a recorder or a slow echo does not block the loop.  A reader that falls behind by more
-#: than 100 samples (a recorder starved of CPU for ~50 ms) loses samples, which the recorder
-#: counts and reports (tests/test_recorder.py).  A history of 1000 repaired a 0.3 s starvation,
-#: but the real-time controller-restart test then failed in 2 of 7 suite runs (the plant state
-#: diverged after the restart; suspected: a deeper history is a longer backlog of stale
-#: measurements for a controller that starts slower than 2 kHz).  That test also failed once
-#: in ~8 runs at 100, so this is not settled; 100 until it is understood.
-CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+#: The loop's own topics: reliable, so that lock-step never loses a sample.  The depth is
+#: 0.5 s of samples at the 2 kHz control rate: a reader that falls behind (a recorder starved
+#: of CPU, a monitor or an echo slow to start) is repaired from the writer's history instead
+#: of losing samples (tests/test_recorder.py starves the recorder for 0.3 s), and the loop
+#: never waits for it.  With 100, a test monitor starting while the loop already ran at full
+#: speed lost 200 samples.
+CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-#: Lower-rate plant telemetry (profiles, energy, marker).
-TELEMETRY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+#: The controller's own reader of boundary_state: shallow, so that a controller that falls
+#: behind in real time (a restarted one warming up) answers measurements at most 10 periods
+#: old instead of working through a 0.5 s backlog of stale ones.  In lock-step there is only
+#: ever one measurement outstanding, so nothing is lost.  (A suspected cause of the real-time
+#: loop diverging after a controller restart; see the SESSION notes.)
+MEASUREMENT_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                    reliability=ReliabilityPolicy.RELIABLE,
+                                    durability=DurabilityPolicy.VOLATILE)
+#: Lower-rate plant telemetry (profiles, energy, marker): 5 s of samples at 100 Hz.
+TELEMETRY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500,
                            reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.VOLATILE)
 #: /clock as ROS publishes it for simulators: best effort, only the newest matters.

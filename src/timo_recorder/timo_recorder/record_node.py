@@ -38,7 +38,7 @@ the samples missing from the stamp sequences of ``boundary_state``, ``command`` 
 ``clock`` (gaps in the stamps; a re-sent stamp is not a gap).  Both are printed at the end
 and stored in metadata.yaml's ``custom_data``.  A recorder that falls behind (starved of
 CPU) loses nothing on the reliable topics as long as the writers' histories still hold what
-it missed (CONTROL_QOS: 100 samples, ~50 ms at the control rate); beyond that, and always
+it missed (CONTROL_QOS: 1000 samples, 0.5 s at the control rate); beyond that, and always
 for the best-effort ``clock``, what it missed is gone, and counted.
 """
 from __future__ import annotations
