@@ -61,8 +61,9 @@ CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
 #: The controller's own reader of boundary_state: shallow, so that a controller that falls
 #: behind in real time (a restarted one warming up) answers measurements at most 10 periods
 #: old instead of working through a 0.5 s backlog of stale ones.  In lock-step there is only
-#: ever one measurement outstanding, so nothing is lost.  (A suspected cause of the real-time
-#: loop diverging after a controller restart; see the SESSION notes.)
+#: ever one measurement outstanding, so nothing is lost.  (A backlog is the suspected cause
+#: of the real-time loop diverging after a controller restart, seen in 2 of 7 suite runs
+#: while this reader was as deep as CONTROL_QOS; see the git history of this file.)
 MEASUREMENT_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                                     reliability=ReliabilityPolicy.RELIABLE,
                                     durability=DurabilityPolicy.VOLATILE)
