@@ -182,10 +182,7 @@ class ControllerNode(Node):
                 description='answer every measurement with u = γ1 = γ2 = 0 and leave the '
                 'estimates at their initial values (the paper\'s open-loop run, figs. 2-3)',
                 read_only=True)).value
-        cpu_affinity = runtime.cpu_list_text(self.declare_parameter(
-            runtime.CPU_AFFINITY, '', ParameterDescriptor(
-                description=runtime.CPU_AFFINITY_DESCRIPTION, read_only=True,
-                dynamic_typing=True)).value)
+        cpu_affinity = runtime.declare_cpu_affinity(self)
         if runtime.apply_cpu_affinity(cpu_affinity):
             self.get_logger().info(f'on CPU {cpu_affinity}')
         self.add_on_set_parameters_callback(self._validate_parameters)

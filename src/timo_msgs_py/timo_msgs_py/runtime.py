@@ -16,6 +16,7 @@ included) to the CPUs of a list in ``taskset -c`` form ('1', '0,2', '0-3').
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
@@ -33,6 +34,19 @@ def process_threads() -> list[int]:
         return sorted(int(tid) for tid in os.listdir('/proc/self/task'))
     except OSError:
         return [0]
+
+
+def for_every_thread(setting: Callable[[int], None]) -> None:
+    """Call ``setting(tid)`` for each thread of this process (skipping one that just ended).
+
+    For per-thread scheduling settings (affinity, policy): threads started later inherit
+    them from the thread that starts them.
+    """
+    for tid in process_threads():
+        try:
+            setting(tid)
+        except ProcessLookupError:
+            pass
 
 
 def _ranges(cpus: list[int]) -> str:
@@ -89,12 +103,19 @@ def apply_cpu_affinity(text: object, name: str = CPU_AFFINITY) -> tuple[int, ...
     """
     cpus = parse_cpu_list(text, name)
     if cpus:
-        for tid in process_threads():
-            try:
-                os.sched_setaffinity(tid, cpus)
-            except ProcessLookupError:                        # a thread that just ended
-                pass
+        for_every_thread(lambda tid: os.sched_setaffinity(tid, cpus))
     return cpus
+
+
+def declare_cpu_affinity(node: Node) -> str:
+    """Declare the read-only ``cpu_affinity`` parameter on ``node`` (dynamic typing, so that
+    ``-p cpu_affinity:=1`` works) and return its value as text, checked by
+    :func:`parse_cpu_list` (ValueError naming it)."""
+    from rcl_interfaces.msg import ParameterDescriptor
+    value = cpu_list_text(node.declare_parameter(CPU_AFFINITY, '', ParameterDescriptor(
+        description=CPU_AFFINITY_DESCRIPTION, read_only=True, dynamic_typing=True)).value)
+    parse_cpu_list(value)
+    return value
 
 
 def make_executor(kind: str | None = None) -> Executor:

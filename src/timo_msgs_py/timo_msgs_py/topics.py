@@ -27,6 +27,14 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+
+def _reliable(depth: int) -> QoSProfile:
+    """Reliable, volatile, keep last ``depth``: every twin topic but the clock."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
 # Plant → controller and back, once per control period.
 BOUNDARY_STATE = 'boundary_state'
 COMMAND = 'command'
@@ -55,30 +63,22 @@ CONTROLLER_NODE = 'timo_controller'
 #: of losing samples (tests/test_recorder.py starves the recorder for 0.3 s), and the loop
 #: never waits for it.  With 100, a test monitor starting while the loop already ran at full
 #: speed lost 200 samples.
-CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+CONTROL_QOS = _reliable(depth=1000)
 #: The controller's own reader of boundary_state: shallow, so that a controller that falls
 #: behind in real time (a restarted one warming up) answers measurements at most 10 periods
 #: old instead of working through a 0.5 s backlog of stale ones.  In lock-step there is only
 #: ever one measurement outstanding, so nothing is lost.  (A backlog is the suspected cause
 #: of the real-time loop diverging after a controller restart, seen in 2 of 7 suite runs
 #: while this reader was as deep as CONTROL_QOS; see the git history of this file.)
-MEASUREMENT_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                                    reliability=ReliabilityPolicy.RELIABLE,
-                                    durability=DurabilityPolicy.VOLATILE)
+MEASUREMENT_READER_QOS = _reliable(depth=10)
 #: Lower-rate plant telemetry (profiles, energy, marker): 5 s of samples at 100 Hz.
-TELEMETRY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500,
-                           reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.VOLATILE)
+TELEMETRY_QOS = _reliable(depth=500)
 #: /clock as ROS publishes it for simulators: best effort, only the newest matters.
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                        reliability=ReliabilityPolicy.BEST_EFFORT,
                        durability=DurabilityPolicy.VOLATILE)
 #: /diagnostics as diagnostic_updater publishes it.
-DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = _reliable(depth=10)
 
 
 def _types() -> dict[str, tuple[str, QoSProfile]]:

@@ -31,27 +31,21 @@ def apply(value: str) -> str:
     started with the context); threads created later inherit it.  Where ``SCHED_IDLE`` is
     not available, ``nice(19)``.  'normal': nothing is changed.
     """
-    from timo_msgs_py.runtime import process_threads  # (rclpy is imported lazily)
+    from timo_msgs_py.runtime import for_every_thread  # (rclpy is imported lazily)
 
     check(value)
     if value == 'normal':
         return 'normal'
     if hasattr(os, 'sched_setscheduler') and hasattr(os, 'SCHED_IDLE'):
         param = os.sched_param(0)
-        for tid in process_threads():
+
+        def idle(tid: int) -> None:
             try:
                 os.sched_setscheduler(tid, os.SCHED_IDLE, param)
-            except (ProcessLookupError, PermissionError):     # a thread that just ended
+            except PermissionError:
                 pass
+
+        for_every_thread(idle)
         return 'SCHED_IDLE'
     os.nice(19 - os.nice(0))
     return 'nice 19'
-
-
-def describe(pid: int = 0) -> str:
-    """The scheduling policy of ``pid`` (0: this process), e.g. 'SCHED_IDLE'."""
-    names = {getattr(os, name): name for name in ('SCHED_OTHER', 'SCHED_BATCH', 'SCHED_IDLE',
-                                                  'SCHED_FIFO', 'SCHED_RR') if hasattr(os, name)}
-    if not hasattr(os, 'sched_getscheduler'):
-        return f'nice {os.nice(0)}'
-    return names.get(os.sched_getscheduler(pid), 'unknown')

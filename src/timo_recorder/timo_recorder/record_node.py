@@ -107,11 +107,7 @@ class Recorder:
         depth = int(node.declare_parameter('depth', READER_DEPTH).value)
         self.cpu_priority = cpu_priority.check(
             str(node.declare_parameter('cpu_priority', 'idle').value))
-        from rcl_interfaces.msg import ParameterDescriptor
-        self.cpu_affinity = runtime.cpu_list_text(node.declare_parameter(
-            runtime.CPU_AFFINITY, '', ParameterDescriptor(
-                description=runtime.CPU_AFFINITY_DESCRIPTION, dynamic_typing=True)).value)
-        runtime.parse_cpu_list(self.cpu_affinity)
+        self.cpu_affinity = runtime.declare_cpu_affinity(node)
         # rmw message-lost events: off by default under the EventsExecutor, because with it
         # this rclpy hangs the process at the first lost event (seen here in a 20000-message
         # flood); on with TIMO_EXECUTOR=single.  Stamp gaps are counted either way.
@@ -225,7 +221,6 @@ def main(args=None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from timo_msgs_py import runtime
-    from timo_msgs_py.runtime import make_executor
 
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = {'requests': 0}
@@ -245,7 +240,7 @@ def main(args=None) -> int:
         # The twin's executor (timo_msgs_py.runtime: EventsExecutor unless TIMO_EXECUTOR says
         # otherwise); spun here rather than by runtime.spin so that a signal first drains
         # what DDS still holds instead of shutting the context down at once.
-        executor = make_executor()
+        executor = runtime.make_executor()
         executor.add_node(recorder.node)
         applied = cpu_priority.apply(recorder.cpu_priority)
         if runtime.apply_cpu_affinity(recorder.cpu_affinity):

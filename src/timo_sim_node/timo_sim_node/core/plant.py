@@ -142,12 +142,16 @@ class Plant:
         dt = self.params.time_step
         times = (self.step_index + np.arange(n_steps + 1)) * dt
         dist = np.ascontiguousarray(self.disturbance(times), dtype=np.float64)
-        p = self.params
-        self._advance(self.w, self.phi, self.v, self.phid, self.hub, self.z, self._inv_m,
-                      self._inv_j, self._inv_hub, self._dz, p.bending_stiffness,
-                      p.shear_stiffness, p.hub_clamped, dt, command, dist, self._acc)
+        self._kernel(self.w, self.phi, self.v, self.phid, self.hub, command, dist, self._acc)
         self.step_index += n_steps
         self.last_disturbance = dist[-1].copy()
+
+    def _kernel(self, w, phi, v, phid, hub, command, dist, acc) -> None:
+        """The backend's ``advance`` on these state arrays, with this plant's constants."""
+        p = self.params
+        self._advance(w, phi, v, phid, hub, self.z, self._inv_m, self._inv_j, self._inv_hub,
+                      self._dz, p.bending_stiffness, p.shear_stiffness, p.hub_clamped,
+                      p.time_step, command, dist, acc)
 
     def warm_up(self) -> None:
         """Load (or compile) the kernel now, on copies of the state: the state is unchanged.
@@ -156,12 +160,8 @@ class Plant:
         compile); a node calls this before its run starts so that the first control period
         does not pay for it.
         """
-        p = self.params
-        hub = self.hub.copy()
-        self._advance(self.w.copy(), self.phi.copy(), self.v.copy(), self.phid.copy(), hub,
-                      self.z, self._inv_m, self._inv_j, self._inv_hub, self._dz,
-                      p.bending_stiffness, p.shear_stiffness, p.hub_clamped, p.time_step,
-                      np.zeros(3), np.zeros((2, 3)), self._acc.copy())
+        self._kernel(self.w.copy(), self.phi.copy(), self.v.copy(), self.phid.copy(),
+                     self.hub.copy(), np.zeros(3), np.zeros((2, 3)), self._acc.copy())
 
     def measurement(self) -> NDArray[np.float64]:
         """Boundary measurement in ``layout.MEASUREMENT_FIELDS`` order.
