@@ -106,6 +106,19 @@ def _parameter_value(value) -> ParameterValue:
     return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
 
 
+def wait_for_text(path: Path, text: str, timeout: float, proc=None) -> bool:
+    """True once ``text`` is in the log file ``path``; False after ``timeout`` s or as soon
+    as ``proc`` (if given) has ended without writing it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors='replace'):
+            return True
+        if proc is not None and proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
 def wait_for(condition, timeout: float, interval: float = 0.05) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -7,10 +7,9 @@ import os
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
-from graph_support import graph_env, next_domain_id
+from graph_support import graph_env, next_domain_id, wait_for_text
 
 from timo_bringup.scenario import PAPER_SCENARIO
 from timo_bringup.twin import node_command, start_node, stop_process
@@ -47,17 +46,6 @@ def _affinities(pid: int) -> set[frozenset[int]]:
     return found
 
 
-def _wait_for(path: Path, text: str, proc: subprocess.Popen, timeout: float = 60.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if path.exists() and text in path.read_text(errors='replace'):
-            return True
-        if proc.poll() is not None:
-            return False
-        time.sleep(0.05)
-    return False
-
-
 @pytest.mark.ros
 def test_every_thread_of_each_node_is_pinned(tmp_path) -> None:
     env = graph_env(next_domain_id())
@@ -80,7 +68,7 @@ def test_every_thread_of_each_node_is_pinned(tmp_path) -> None:
                     'recorder': (LAST, f'CPU {LAST}')}
         for role, (proc, log) in procs.items():
             cpu, text = expected[role]
-            assert _wait_for(log, text, proc), log.read_text()
+            assert wait_for_text(log, text, 60.0, proc), log.read_text()
             time.sleep(0.3)                                 # threads started after the log line
             assert _affinities(proc.pid) == {frozenset({cpu})}, role
             assert len(os.listdir(f'/proc/{proc.pid}/task')) > 3, role     # rmw/DDS threads

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from graph_support import graph_env, next_domain_id
+from graph_support import graph_env, next_domain_id, wait_for_text
 from timo_recorder.bag_reader import format_info, open_bag
 
 from timo_bringup.scenario import PAPER_SCENARIO
@@ -42,24 +42,13 @@ def _exe(name: str) -> str:
     return found
 
 
-def _wait_for_text(path: Path, text: str, timeout: float, proc=None) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if path.exists() and text in path.read_text(errors='replace'):
-            return True
-        if proc is not None and proc.poll() is not None:
-            return False
-        time.sleep(0.05)
-    return False
-
-
 def _start_recorder(output: Path, env, log: Path, **params) -> subprocess.Popen:
     cmd = [_exe('recorder'), '--ros-args', '-r', f'__ns:={NS}', '-p', f'output:={output}']
     for key, value in params.items():
         cmd += ['-p', f'{key}:={value}']
     proc = subprocess.Popen(cmd, stdout=open(log, 'w'), stderr=subprocess.STDOUT, env=env,
                             stdin=subprocess.DEVNULL)
-    assert _wait_for_text(log, 'recording', 30.0, proc), log.read_text()
+    assert wait_for_text(log, 'recording', 30.0, proc), log.read_text()
     return proc
 
 
@@ -82,22 +71,32 @@ def _report(log: Path) -> dict:
     raise AssertionError(f'no report in the recorder log:\n{log.read_text()}')
 
 
+def _recorded_run(tmp: Path, bag: Path, duration: float, during=None,
+                  run_timeout: float = 60.0, stop_timeout: float = 20.0) -> dict:
+    """Record a lock-step run of ``duration`` s into ``bag`` (recorder first, then the twin);
+    ``during(plant_log, plant)`` runs while it goes.  Returns the recorder's report."""
+    env = graph_env(next_domain_id())
+    recorder = _start_recorder(bag, env, tmp / 'recorder.log')
+    controller, plant, plant_log = _start_twin(tmp, env, duration)
+    try:
+        if during is not None:
+            during(plant_log, plant)
+        assert wait_for_text(plant_log, 'run finished', run_timeout, plant), \
+            plant_log.read_text()
+        recorder.send_signal(signal.SIGINT)
+        assert recorder.wait(timeout=stop_timeout) == 0
+    finally:
+        for proc in (recorder, controller, plant):
+            stop_process(proc, timeout=5.0)
+    return _report(tmp / 'recorder.log')
+
+
 @pytest.fixture(scope='module')
 def recorded(tmp_path_factory):
     """(bag directory, recorder report) of one recorded 0.5 s lock-step run."""
     tmp = tmp_path_factory.mktemp('recorded')
-    env = graph_env(next_domain_id())
     bag = tmp / 'run1'
-    recorder = _start_recorder(bag, env, tmp / 'recorder.log')
-    controller, plant, plant_log = _start_twin(tmp, env, DURATION)
-    try:
-        assert _wait_for_text(plant_log, 'run finished', 60.0, plant), plant_log.read_text()
-        recorder.send_signal(signal.SIGINT)
-        assert recorder.wait(timeout=20) == 0
-    finally:
-        for proc in (recorder, controller, plant):
-            stop_process(proc, timeout=5.0)
-    return bag, _report(tmp / 'recorder.log')
+    return bag, _recorded_run(tmp, bag, DURATION)
 
 
 def _reference():
@@ -295,24 +294,18 @@ def test_a_starved_recorder_loses_nothing_reliable_and_counts_clock_gaps(tmp_pat
     histories, 0.5 s deep, repair what it missed; with depth 100 ~200 samples per topic were
     lost); what the best-effort clock lost is counted exactly: received + stamp gaps = every
     period, and the report's drops are the gaps."""
-    env = graph_env(next_domain_id())
     bag = tmp_path / 'starved'
-    recorder = _start_recorder(bag, env, tmp_path / 'recorder.log')
-    controller, plant, plant_log = _start_twin(tmp_path, env, 3.0)
     hog = 'import time\nend = time.monotonic() + 0.3\nwhile time.monotonic() < end:\n    pass\n'
-    try:
-        assert _wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
+
+    def starve(plant_log: Path, plant: subprocess.Popen) -> None:
+        assert wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
         time.sleep(0.3)
         hogs = [subprocess.Popen([sys.executable, '-c', hog]) for _ in range(os.cpu_count() or 2)]
         for proc in hogs:
             proc.wait(timeout=60)
-        assert _wait_for_text(plant_log, 'run finished', 120.0, plant), plant_log.read_text()
-        recorder.send_signal(signal.SIGINT)
-        assert recorder.wait(timeout=60) == 0
-    finally:
-        for proc in (recorder, controller, plant):
-            stop_process(proc, timeout=5.0)
-    report = _report(tmp_path / 'recorder.log')
+
+    report = _recorded_run(tmp_path, bag, 3.0, during=starve, run_timeout=120.0,
+                           stop_timeout=60.0)
     counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
     periods = 6001
     gaps = report['stamp_gaps']
