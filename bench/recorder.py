@@ -149,8 +149,8 @@ def flood_run(tmp: Path, domain: int, count: int) -> dict:
     code = f'''
 import time, rclpy
 from sensor_msgs.msg import JointState
-from timo_msgs_py import topics
-rclpy.init()
+from timo_msgs_py import runtime, topics
+runtime.init()
 node = rclpy.create_node('flood', namespace={ns!r})
 pub = node.create_publisher(JointState, topics.DISTURBANCE, topics.CONTROL_QOS)
 deadline = time.monotonic() + 20
@@ -191,8 +191,8 @@ if hasattr(os, 'SCHED_IDLE'):
 import rclpy
 from rclpy.experimental import EventsExecutor
 from sensor_msgs.msg import JointState
-from timo_msgs_py import topics
-rclpy.init()
+from timo_msgs_py import runtime, topics
+runtime.init()
 node = rclpy.create_node(f'reader{os.getpid()}', namespace=sys.argv[1])
 node.create_subscription(JointState, topics.DISTURBANCE, lambda data: None,
                          topics.CONTROL_QOS, raw=True)
@@ -206,8 +206,8 @@ while time.monotonic() < end:
 _WRITER = r"""
 import sys, time, rclpy
 from sensor_msgs.msg import JointState
-from timo_msgs_py import convert, topics
-rclpy.init()
+from timo_msgs_py import convert, runtime, topics
+runtime.init()
 node = rclpy.create_node('writer', namespace=sys.argv[1])
 pub = node.create_publisher(JointState, topics.DISTURBANCE, topics.CONTROL_QOS)
 readers = int(sys.argv[2])

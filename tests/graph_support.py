@@ -19,7 +19,7 @@ from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue  # noqa:
 from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
 
 from timo_bringup.twin import LoopMonitor  # noqa: E402
-from timo_msgs_py import topics  # noqa: E402
+from timo_msgs_py import runtime, topics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 _DOMAINS = itertools.count(10 + (os.getpid() % 8) * 25)
@@ -130,7 +130,7 @@ def wait_for(condition, timeout: float, interval: float = 0.05) -> bool:
 
 def init_rclpy(domain_id: int) -> None:
     os.environ['ROS_DOMAIN_ID'] = str(domain_id)
-    rclpy.init()
+    runtime.init()                  # as every twin process: with the Fast DDS sizing
 
 
 def shutdown_rclpy() -> None:

@@ -72,15 +72,22 @@ def _report(log: Path) -> dict:
 
 
 def _recorded_run(tmp: Path, bag: Path, duration: float, during=None,
-                  run_timeout: float = 60.0, stop_timeout: float = 20.0) -> dict:
+                  run_timeout: float = 60.0, stop_timeout: float = 20.0,
+                  environment: dict | None = None) -> dict:
     """Record a lock-step run of ``duration`` s into ``bag`` (recorder first, then the twin);
-    ``during(plant_log, plant)`` runs while it goes.  Returns the recorder's report."""
+    ``during(plant_log, plant, recorder)`` runs while it goes; ``environment``: variables
+    to set (a value) or remove (None) for all three processes.  Returns the recorder's report."""
     env = graph_env(next_domain_id())
+    for name, value in (environment or {}).items():
+        if value is None:
+            env.pop(name, None)
+        else:
+            env[name] = value
     recorder = _start_recorder(bag, env, tmp / 'recorder.log')
     controller, plant, plant_log = _start_twin(tmp, env, duration)
     try:
         if during is not None:
-            during(plant_log, plant)
+            during(plant_log, plant, recorder)
         assert wait_for_text(plant_log, 'run finished', run_timeout, plant), \
             plant_log.read_text()
         recorder.send_signal(signal.SIGINT)
@@ -297,7 +304,7 @@ def test_a_starved_recorder_loses_nothing_reliable_and_counts_clock_gaps(tmp_pat
     bag = tmp_path / 'starved'
     hog = 'import time\nend = time.monotonic() + 0.3\nwhile time.monotonic() < end:\n    pass\n'
 
-    def starve(plant_log: Path, plant: subprocess.Popen) -> None:
+    def starve(plant_log: Path, plant: subprocess.Popen, _recorder) -> None:
         assert wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
         time.sleep(0.3)
         hogs = [subprocess.Popen([sys.executable, '-c', hog]) for _ in range(os.cpu_count() or 2)]
@@ -324,6 +331,48 @@ def test_a_starved_recorder_loses_nothing_reliable_and_counts_clock_gaps(tmp_pat
         stamps = [m.log_time_ns for m in reader.messages(topics=[f'{NS}/command'])]
     assert len(stamps) == counts['command'] and stamps == sorted(set(stamps))
     assert stamps[0] == 0 and stamps[-1] == 3_000_000_000       # the gaps are inside the run
+
+
+def _stopped_recorder_run(tmp: Path, environment: dict | None = None) -> tuple[dict, float]:
+    """A 3 s lock-step run whose recorder is stopped (SIGSTOP) for 0.4 s from 0.3 s after t = 0:
+    (the recorder's report, the longest pause between two received commands in s)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    bag = tmp / 'stopped'
+
+    def stop(plant_log: Path, plant: subprocess.Popen, recorder: subprocess.Popen) -> None:
+        assert wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
+        time.sleep(0.3)
+        recorder.send_signal(signal.SIGSTOP)
+        time.sleep(0.4)
+        recorder.send_signal(signal.SIGCONT)
+
+    report = _recorded_run(tmp, bag, 3.0, during=stop, run_timeout=120.0, stop_timeout=60.0,
+                           environment=environment)
+    with open_bag(bag) as reader:
+        received = [m.publish_time_ns for m in reader.messages(topics=[f'{NS}/command'])]
+    return report, max(b - a for a, b in zip(received, received[1:], strict=False)) * 1e-9
+
+
+@pytest.mark.ros
+def test_a_stopped_recorder_loses_no_clock_with_the_twins_fast_dds_sizing(tmp_path) -> None:
+    """timo_msgs_py.fastdds: with the twin's shared-memory segment and port queue, a recorder
+    stopped for 0.4 s (about 900 periods, 4,500 messages) finds all of them waiting, the
+    best-effort /clock included: no drop.  Negative control, Fast DDS's built-in sizing
+    (FASTDDS_BUILTIN_TRANSPORTS=DEFAULT, which the twin leaves to the user): the same stop
+    loses clock messages (its 512-descriptor port queue, 512 KiB segment)."""
+    report, pause = _stopped_recorder_run(tmp_path / 'twin')
+    assert pause > 0.3, f'the recorder was not stopped (longest pause {pause:.3f} s)'
+    counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
+    assert report['drops'] == 0, report
+    for name in ('boundary_state', 'command', 'disturbance', 'controller_state', 'clock'):
+        assert counts[name] == 6001, (name, counts[name])
+
+    # (this test process names the twin's profile for its children: not for these)
+    report, pause = _stopped_recorder_run(tmp_path / 'builtin',
+                                          {'FASTDDS_BUILTIN_TRANSPORTS': 'DEFAULT',
+                                           'FASTRTPS_DEFAULT_PROFILES_FILE': None})
+    assert pause > 0.3, f'the recorder was not stopped (longest pause {pause:.3f} s)'
+    assert report['stamp_gaps']['clock'] > 100, report
 
 
 def _thread_policies(pid: int) -> set[int]:

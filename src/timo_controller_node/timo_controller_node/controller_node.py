@@ -185,6 +185,8 @@ class ControllerNode(Node):
         cpu_affinity = runtime.declare_cpu_affinity(self)
         if runtime.apply_cpu_affinity(cpu_affinity):
             self.get_logger().info(f'on CPU {cpu_affinity}')
+        if runtime.middleware_setup:
+            self.get_logger().info(runtime.middleware_setup)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
@@ -310,7 +312,7 @@ class ControllerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``controller_node``; returns 0 on SIGINT, 1 on invalid start-up params."""
-    rclpy.init(args=args)
+    runtime.init(args)
     node = None
     try:
         node = ControllerNode()

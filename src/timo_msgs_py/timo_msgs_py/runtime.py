@@ -12,14 +12,21 @@ lock-step period is a chain of hand-offs between processes, and where the schedu
 their threads changes the loop's rate by ±20 % from one start to the next on two cores.
 :func:`apply_cpu_affinity` pins every thread of the calling process (rmw's and DDS's
 included) to the CPUs of a list in ``taskset -c`` form ('1', '0,2', '0-3').
+
+Every twin process starts ROS through :func:`init`: the Fast DDS shared-memory sizing of
+:mod:`timo_msgs_py.fastdds` first (how long a reader may stall without losses), then
+``rclpy.init``.
 """
 from __future__ import annotations
 
 import os
 from collections.abc import Callable
 
+import rclpy
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
+
+from timo_msgs_py import fastdds
 
 EXECUTORS = ('events', 'single')
 #: Name of the CPU-placement parameter of the plant, controller and recorder nodes.
@@ -116,6 +123,19 @@ def declare_cpu_affinity(node: Node) -> str:
         description=CPU_AFFINITY_DESCRIPTION, read_only=True, dynamic_typing=True)).value)
     parse_cpu_list(value)
     return value
+
+
+#: What :func:`init` did about Fast DDS (for the node's start-up log).
+middleware_setup = ''
+
+
+def init(args: list[str] | None = None, **kwargs) -> str:
+    """``rclpy.init(args, **kwargs)`` after :func:`timo_msgs_py.fastdds.configure`; returns
+    (and keeps in :data:`middleware_setup`) what was done about Fast DDS."""
+    global middleware_setup
+    middleware_setup = fastdds.configure()
+    rclpy.init(args=args, **kwargs)
+    return middleware_setup
 
 
 def make_executor(kind: str | None = None) -> Executor:

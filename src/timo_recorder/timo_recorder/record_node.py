@@ -222,7 +222,7 @@ def main(args=None) -> int:
 
     from timo_msgs_py import runtime
 
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    runtime.init(args, signal_handler_options=SignalHandlerOptions.NO)
     stop = {'requests': 0}
 
     def on_signal(signum, frame) -> None:
@@ -246,7 +246,8 @@ def main(args=None) -> int:
         if runtime.apply_cpu_affinity(recorder.cpu_affinity):
             applied += f', CPU {recorder.cpu_affinity}'
         print(f'timo_recorder: recording {len(recorder.subscriptions)} topics to '
-              f'{recorder.output} (CPU priority {applied})', flush=True)
+              f'{recorder.output} (CPU priority {applied}; {runtime.middleware_setup})',
+              flush=True)
         while not stop['requests'] and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
         drain_start = time.monotonic()

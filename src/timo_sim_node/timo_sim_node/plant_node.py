@@ -239,6 +239,8 @@ class PlantNode(Node):
             self._realtime_thread = threading.Thread(target=self._realtime_loop, daemon=True)
             self._realtime_thread.start()
         cpus = runtime.apply_cpu_affinity(self.settings.cpu_affinity)
+        if runtime.middleware_setup:
+            self.get_logger().info(runtime.middleware_setup)
         self.get_logger().info(
             ('' if not cpus else f'on CPU {self.settings.cpu_affinity}: ')
             + f'{self.settings.mode} plant: N = {self.params.segments}, Δt = '
@@ -537,7 +539,7 @@ class PlantNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
+    runtime.init(args)
     node = None
     code = 0
     try:

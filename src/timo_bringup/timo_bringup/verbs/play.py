@@ -87,7 +87,9 @@ def _run(args: argparse.Namespace) -> int:
         return 2
 
     import rclpy
-    rclpy.init()
+
+    from timo_msgs_py import runtime
+    runtime.init()
     node = rclpy.create_node(f'timo_player_{os.getpid()}', start_parameter_services=False)
     clock = 'off' if args.no_clock else ('on' if args.clock is not None else 'auto')
     try:

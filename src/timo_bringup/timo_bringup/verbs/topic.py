@@ -248,7 +248,9 @@ def _hidden(name: str) -> bool:
 
 def _node():
     import rclpy
-    rclpy.init()
+
+    from timo_msgs_py import runtime
+    runtime.init()
     return rclpy.create_node(f'_timo_topic_{os.getpid()}', start_parameter_services=False)
 
 

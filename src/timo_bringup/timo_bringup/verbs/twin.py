@@ -66,7 +66,9 @@ def _run(args: argparse.Namespace) -> int:
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix='timo_twin_'))
 
     import rclpy
-    rclpy.init()
+
+    from timo_msgs_py import runtime
+    runtime.init()
     monitor = LoopMonitor(args.namespace)
     order = ['controller', 'plant'] if args.controller_first else ['plant', 'controller']
     procs = {}

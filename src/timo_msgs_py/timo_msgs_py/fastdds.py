@@ -1,0 +1,136 @@
+"""Fast DDS transport sizing of every twin process: how long a reader may stall without losses.
+
+Fast DDS's shared-memory transport, with its built-in defaults, lets a stalled reader lose
+samples after a fraction of a second at the twin's rates, on two limits measured here
+(tests/test_fastdds.py, a best-effort /clock at 2 kHz and a reader stopped with SIGSTOP):
+
+* the writer's segment (512 KiB) holds the buffers its readers have not taken yet: about
+  500 of the twin's messages, i.e. 0.07 s of the plant's output (three messages per control
+  period at ~2,300 periods/s);
+* the reader's port queue (512 descriptors) holds what every writer sent it: about 0.05 s of
+  the recorder's input (five messages per period).
+
+A reliable topic gets what overflowed repaired later from the writer's history, a best-effort
+one (``/clock``) loses it for good: the SCHED_IDLE recorder lost 406 clock messages in one of
+six lock-step runs of bench/recorder.py with these defaults.  :func:`configure` gives every
+twin process a segment of :data:`SHM_SEGMENT_BYTES` and a port queue of
+:data:`SHM_PORT_QUEUE_CAPACITY` (about 1.5 s of either at full lock-step rate) and keeps the
+rest of Fast DDS's defaults: shared memory and UDPv4 on every interface.  Pages of the segment
+are only used as they are written (``/dev/shm`` is tmpfs).
+
+A port is a file ``/dev/shm/fastrtps_port<N>``; one left behind by a killed Fast DDS process
+keeps the capacity it was made with when a later process opens port N again (seen here: a
+twin recorder on a stale 512-deep port lost 590 clocks in the 0.4 s stop of the test).  With
+no DDS process running, ``rm /dev/shm/fastrtps_*`` (or Fast DDS's ``fastdds shm clean``)
+removes them; processes that exit normally leave nothing.
+
+The profile is a default participant profile in an XML file handed to Fast DDS through
+``FASTRTPS_DEFAULT_PROFILES_FILE`` (the name Fast DDS 2.x, ROS 2 Jazzy's, reads), before
+``rclpy.init``.  A user's own Fast DDS configuration wins: nothing is changed when
+``FASTRTPS_DEFAULT_PROFILES_FILE``, ``FASTDDS_DEFAULT_PROFILES_FILE`` or
+``FASTDDS_BUILTIN_TRANSPORTS`` is set, when a ``DEFAULT_FASTRTPS_PROFILES.xml`` is in the working
+directory, or when ``RMW_IMPLEMENTATION`` names another middleware.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from collections.abc import MutableMapping
+from pathlib import Path
+
+#: Bytes of each twin participant's shared-memory segment (Fast DDS default: 512 KiB).
+SHM_SEGMENT_BYTES = 8 * 1024 * 1024
+#: Descriptors in each twin participant's shared-memory port queue (Fast DDS default: 512).
+SHM_PORT_QUEUE_CAPACITY = 16384
+#: Environment variables that mean the user configured Fast DDS: then it is left alone.
+USER_SETTINGS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE',
+                 'FASTDDS_BUILTIN_TRANSPORTS')
+#: The file Fast DDS loads from the working directory when no profiles file is named.
+WORKING_DIRECTORY_PROFILES = 'DEFAULT_FASTRTPS_PROFILES.xml'
+FASTRTPS_RMW = 'rmw_fastrtps_cpp'
+
+
+def profiles_xml(segment_bytes: int = SHM_SEGMENT_BYTES,
+                 port_queue_capacity: int = SHM_PORT_QUEUE_CAPACITY) -> str:
+    """The Fast DDS XML: a default participant profile with a shared-memory transport of
+    ``segment_bytes`` and ``port_queue_capacity`` and a default UDPv4 transport."""
+    if segment_bytes < 65536:
+        raise ValueError(f'segment_bytes = {segment_bytes} must be at least 65536')
+    if port_queue_capacity < 1:
+        raise ValueError(f'port_queue_capacity = {port_queue_capacity} must be at least 1')
+    return f'''<?xml version="1.0" encoding="UTF-8"?>
+<!-- Written by timo_msgs_py.fastdds: the twin's shared-memory sizing (see its docstring). -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>timo_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>{segment_bytes}</segment_size>
+      <port_queue_capacity>{port_queue_capacity}</port_queue_capacity>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>timo_udpv4</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="timo_participant" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>timo_shm</transport_id>
+        <transport_id>timo_udpv4</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+'''
+
+
+def user_configuration(environ: MutableMapping[str, str] | None = None,
+                       cwd: Path | None = None) -> str | None:
+    """Why the twin's profile would not be applied (the user's own setting), or None.  A
+    profiles file named by a parent twin process (``timo twin`` starting its nodes) is the
+    twin's own, not the user's."""
+    environ = os.environ if environ is None else environ
+    if environ.get('FASTRTPS_DEFAULT_PROFILES_FILE') == str(profiles_path()):
+        return None
+    rmw = environ.get('RMW_IMPLEMENTATION', '')
+    if rmw and rmw != FASTRTPS_RMW:
+        return f'RMW_IMPLEMENTATION={rmw}'
+    for name in USER_SETTINGS:
+        if name in environ:
+            return f'{name} is set'
+    if ((cwd or Path.cwd()) / WORKING_DIRECTORY_PROFILES).exists():
+        return f'{WORKING_DIRECTORY_PROFILES} in the working directory'
+    return None
+
+
+def profiles_path(directory: Path | None = None) -> Path:
+    """Where :func:`profiles_file` keeps the XML: a name made from its content."""
+    digest = hashlib.sha256(profiles_xml().encode()).hexdigest()[:12]
+    return Path(directory or tempfile.gettempdir()) / f'timo_fastdds_{digest}.xml'
+
+
+def profiles_file(directory: Path | None = None) -> Path:
+    """The XML of :func:`profiles_xml` in the file of :func:`profiles_path` (written once,
+    atomically, so that processes starting together never read half a file)."""
+    text = profiles_xml()
+    path = profiles_path(directory)
+    if not path.exists() or path.read_text() != text:
+        partial = path.with_suffix(f'.{os.getpid()}.partial')
+        partial.write_text(text)
+        partial.replace(path)
+    return path
+
+
+def configure(environ: MutableMapping[str, str] | None = None) -> str:
+    """Point Fast DDS at the twin's profile unless the user configured it; call before
+    ``rclpy.init``.  Returns what was done, for the node's log."""
+    environ = os.environ if environ is None else environ
+    reason = user_configuration(environ)
+    if reason is not None:
+        return f'Fast DDS profile left to the user ({reason})'
+    environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(profiles_file())
+    return (f'Fast DDS shared memory: segment {SHM_SEGMENT_BYTES // 1024 // 1024} MiB, '
+            f'port queue {SHM_PORT_QUEUE_CAPACITY}')
