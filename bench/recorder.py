@@ -17,6 +17,9 @@ Sections (each in a DDS domain and a namespace of its own, real processes):
    reliable twin topic; the recorder's receive rate (first to last receive wall time in the bag)
    and how many arrived.
 
+Every process of the bench (nodes, recorder, the publish-cost and flood scripts) starts ROS
+through ``timo_msgs_py.runtime.init``, i.e. with the twin's Fast DDS shared-memory sizing.
+
 Two processes in lock-step on two cores run at a rate that varies by ±20 % from one start to
 the next (where the scheduler puts their threads), so the figures are medians over the
 repeats.  Ends with ``RESULT record_msgs_per_s=<x> loop_slowdown=<ratio>
