@@ -296,18 +296,21 @@ def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) 
 
 @pytest.mark.ros
 def test_a_starved_recorder_loses_nothing_reliable_and_counts_clock_gaps(tmp_path) -> None:
-    """CPU hogs at normal priority (one per CPU, 0.3 s) starve the SCHED_IDLE recorder in the
-    middle of a 3 s run.  The reliable topics are complete (the writers' CONTROL_QOS
+    """CPU hogs at normal priority (two per CPU, 0.4 s) starve the SCHED_IDLE recorder in the
+    middle of a 3 s run (one per CPU for 0.3 s was not always enough since the recorder's
+    shared-memory port holds 16384 messages: a few short slices of CPU let it keep up, longest
+    pause 0.03 s once).  The reliable topics are complete (the writers' CONTROL_QOS
     histories, 0.5 s deep, repair what it missed; with depth 100 ~200 samples per topic were
     lost); what the best-effort clock lost is counted exactly: received + stamp gaps = every
     period, and the report's drops are the gaps."""
     bag = tmp_path / 'starved'
-    hog = 'import time\nend = time.monotonic() + 0.3\nwhile time.monotonic() < end:\n    pass\n'
+    hog = 'import time\nend = time.monotonic() + 0.4\nwhile time.monotonic() < end:\n    pass\n'
 
     def starve(plant_log: Path, plant: subprocess.Popen, _recorder) -> None:
         assert wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
         time.sleep(0.3)
-        hogs = [subprocess.Popen([sys.executable, '-c', hog]) for _ in range(os.cpu_count() or 2)]
+        hogs = [subprocess.Popen([sys.executable, '-c', hog])
+                for _ in range(2 * (os.cpu_count() or 2))]
         for proc in hogs:
             proc.wait(timeout=60)
 
