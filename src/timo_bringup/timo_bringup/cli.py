@@ -40,6 +40,7 @@ VERBS: list[str] = [
     'timo_bringup.verbs.report:add_report_parser',
     'timo_bringup.verbs.play:add_play_parser',
     'timo_bringup.verbs.topic:add_topic_parser',
+    'timo_bringup.verbs.shm:add_shm_parser',
     'timo_bringup.verbs.demo:add_demo_parser',
     'timo_bringup.cli:add_info_parser',
 ]

@@ -18,11 +18,17 @@ twin process a segment of :data:`SHM_SEGMENT_BYTES` and a port queue of
 rest of Fast DDS's defaults: shared memory and UDPv4 on every interface.  Pages of the segment
 are only used as they are written (``/dev/shm`` is tmpfs).
 
-A port is a file ``/dev/shm/fastrtps_port<N>``; one left behind by a killed Fast DDS process
-keeps the capacity it was made with when a later process opens port N again (seen here: a
-twin recorder on a stale 512-deep port lost 590 clocks in the 0.4 s stop of the test).  With
-no DDS process running, ``rm /dev/shm/fastrtps_*`` (or Fast DDS's ``fastdds shm clean``)
-removes them; processes that exit normally leave nothing.
+Files a killed process leaves behind.  Segments and ports are files in ``/dev/shm``
+(``fastrtps_<16 hex>``, ``fastrtps_port<N>``), each with a lock file (``_el``/``_sl``) that
+its owner holds locked while it lives.  A process that exits normally removes them; a killed
+one leaves them: a segment of ours then keeps its 9 MB of RAM (tmpfs) until reboot, and a
+stale port keeps the capacity it was made with when a later process opens port N again (seen
+here: a recorder on a stale 512-deep port lost 590 clocks in the 0.4 s stop of the test).
+:func:`zombie_files` finds them the way Fast DDS's own ``fastdds shm clean`` does (a lock file
+nobody holds), :func:`remove_zombies` deletes them (``timo shm clean``; ``timo demo`` and the
+test suite run it), and :func:`configure` mentions them in the node's start-up log.  Lock
+files younger than :data:`ZOMBIE_MIN_AGE_S` are left alone: a process starting at the same
+moment may have made its lock file and not locked it yet.
 
 The profile is a default participant profile in an XML file handed to Fast DDS through
 ``FASTRTPS_DEFAULT_PROFILES_FILE`` (the name Fast DDS 2.x, ROS 2 Jazzy's, reads), before
@@ -33,9 +39,12 @@ directory, or when ``RMW_IMPLEMENTATION`` names another middleware.
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
+import re
 import tempfile
+import time
 from collections.abc import MutableMapping
 from pathlib import Path
 
@@ -49,6 +58,13 @@ USER_SETTINGS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FIL
 #: The file Fast DDS loads from the working directory when no profiles file is named.
 WORKING_DIRECTORY_PROFILES = 'DEFAULT_FASTRTPS_PROFILES.xml'
 FASTRTPS_RMW = 'rmw_fastrtps_cpp'
+#: Where Fast DDS keeps its shared-memory files on Linux.
+SHM_DIRECTORY = Path('/dev/shm')
+#: A lock file younger than this (s) may belong to a process still starting: never a zombie.
+ZOMBIE_MIN_AGE_S = 10.0
+_SEGMENT_LOCK = re.compile(r'^fastrtps_[0-9a-z]{16}_(el|sl)$')
+_PORT_LOCK = re.compile(r'^fastrtps_port\d{1,5}_(el|sl)$')
+_PORT = re.compile(r'^fastrtps_port\d{1,5}$')
 
 
 def profiles_xml(segment_bytes: int = SHM_SEGMENT_BYTES,
@@ -124,13 +140,90 @@ def profiles_file(directory: Path | None = None) -> Path:
     return path
 
 
+def _held(lock_file: Path) -> bool:
+    """Whether a live process holds ``lock_file`` locked (an exclusive try-lock fails)."""
+    try:
+        with open(lock_file, 'ab') as stream:
+            fcntl.flock(stream, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(stream, fcntl.LOCK_UN)
+    except OSError:
+        return True
+    return False
+
+
+def zombie_files(directory: Path = SHM_DIRECTORY,
+                 min_age_s: float = ZOMBIE_MIN_AGE_S) -> list[Path]:
+    """Fast DDS shared-memory files in ``directory`` whose owner is gone: for each lock file
+    older than ``min_age_s`` that nobody holds, the lock file, its segment or port file and
+    (ports) the port's ``sem.<port>_mutex``; and a port file older than ``min_age_s`` with no
+    lock file at all (no listener: a live one keeps its lock file; ``fastdds shm clean``
+    leaves these, and they are what a later process reuses at the old capacity).  Only files
+    that exist are listed."""
+    try:
+        names = sorted(os.listdir(directory))
+    except FileNotFoundError:
+        return []
+    now = time.time()
+    zombies: list[Path] = []
+    present = set(names)
+    for name in names:
+        if _PORT.match(name) and not {f'{name}_el', f'{name}_sl'} & present:
+            path = Path(directory) / name
+            try:
+                if now - path.stat().st_mtime >= min_age_s:
+                    mutex = path.with_name(f'sem.{name}_mutex')
+                    zombies += [path] + ([mutex] if mutex.exists() else [])
+            except FileNotFoundError:
+                pass
+            continue
+        port = _PORT_LOCK.match(name)
+        if not (port or _SEGMENT_LOCK.match(name)):
+            continue
+        lock = Path(directory) / name
+        try:
+            age = now - lock.stat().st_mtime
+        except FileNotFoundError:
+            continue
+        if age < min_age_s or _held(lock):
+            continue
+        owned = [lock, lock.with_name(name[:-3])]
+        if port:
+            owned.append(lock.with_name(f'sem.{name[:-3]}_mutex'))
+        zombies += [path for path in owned if path.exists()]
+    return zombies
+
+
+def remove_zombies(directory: Path = SHM_DIRECTORY,
+                   min_age_s: float = ZOMBIE_MIN_AGE_S) -> tuple[int, int]:
+    """Delete :func:`zombie_files`; returns (files removed, bytes they held)."""
+    removed = held = 0
+    for path in zombie_files(directory, min_age_s):
+        try:
+            size = path.stat().st_blocks * 512
+            path.unlink()
+        except FileNotFoundError:
+            continue
+        removed += 1
+        held += size
+    return removed, held
+
+
+def _zombie_note() -> str:
+    zombies = zombie_files()
+    if not zombies:
+        return ''
+    size = sum(path.stat().st_blocks * 512 for path in zombies if path.exists())
+    return (f'; {len(zombies)} Fast DDS shared-memory files of killed processes in '
+            f'{SHM_DIRECTORY} ({size / 1e6:.0f} MB): timo shm clean removes them')
+
+
 def configure(environ: MutableMapping[str, str] | None = None) -> str:
     """Point Fast DDS at the twin's profile unless the user configured it; call before
     ``rclpy.init``.  Returns what was done, for the node's log."""
     environ = os.environ if environ is None else environ
     reason = user_configuration(environ)
     if reason is not None:
-        return f'Fast DDS profile left to the user ({reason})'
+        return f'Fast DDS profile left to the user ({reason})' + _zombie_note()
     environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(profiles_file())
     return (f'Fast DDS shared memory: segment {SHM_SEGMENT_BYTES // 1024 // 1024} MiB, '
-            f'port queue {SHM_PORT_QUEUE_CAPACITY}')
+            f'port queue {SHM_PORT_QUEUE_CAPACITY}' + _zombie_note())

@@ -98,6 +98,11 @@ def _run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, TypeError) as error:
         print(f'timo demo: {error}', file=sys.stderr)
         return 2
+    from timo_msgs_py import fastdds
+    removed, held = fastdds.remove_zombies()
+    if removed:
+        print(f'timo demo: removed {removed} Fast DDS shared-memory files of killed processes '
+              f'({held / 1e6:.0f} MB) from {fastdds.SHM_DIRECTORY}', file=sys.stderr)
     path = Path(args.scenario) if args.scenario else PAPER_SCENARIO
     out = Path(args.out)
     # a domain of its own (the run must not mix with another twin), unless one is given
