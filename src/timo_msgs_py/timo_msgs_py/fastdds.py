@@ -1,8 +1,10 @@
 """Fast DDS transport sizing of every twin process: how long a reader may stall without losses.
 
 Fast DDS's shared-memory transport, with its built-in defaults, lets a stalled reader lose
-samples after a fraction of a second at the twin's rates, on two limits measured here
-(tests/test_fastdds.py, a best-effort /clock at 2 kHz and a reader stopped with SIGSTOP):
+samples after a fraction of a second at the twin's rates, on two limits (found with a
+throw-away script: a best-effort clock at 2 kHz, its reader stopped with SIGSTOP for 0.6 s,
+kept ~510 of 1,200 with either limit at its default and all 1,200 with both raised;
+tests/test_recorder.py shows the same on the twin, with a negative control):
 
 * the writer's segment (512 KiB) holds the buffers its readers have not taken yet: about
   500 of the twin's messages, i.e. 0.07 s of the plant's output (three messages per control
@@ -15,8 +17,9 @@ one (``/clock``) loses it for good: the SCHED_IDLE recorder lost 406 clock messa
 six lock-step runs of bench/recorder.py with these defaults.  :func:`configure` gives every
 twin process a segment of :data:`SHM_SEGMENT_BYTES` and a port queue of
 :data:`SHM_PORT_QUEUE_CAPACITY` (about 1.5 s of either at full lock-step rate) and keeps the
-rest of Fast DDS's defaults: shared memory and UDPv4 on every interface.  Pages of the segment
-are only used as they are written (``/dev/shm`` is tmpfs).
+rest of Fast DDS's defaults: shared memory and UDPv4 on every interface.  The price: each twin
+process holds 9 MB of ``/dev/shm`` (tmpfs, i.e. RAM; Fast DDS writes the whole segment)
+instead of 0.6 MB while it runs.
 
 Files a killed process leaves behind.  Segments and ports are files in ``/dev/shm``
 (``fastrtps_<16 hex>``, ``fastrtps_port<N>``), each with a lock file (``_el``/``_sl``) that
