@@ -2,10 +2,12 @@
 
 Sections (each in a DDS domain and a namespace of its own, real processes):
 
-1. lock-step loop, full rate, five set-ups run in turn ``--repeats`` times (interleaved, so a
+1. lock-step loop, full rate, six set-ups run in turn ``--repeats`` times (interleaved, so a
    burst of outside load hits all of them): plant + controller alone (start_subscribers 1);
    with the recorder at its default CPU priority ``idle`` (SCHED_IDLE), started first
-   (start_subscribers 2); with the recorder at ``cpu_priority:=normal``; and, in the pinned
+   (start_subscribers 2); the same recording only boundary_state and command
+   (``topics``: then it is the only reader of no topic); with the recorder at
+   ``cpu_priority:=normal``; and, in the pinned
    layout (:data:`PINNED`, ``cpu_affinity`` of each process), the loop alone and with the
    idle recorder.  The loop's cycles/s from the plant's log stamps ("starting the run" → "run
    finished"), the recorder's messages/s and MB/s (payload bytes over the run's wall time),
@@ -23,7 +25,8 @@ through ``timo_msgs_py.runtime.init``, i.e. with the twin's Fast DDS shared-memo
 Two processes in lock-step on two cores run at a rate that varies by ±20 % from one start to
 the next (where the scheduler puts their threads), so the figures are medians over the
 repeats.  Ends with ``RESULT record_msgs_per_s=<x> loop_slowdown=<ratio>
-loop_slowdown_pinned=<ratio> loop_slowdown_normal=<ratio>``: record_msgs_per_s is the median
+loop_slowdown_pinned=<ratio> loop_slowdown_normal=<ratio> loop_slowdown_loop_topics=<ratio>``:
+record_msgs_per_s is the median
 rate of the default recorder at full lock-step rate, loop_slowdown = median cycles/s without /
 median with the default recorder, loop_slowdown_pinned the same in the pinned layout (both
 runs pinned), loop_slowdown_normal for cpu_priority normal.  Targets: no drops at full rate,
@@ -54,6 +57,9 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 from timo_bringup.scenario import PAPER_SCENARIO  # noqa: E402
 from timo_bringup.twin import start_node, stop_process  # noqa: E402
 
+#: The recorder's ``topics`` in the set-up that records only what the loop's own nodes read
+#: (it then adds a second reader to two topics and is the only reader of none).
+LOOP_TOPICS = 'boundary_state,command'
 STAMP = re.compile(r'\[(\d+\.\d+)\]')
 _CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else [0]
 #: The pinned layout: plant and controller on CPUs of their own, the (SCHED_IDLE) recorder on
@@ -80,11 +86,13 @@ def _wait(path: Path, text: str, timeout: float) -> str | None:
 
 
 def _recorder(bag: Path, env, log: Path, ns: str, priority: str = 'idle',
-              cpus: str = '') -> subprocess.Popen:
+              cpus: str = '', topics: str = '') -> subprocess.Popen:
     exe = shutil.which('recorder') or str(Path(sys.executable).parent / 'recorder')
     extra = os.environ.get('BENCH_RECORDER_PARAMS', '').split() + [f'cpu_priority:={priority}']
     if cpus:
         extra.append(f'cpu_affinity:={cpus}')
+    if topics:
+        extra.append(f'topics:={topics}')
     proc = subprocess.Popen([exe, '--ros-args', '-r', f'__ns:={ns}', '-p', f'output:={bag}']
                             + [a for p in extra for a in ('-p', p)],
                             stdout=open(log, 'w'), stderr=subprocess.STDOUT, env=env)
@@ -101,9 +109,10 @@ def _report(log: Path) -> dict:
 
 
 def loop_run(tmp: Path, domain: int, duration: float, record: str | None,
-             pinned: bool = False) -> dict:
+             pinned: bool = False, topics: str = '') -> dict:
     """One lock-step run; ``record``: None (no recorder) or the recorder's cpu_priority;
-    ``pinned``: the layout of :data:`PINNED` (cpu_affinity of each process)."""
+    ``pinned``: the layout of :data:`PINNED` (cpu_affinity of each process); ``topics``: the
+    recorder's ``topics`` parameter ('': all)."""
     env, ns = _env(domain), f'/bench{domain}'
     tmp.mkdir(parents=True, exist_ok=True)
     layout = PINNED if pinned else {}
@@ -112,9 +121,9 @@ def loop_run(tmp: Path, domain: int, duration: float, record: str | None,
     try:
         if record:
             rec = _recorder(tmp / 'bag', env, tmp / 'recorder.log', ns, record,
-                            layout.get('recorder', ''))
+                            layout.get('recorder', ''), topics)
         subs = 2 if record else 1
-        wait = {'start_subscribers': subs, 'start_listeners': 1 if record else 0}
+        wait = {'start_subscribers': subs, 'start_listeners': 1 if record and not topics else 0}
         ctl, _ = start_node('controller', PAPER_SCENARIO, ns, wait
                             | ({'cpu_affinity': layout['controller']} if layout else {}),
                             env=env, log_dir=tmp)
@@ -192,6 +201,7 @@ import os, sys, time
 if hasattr(os, 'SCHED_IDLE'):
     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))       # as the recorder
 import rclpy
+from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from sensor_msgs.msg import JointState
 from timo_msgs_py import runtime, topics
@@ -203,8 +213,11 @@ executor = EventsExecutor()
 executor.add_node(node)
 print('ready', flush=True)
 end = time.monotonic() + float(sys.argv[2])
-while time.monotonic() < end:
-    executor.spin_once(timeout_sec=0.1)
+try:
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.1)
+except (KeyboardInterrupt, ExternalShutdownException):      # the bench's SIGINT: stop
+    pass
 """
 _WRITER = r"""
 import sys, time, rclpy
@@ -245,9 +258,13 @@ def publish_cost(domain: int, readers: int) -> float:
                              capture_output=True, text=True, timeout=120)
         return float(out.stdout.split()[0])
     finally:
-        for proc in procs:
-            proc.kill()
-            proc.wait()
+        for proc in procs:                  # SIGINT: a normal exit, no files left in /dev/shm
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
 def main() -> int:
@@ -258,23 +275,27 @@ def main() -> int:
     parser.add_argument('--domain', type=int, default=60 + os.getpid() % 5)
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='timo_bench_recorder_'))
+    setups = {'without': (None, False, ''), 'idle': ('idle', False, ''),
+              'loop-topics': ('idle', False, LOOP_TOPICS),
+              'normal': ('normal', False, ''),
+              'pinned': (None, True, ''), 'pinned+idle': ('idle', True, '')}
     print(f'recorder benchmark: lock-step {args.duration} s simulated '
-          f'({round(args.duration / 5e-4)} periods) x {args.repeats} x 5 set-ups, flood '
-          f'{args.flood}; cpus {os.cpu_count()}', flush=True)
-    setups = {'without': (None, False), 'idle': ('idle', False), 'normal': ('normal', False),
-              'pinned': (None, True), 'pinned+idle': ('idle', True)}
+          f'({round(args.duration / 5e-4)} periods) x {args.repeats} x {len(setups)} set-ups, '
+          f'flood {args.flood}; cpus {os.cpu_count()}', flush=True)
     runs: dict[str, list[dict]] = {name: [] for name in setups}
     for k in range(args.repeats):
         line = [f'  run {k}:']
-        for name, (priority, pinned) in setups.items():
-            result = loop_run(tmp / f'{name}{k}', args.domain, args.duration, priority, pinned)
+        for name, (priority, pinned, topics) in setups.items():
+            result = loop_run(tmp / f'{name}{k}', args.domain, args.duration, priority, pinned,
+                              topics)
             runs[name].append(result)
             line.append(f'{name} {result["cycles_per_s"]:5.0f}')
             if priority:
                 line[-1] += f' (drops {result["drops"]})'
         print(' | '.join(line), flush=True)
     median = {name: statistics.median(r['cycles_per_s'] for r in rs) for name, rs in runs.items()}
-    reference = {'idle': 'without', 'normal': 'without', 'pinned+idle': 'pinned'}
+    reference = {'idle': 'without', 'loop-topics': 'without', 'normal': 'without',
+                 'pinned+idle': 'pinned'}
     for name, rs in runs.items():
         values = [r['cycles_per_s'] for r in rs]
         base = reference.get(name)
@@ -285,14 +306,17 @@ def main() -> int:
     slowdown = median['without'] / median['idle']
     slowdown_normal = median['without'] / median['normal']
     slowdown_pinned = median['pinned'] / median['pinned+idle']
-    drops = sum(r['drops'] for name in ('idle', 'normal', 'pinned+idle') for r in runs[name])
+    slowdown_loop_topics = median['without'] / median['loop-topics']
+    drops = sum(r['drops'] for name in ('idle', 'loop-topics', 'normal', 'pinned+idle')
+                for r in runs[name])
     rate = statistics.median(r['msgs_per_s'] for r in runs['idle'])
     mb = statistics.median(r['mb_per_s'] for r in runs['idle'])
     print(f'recorder (idle) at full rate: {rate:.0f} msg/s, {mb:.2f} MB/s, '
           f'{runs["idle"][0]["messages"]} messages per run; pinned layout {PINNED}')
     print(f'CHECK loop slowdown with the recorder {slowdown:.3f} <= 1.10: '
           f'{"PASS" if slowdown <= 1.10 else "MISS"} (pinned layout: {slowdown_pinned:.3f}; '
-          f'cpu_priority normal: {slowdown_normal:.3f})')
+          f'cpu_priority normal: {slowdown_normal:.3f}; recording only {LOOP_TOPICS}: '
+          f'{slowdown_loop_topics:.3f})')
     print(f'CHECK drops at full rate {drops} == 0: {"PASS" if drops == 0 else "MISS"}')
     print(f'topic mix of one recorded run: {runs["idle"][0]["counts"]}')
     costs: dict[int, list[float]] = {0: [], 1: [], 2: []}
@@ -313,8 +337,11 @@ def main() -> int:
           f'recorded {flood["received"]} at {flood["msgs_per_s"]:.0f} msg/s '
           f'({flood["mb_per_s"]:.2f} MB/s), lost events {flood["lost_events"]}')
     shutil.rmtree(tmp, ignore_errors=True)
+    from timo_msgs_py import fastdds
+    fastdds.remove_zombies(min_age_s=2.0)     # of processes stopped the hard way
     print(f'RESULT record_msgs_per_s={rate:.0f} loop_slowdown={slowdown:.3f} '
-          f'loop_slowdown_pinned={slowdown_pinned:.3f} loop_slowdown_normal={slowdown_normal:.3f}')
+          f'loop_slowdown_pinned={slowdown_pinned:.3f} loop_slowdown_normal={slowdown_normal:.3f} '
+          f'loop_slowdown_loop_topics={slowdown_loop_topics:.3f}')
     return 0
 
 

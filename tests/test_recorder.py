@@ -52,10 +52,10 @@ def _start_recorder(output: Path, env, log: Path, **params) -> subprocess.Popen:
     return proc
 
 
-def _start_twin(tmp: Path, env, duration: float):
+def _start_twin(tmp: Path, env, duration: float, listeners: int = 1):
     # start_listeners: t = 0 waits until the recorder is matched on every topic (the clock's
     # reader included), as `timo demo` does; otherwise the first samples may go unrecorded.
-    wait = {'start_subscribers': 2, 'start_listeners': 1}
+    wait = {'start_subscribers': 2, 'start_listeners': listeners}
     controller, _ = start_node('controller', PAPER_SCENARIO, NS, wait,
                                env=env, log_dir=tmp)
     plant, plant_log = start_node('plant', PAPER_SCENARIO, NS,
@@ -73,18 +73,22 @@ def _report(log: Path) -> dict:
 
 def _recorded_run(tmp: Path, bag: Path, duration: float, during=None,
                   run_timeout: float = 60.0, stop_timeout: float = 20.0,
-                  environment: dict | None = None) -> dict:
+                  environment: dict | None = None, recorder_params: dict | None = None) -> dict:
     """Record a lock-step run of ``duration`` s into ``bag`` (recorder first, then the twin);
     ``during(plant_log, plant, recorder)`` runs while it goes; ``environment``: variables
-    to set (a value) or remove (None) for all three processes.  Returns the recorder's report."""
+    to set (a value) or remove (None) for all three processes.  ``recorder_params``: more recorder
+    parameters.  Returns the recorder's report."""
     env = graph_env(next_domain_id())
     for name, value in (environment or {}).items():
         if value is None:
             env.pop(name, None)
         else:
             env[name] = value
-    recorder = _start_recorder(bag, env, tmp / 'recorder.log')
-    controller, plant, plant_log = _start_twin(tmp, env, duration)
+    recorder = _start_recorder(bag, env, tmp / 'recorder.log', **(recorder_params or {}))
+    # a recorder of only some topics does not listen to all the telemetry: t = 0 waits for
+    # its boundary_state reader only
+    listeners = 0 if (recorder_params or {}).get('topics') else 1
+    controller, plant, plant_log = _start_twin(tmp, env, duration, listeners)
     try:
         if during is not None:
             during(plant_log, plant, recorder)
@@ -415,6 +419,32 @@ def test_cpu_priority_idle_by_default_normal_on_request_bad_value_named(tmp_path
     assert not (tmp_path / 'bad').exists()
 
 
+@pytest.mark.ros
+def test_topics_parameter_records_only_the_named_topics(tmp_path) -> None:
+    """``topics:='boundary_state, /command'`` (as ``ros2 bag record /a /b``): the bag and its
+    metadata hold those two, complete; an unknown name is refused, naming the twin topics."""
+    bag = tmp_path / 'two'
+    report = _recorded_run(tmp_path, bag, DURATION,
+                           recorder_params={'topics': "'boundary_state, /command'"})
+    assert report['drops'] == 0
+    assert report['counts'] == {f'{NS}/boundary_state': PERIODS + 1,
+                                f'{NS}/command': PERIODS + 1}
+    assert set(report['stamp_gaps']) == {'boundary_state', 'command'}
+    metadata = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert sorted(t['topic_metadata']['name'] for t in metadata['topics_with_message_count']) \
+        == [f'{NS}/boundary_state', f'{NS}/command']
+    with open_bag(bag) as reader:
+        assert sorted(reader.summary().topics) == [f'{NS}/boundary_state', f'{NS}/command']
+    bad = subprocess.run([_exe('recorder'), '--ros-args', '-r', f'__ns:={NS}', '-p',
+                          f'output:={tmp_path / "bad"}', '-p', 'topics:=command tip'],
+                         env=graph_env(next_domain_id()), capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2
+    assert "topics = ['tip'] not known: the twin topics are boundary_state, command" \
+        in bad.stderr
+    assert not (tmp_path / 'bad').exists()
+
+
 # --- the ROS-free parts -----------------------------------------------------------------------
 
 def test_message_definition_parses_with_mcap_ros2_and_decodes_our_bytes(tmp_path) -> None:
@@ -459,3 +489,15 @@ def test_qos_text_and_gaps() -> None:
 
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+
+
+def test_topic_selection_reads_strings_and_lists() -> None:
+    from timo_recorder.record_node import topic_selection
+    assert topic_selection('') == tuple(topics.TOPICS)
+    assert topic_selection('clock, /boundary_state command') == ('clock', 'boundary_state',
+                                                                 'command')
+    assert topic_selection(['energy', 'energy clock']) == ('energy', 'clock')
+    with pytest.raises(ValueError, match=r"topics = \['tip'\] not known"):
+        topic_selection('tip')
+    with pytest.raises(ValueError, match='must be a string or a list of strings'):
+        topic_selection(3)

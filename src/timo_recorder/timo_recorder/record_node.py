@@ -2,15 +2,15 @@
 
 Run::
 
-    recorder --ros-args -p output:=bags/run1 [-r __ns:=/arm2]
-    timo record --output bags/run1 [--namespace /arm2] [--domain 61]
+    recorder --ros-args -p output:=bags/run1 [-r __ns:=/arm2] [-p topics:='boundary_state command']
+    timo record --output bags/run1 [--namespace /arm2] [--domain 61] [--topics boundary_state ...]
 
-It subscribes to every topic of :data:`timo_msgs_py.topics.TOPICS` (relative names, so a
-namespace moves the recorder with its twin) with ``raw=True``: the serialized CDR bytes go to
-the file as they came, nothing is decoded on the hot path but the stamp (8 bytes at a fixed
-offset, :func:`timo_recorder.bag_writer.cdr_stamp_ns`).  Each reader has the topic's
-reliability and durability and a history of ``depth`` (100000) samples, so DDS keeps
-delivering while Python writes.
+It subscribes to every topic of :data:`timo_msgs_py.topics.TOPICS`, or those of the
+parameter ``topics`` (relative names, so a namespace moves the recorder with its twin), with
+``raw=True``: the serialized CDR bytes go to the file as they came, nothing is decoded on the
+hot path but the stamp (8 bytes at a fixed offset, :func:`timo_recorder.bag_writer.cdr_stamp_ns`).
+Each reader has the topic's reliability and durability and a history of ``depth`` (100000)
+samples, so DDS keeps delivering while Python writes.
 
 Time stamps: ``log_time`` = the message's simulation-time stamp (``header.stamp``, or
 ``clock`` for rosgraph_msgs/Clock), so a bag's start is t = 0 of the run and its duration the
@@ -88,6 +88,7 @@ class Recorder:
 
     def __init__(self, context=None, namespace: str | None = None,
                  parameter_overrides=None) -> None:
+        from rcl_interfaces.msg import ParameterDescriptor
         from rclpy.node import Node
         from rclpy.qos import HistoryPolicy, QoSProfile
 
@@ -108,6 +109,10 @@ class Recorder:
         self.cpu_priority = cpu_priority.check(
             str(node.declare_parameter('cpu_priority', 'idle').value))
         self.cpu_affinity = runtime.declare_cpu_affinity(node)
+        selected = topic_selection(node.declare_parameter('topics', '', ParameterDescriptor(
+            description="the twin topics to record, relative names ('boundary_state command' "
+            "or a string array; '': all of them, as ros2 bag record -a)", read_only=True,
+            dynamic_typing=True)).value)
         # rmw message-lost events: off by default under the EventsExecutor, because with it
         # this rclpy hangs the process at the first lost event (seen here in a 20000-message
         # flood); on with TIMO_EXECUTOR=single.  Stamp gaps are counted either way.
@@ -128,6 +133,8 @@ class Recorder:
         except ImportError:                                   # older rclpy
             from rclpy.qos_event import SubscriptionEventCallbacks
         for relative, (type_name, topic_qos) in topics.TOPICS.items():
+            if relative not in selected:
+                continue
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                              reliability=topic_qos.reliability,
                              durability=topic_qos.durability)
@@ -213,6 +220,24 @@ def print_report(report: dict, stream=sys.stdout) -> None:
     print(f"timo_recorder: drops: {report['drops']} (message-lost events "
           f"{report['lost_events']}, stamp gaps {report['stamp_gaps']})", file=stream)
     print('RECORDER_REPORT ' + json.dumps(report, sort_keys=True), file=stream, flush=True)
+
+
+def topic_selection(value: object) -> tuple[str, ...]:
+    """The relative names of the ``topics`` parameter: a string of names separated by commas
+    or spaces, or a list of them; a leading '/' is dropped; empty: every twin topic."""
+    from timo_msgs_py import topics
+    if isinstance(value, str):
+        names = value.replace(',', ' ').split()
+    elif isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value):
+        names = [n for v in value for n in v.replace(',', ' ').split()]
+    else:
+        raise ValueError(f'topics = {value!r} must be a string or a list of strings')
+    names = [name.lstrip('/') for name in names]
+    unknown = [name for name in names if name not in topics.TOPICS]
+    if unknown:
+        raise ValueError(f'topics = {unknown} not known: the twin topics are '
+                         f'{", ".join(topics.TOPICS)}')
+    return tuple(dict.fromkeys(names)) or tuple(topics.TOPICS)
 
 
 def main(args=None) -> int:

@@ -25,6 +25,9 @@ def add_record_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--cpu-priority', choices=('idle', 'normal'),
                         help='idle (default): SCHED_IDLE, the recorder only takes CPU time the '
                         'twin leaves over; normal: the default scheduling')
+    parser.add_argument('--topics', nargs='+', metavar='NAME',
+                        help='record only these twin topics (relative names, e.g. '
+                        'boundary_state command; default: all, as ros2 bag record -a)')
     parser.set_defaults(func=_run)
 
 
@@ -44,4 +47,6 @@ def _run(args: argparse.Namespace) -> int:
         ros_args += ['-p', f'chunk_interval:={float(args.chunk_interval)}']
     if args.cpu_priority is not None:
         ros_args += ['-p', f'cpu_priority:={args.cpu_priority}']
+    if args.topics:
+        ros_args += ['-p', f'topics:={" ".join(args.topics)}']
     return record_node.main(['timo_record'] + ros_args)
