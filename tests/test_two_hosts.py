@@ -154,7 +154,13 @@ def test_closed_loop_across_two_network_namespaces(two_hosts, tmp_path):
 
     before = netns.veth_bytes(pair.a, pair.dev_a)
     t1 = time.monotonic()
-    controller = start('controller', pair.b, node_command('controller', PAPER_SCENARIO))
+    # start_subscribers = 2 on the controller too: it answers no measurement before the
+    # monitor's command reader is matched as well.  Without it the run (1.5 s) could be over
+    # before the controller in B and the monitor in A had discovered each other: the plant's
+    # 2001 commands all arrived, the monitor's none (seen in a clean-clone CI run:
+    # measurement_count 2001, command_count 0, TIMEOUT).
+    controller = start('controller', pair.b, node_command('controller', PAPER_SCENARIO,
+                                                          parameters={'start_subscribers': 2}))
     status = lines.wait_for(('DONE', 'TIMEOUT'), RUN_TIMEOUT)
     t_run = time.monotonic() - t1
     t_loop = lines.times.get('DONE', np.nan) - lines.times.get('FIRST', np.nan)
