@@ -300,26 +300,28 @@ def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) 
 
 @pytest.mark.ros
 def test_a_starved_recorder_loses_nothing_reliable_and_counts_clock_gaps(tmp_path) -> None:
-    """CPU hogs at normal priority (two per CPU, 0.4 s) starve the SCHED_IDLE recorder in the
-    middle of a 3 s run (one per CPU for 0.3 s was not always enough since the recorder's
-    shared-memory port holds 16384 messages: a few short slices of CPU let it keep up, longest
-    pause 0.03 s once).  The reliable topics are complete (the writers' CONTROL_QOS
-    histories, 0.5 s deep, repair what it missed; with depth 100 ~200 samples per topic were
-    lost); what the best-effort clock lost is counted exactly: received + stamp gaps = every
-    period, and the report's drops are the gaps."""
+    """Two CPU hogs at normal priority, pinned for 0.4 s to the one CPU the recorder is pinned
+    to (``cpu_affinity``), starve the SCHED_IDLE recorder in the middle of a 3 s run.  (Hogs on
+    every CPU were not enough: with the recorder's 16384-deep shared-memory port a few slices
+    of CPU let it keep up, longest pause 0.03-0.04 s in two runs, one of them a clean-clone
+    CI run.)  The reliable topics are complete (the writers' CONTROL_QOS histories, 0.5 s
+    deep, repair what it missed; with depth 100 ~200 samples per topic were lost); what the
+    best-effort clock lost is counted exactly: received + stamp gaps = every period, and the
+    report's drops are the gaps."""
     bag = tmp_path / 'starved'
-    hog = 'import time\nend = time.monotonic() + 0.4\nwhile time.monotonic() < end:\n    pass\n'
+    cpu = min(os.sched_getaffinity(0))
+    hog = (f'import os, time\nos.sched_setaffinity(0, {{{cpu}}})\n'
+           'end = time.monotonic() + 0.4\nwhile time.monotonic() < end:\n    pass\n')
 
     def starve(plant_log: Path, plant: subprocess.Popen, _recorder) -> None:
         assert wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
         time.sleep(0.3)
-        hogs = [subprocess.Popen([sys.executable, '-c', hog])
-                for _ in range(2 * (os.cpu_count() or 2))]
+        hogs = [subprocess.Popen([sys.executable, '-c', hog]) for _ in range(2)]
         for proc in hogs:
             proc.wait(timeout=60)
 
     report = _recorded_run(tmp_path, bag, 3.0, during=starve, run_timeout=120.0,
-                           stop_timeout=60.0)
+                           stop_timeout=60.0, recorder_params={'cpu_affinity': str(cpu)})
     counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
     periods = 6001
     gaps = report['stamp_gaps']
