@@ -154,6 +154,22 @@ def _held(lock_file: Path) -> bool:
     return False
 
 
+def file_bytes(path: Path) -> int:
+    """Bytes of RAM (tmpfs blocks) ``path`` holds; 0 once it is gone."""
+    try:
+        return path.stat().st_blocks * 512
+    except FileNotFoundError:
+        return 0
+
+
+def _age_s(path: Path, now: float) -> float:
+    """Seconds since ``path`` was last modified (-1 once it is gone: never a zombie)."""
+    try:
+        return now - path.stat().st_mtime
+    except FileNotFoundError:
+        return -1.0
+
+
 def zombie_files(directory: Path = SHM_DIRECTORY,
                  min_age_s: float = ZOMBIE_MIN_AGE_S) -> list[Path]:
     """Fast DDS shared-memory files in ``directory`` whose owner is gone: for each lock file
@@ -167,32 +183,26 @@ def zombie_files(directory: Path = SHM_DIRECTORY,
     except FileNotFoundError:
         return []
     now = time.time()
-    zombies: list[Path] = []
     present = set(names)
+    zombies: list[Path] = []
     for name in names:
-        if _PORT.match(name) and not {f'{name}_el', f'{name}_sl'} & present:
-            path = Path(directory) / name
-            try:
-                if now - path.stat().st_mtime >= min_age_s:
-                    mutex = path.with_name(f'sem.{name}_mutex')
-                    zombies += [path] + ([mutex] if mutex.exists() else [])
-            except FileNotFoundError:
-                pass
+        is_port, is_lock = _PORT.match(name), _PORT_LOCK.match(name) or _SEGMENT_LOCK.match(name)
+        path = Path(directory) / name
+        # young files first, before any lock probe: a process starting now may lock them
+        if not (is_port or is_lock) or _age_s(path, now) < min_age_s:
             continue
-        port = _PORT_LOCK.match(name)
-        if not (port or _SEGMENT_LOCK.match(name)):
-            continue
-        lock = Path(directory) / name
-        try:
-            age = now - lock.stat().st_mtime
-        except FileNotFoundError:
-            continue
-        if age < min_age_s or _held(lock):
-            continue
-        owned = [lock, lock.with_name(name[:-3])]
-        if port:
-            owned.append(lock.with_name(f'sem.{name[:-3]}_mutex'))
-        zombies += [path for path in owned if path.exists()]
+        if is_port:
+            if {f'{name}_el', f'{name}_sl'} & present:
+                continue                             # its lock file decides
+            port, owned = name, [path]
+        else:
+            if _held(path):
+                continue
+            port = name[:-3] if _PORT_LOCK.match(name) else None
+            owned = [path, path.with_name(name[:-3])]
+        if port is not None:
+            owned.append(path.with_name(f'sem.{port}_mutex'))
+        zombies += [owned_path for owned_path in owned if owned_path.exists()]
     return zombies
 
 
@@ -201,8 +211,8 @@ def remove_zombies(directory: Path = SHM_DIRECTORY,
     """Delete :func:`zombie_files`; returns (files removed, bytes they held)."""
     removed = held = 0
     for path in zombie_files(directory, min_age_s):
+        size = file_bytes(path)
         try:
-            size = path.stat().st_blocks * 512
             path.unlink()
         except FileNotFoundError:
             continue
@@ -215,7 +225,7 @@ def _zombie_note() -> str:
     zombies = zombie_files()
     if not zombies:
         return ''
-    size = sum(path.stat().st_blocks * 512 for path in zombies if path.exists())
+    size = sum(file_bytes(path) for path in zombies)
     return (f'; {len(zombies)} Fast DDS shared-memory files of killed processes in '
             f'{SHM_DIRECTORY} ({size / 1e6:.0f} MB): timo shm clean removes them')
 

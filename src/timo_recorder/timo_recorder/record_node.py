@@ -226,13 +226,10 @@ def topic_selection(value: object) -> tuple[str, ...]:
     """The relative names of the ``topics`` parameter: a string of names separated by commas
     or spaces, or a list of them; a leading '/' is dropped; empty: every twin topic."""
     from timo_msgs_py import topics
-    if isinstance(value, str):
-        names = value.replace(',', ' ').split()
-    elif isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value):
-        names = [n for v in value for n in v.replace(',', ' ').split()]
-    else:
+    values = [value] if isinstance(value, str) else value
+    if not (isinstance(values, (list, tuple)) and all(isinstance(v, str) for v in values)):
         raise ValueError(f'topics = {value!r} must be a string or a list of strings')
-    names = [name.lstrip('/') for name in names]
+    names = [name.lstrip('/') for v in values for name in v.replace(',', ' ').split()]
     unknown = [name for name in names if name not in topics.TOPICS]
     if unknown:
         raise ValueError(f'topics = {unknown} not known: the twin topics are '

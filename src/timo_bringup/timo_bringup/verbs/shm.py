@@ -44,10 +44,7 @@ def _list(args: argparse.Namespace) -> int:
         return 2
     total = 0
     for path in fastdds.zombie_files(**options):
-        try:
-            size = path.stat().st_blocks * 512
-        except FileNotFoundError:
-            continue
+        size = fastdds.file_bytes(path)
         total += size
         print(f'{size / 1e6:8.1f} MB  {path}')
     print(f'total {total / 1e6:.1f} MB')
