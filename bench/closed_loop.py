@@ -66,8 +66,8 @@ print(counts, flush=True)
 
 def run_loop(duration: float, executor: str, listener: bool, domain: int) -> float:
     """Wall seconds of the lock-step loop, from the plant's log."""
-    from timo_bringup.scenario import PAPER_SCENARIO
     from timo_bringup.twin import start_node, stop_process
+    from timo_offline.scenario import PAPER_SCENARIO
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), TIMO_EXECUTOR=executor)
     log_dir = Path(tempfile.mkdtemp(prefix='timo_bench_'))
     procs = []

@@ -54,8 +54,8 @@ for sub in ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_bring
     sys.path.insert(0, str(REPO / 'src' / sub))
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
-from timo_bringup.scenario import PAPER_SCENARIO  # noqa: E402
 from timo_bringup.twin import start_node, stop_process  # noqa: E402
+from timo_offline.scenario import PAPER_SCENARIO  # noqa: E402
 
 #: The recorder's ``topics`` in the set-up that records only what the loop's own nodes read
 #: (it then adds a second reader to two topics and is the only reader of none).

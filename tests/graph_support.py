@@ -22,7 +22,10 @@ from timo_bringup.twin import LoopMonitor  # noqa: E402
 from timo_msgs_py import runtime, topics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-_DOMAINS = itertools.count(10 + (os.getpid() % 8) * 25)
+#: Domain ids of this test session: from $TIMO_TEST_DOMAIN_BASE if set (so that two suites run
+#: side by side on one machine keep apart), else from the pid.
+_DOMAINS = itertools.count(int(os.environ.get('TIMO_TEST_DOMAIN_BASE')
+                               or 10 + (os.getpid() % 8) * 25))
 
 
 def next_domain_id() -> int:

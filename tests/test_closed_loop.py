@@ -1,4 +1,4 @@
-"""The one-process closed loop (timo_bringup.closed_loop) against the paper's claims.
+"""The one-process closed loop (timo_offline.closed_loop) against the paper's claims.
 
 Oracles: the open loop of the same plant (vibration ratio), the set-point θd, the boundedness
 claims of Theorem 6, and — for gains that satisfy every sufficient condition — the decay of
@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from timo_bringup.closed_loop import ARRAY_DOCS, run_scenario
-from timo_bringup.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from timo_controller_node.core import ControllerGains
+from timo_offline.closed_loop import ARRAY_DOCS, run_scenario
+from timo_offline.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from timo_sim_node.core import PlantParameters
 
 REPO = Path(__file__).resolve().parents[1]
@@ -137,7 +137,7 @@ def test_timo_sim_cli_writes_npz(tmp_path: Path) -> None:
     """`timo sim` runs a (shortened) scenario from the command line and writes the arrays."""
     out = tmp_path / 'run.npz'
     result = subprocess.run(
-        [sys.executable, '-m', 'timo_bringup.cli', 'sim', '--set', 'timo_plant.duration=0.5',
+        [sys.executable, '-m', 'timo_cli.cli', 'sim', '--set', 'timo_plant.duration=0.5',
          '--set', 'timo_controller.k5=6.0', '--out', str(out)],
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
@@ -147,7 +147,7 @@ def test_timo_sim_cli_writes_npz(tmp_path: Path) -> None:
         assert data['t'][-1] == pytest.approx(0.5)
         assert 'k5: 6.0' in str(data['scenario_yaml'])
     bad = subprocess.run(
-        [sys.executable, '-m', 'timo_bringup.cli', 'sim', '--set', 'timo_plant.tip_mas=1',
+        [sys.executable, '-m', 'timo_cli.cli', 'sim', '--set', 'timo_plant.tip_mas=1',
          '--out', str(out)], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "tip_mas" in bad.stderr
 

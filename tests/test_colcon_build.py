@@ -25,10 +25,11 @@ from unittest import mock
 import pytest
 import setuptools
 
+from timo_cli import cli
+
 REPO = Path(__file__).resolve().parents[1]
 WORKSPACE = REPO / 'ros2_ws'
-PACKAGES = ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_recorder',
-            'timo_bringup')
+PACKAGES = cli.PACKAGES
 BUILD_TIMEOUT_S = 120.0
 
 pytestmark = pytest.mark.colcon
@@ -118,7 +119,7 @@ def install(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_workspace_sees_every_package() -> None:
-    """ros2_ws/src is the repo's src/ (a relative symlink), so colcon finds all four packages."""
+    """ros2_ws/src is the repo's src/ (a relative symlink), so colcon finds every package."""
     assert (WORKSPACE / 'src').resolve() == (REPO / 'src').resolve()
     for package in PACKAGES:
         assert (WORKSPACE / 'src' / package / 'package.xml').is_file()
@@ -145,12 +146,12 @@ def test_executables_where_ros2_run_looks(install: Path, package: str) -> None:
 
 def test_timo_runs_from_the_install(install: Path) -> None:
     """`timo --version` prints package.xml's version; the code and share dirs are the install's."""
-    timo = install / 'timo_bringup' / 'lib' / 'timo_bringup' / 'timo'
+    timo = install / 'timo_cli' / 'lib' / 'timo_cli' / 'timo'
     assert timo.is_file()
 
     version = sourced(install, str(timo), '--version')
     assert version.returncode == 0, version.stderr
-    assert version.stdout.split() == ['timo', package_xml_version('timo_bringup')]
+    assert version.stdout.split() == ['timo', package_xml_version('timo_cli')]
 
     where = sourced(install, str(timo), 'info')
     assert where.returncode == 0, where.stdout + where.stderr
@@ -159,7 +160,7 @@ def test_timo_runs_from_the_install(install: Path) -> None:
         assert f'{package}: {share}' in where.stdout.splitlines()
 
     origin = sourced(
-        install, sys.executable, '-c', 'import timo_bringup; print(timo_bringup.__file__)'
+        install, sys.executable, '-c', 'import timo_cli; print(timo_cli.__file__)'
     )
     assert origin.returncode == 0, origin.stderr
     assert Path(origin.stdout.strip()).is_relative_to(install), origin.stdout

@@ -7,7 +7,6 @@ inputs: float64 travels through CDR unchanged, so every comparison is ``==``.
 """
 from __future__ import annotations
 
-import itertools
 import math
 import os
 import signal
@@ -23,6 +22,7 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 import pytest  # noqa: E402
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from graph_support import next_domain_id  # noqa: E402
 from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
 from rcl_interfaces.msg import ParameterType, ParameterValue  # noqa: E402
 from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
@@ -39,7 +39,6 @@ pytestmark = pytest.mark.ros
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO = REPO / 'src' / 'timo_bringup' / 'config' / 'paper_scenario.yaml'
 TC_NS = 500_000  # the scenario's control period, 0.5 ms, in ns
-_domain_counter = itertools.count()
 
 
 def synthetic_measurement(k: int) -> list[float]:
@@ -197,8 +196,8 @@ class Twin:
 
 @pytest.fixture
 def domain_id() -> int:
-    """A ROS domain per test: 100..229 (< 233, the largest valid ID on Linux)."""
-    return 100 + (os.getpid() * 7 + next(_domain_counter)) % 130
+    """A ROS domain per test (graph_support's picker, shared by every graph test)."""
+    return next_domain_id()
 
 
 @pytest.fixture

@@ -11,9 +11,9 @@ import time
 import pytest
 from graph_support import graph_env, next_domain_id, wait_for_text
 
-from timo_bringup.scenario import PAPER_SCENARIO
 from timo_bringup.twin import node_command, start_node, stop_process
 from timo_msgs_py.runtime import parse_cpu_list
+from timo_offline.scenario import PAPER_SCENARIO
 
 pytestmark = pytest.mark.skipif(not hasattr(os, 'sched_getaffinity'),
                                 reason='CPU affinity is Linux only')

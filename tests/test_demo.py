@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from graph_support import graph_env, next_domain_id
 
-from timo_bringup.analysis import load_bag
-from timo_bringup.closed_loop import run_scenario
-from timo_bringup.report import metrics_from_arrays
-from timo_bringup.scenario import load_scenario
+from timo_analysis.analysis import load_bag
+from timo_analysis.report import metrics_from_arrays
+from timo_offline.closed_loop import run_scenario
+from timo_offline.scenario import load_scenario
 
 pytestmark = pytest.mark.ros
 DURATION = 1.0
@@ -28,7 +28,7 @@ def _comparable(metrics: dict) -> dict:
 def test_demo_records_both_loops_and_reports_what_the_in_process_runs_give(tmp_path) -> None:
     env = graph_env(next_domain_id())
     result = subprocess.run(
-        [sys.executable, '-m', 'timo_bringup.cli', 'demo', '--out', str(tmp_path),
+        [sys.executable, '-m', 'timo_cli.cli', 'demo', '--out', str(tmp_path),
          '--set', f'timo_plant.duration={DURATION}'],
         capture_output=True, text=True, timeout=240, env=env)
     assert result.returncode == 0, result.stdout + result.stderr

@@ -117,7 +117,7 @@ def test_zombies_are_the_files_whose_lock_nobody_holds(tmp_path) -> None:
 
 
 def test_timo_shm_lists_and_cleans(tmp_path, capsys) -> None:
-    from timo_bringup.cli import main
+    from timo_cli.cli import main
     _old(tmp_path / 'fastrtps_00000000000000bb', 'x' * 10000)
     _old(tmp_path / 'fastrtps_00000000000000bb_el')
     assert main(['shm', 'list', '--directory', str(tmp_path)]) == 0

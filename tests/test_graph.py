@@ -1,6 +1,6 @@
 """The ROS graph: plant and controller as separate processes over DDS (no mocks).
 
-The oracle is the one-process closed loop of timo_bringup.closed_loop: in lock-step the graph
+The oracle is the one-process closed loop of timo_offline.closed_loop: in lock-step the graph
 must reproduce it bit for bit, because both drive the same cores with the same calls.
 Each test has a DDS domain of its own; processes are started with the same bringup a user runs
 (timo_bringup.twin, the installed console scripts) and stopped with SIGINT.
@@ -18,10 +18,10 @@ import yaml
 from graph_support import Probe, graph_env, init_rclpy, next_domain_id, shutdown_rclpy
 from std_srvs.srv import SetBool, Trigger
 
-from timo_bringup.closed_loop import run_scenario
-from timo_bringup.scenario import PAPER_SCENARIO, load_scenario, set_value
 from timo_bringup.twin import TwinProcesses, executable, start_node, start_twin, stop_process
 from timo_msgs_py import convert, layout, topics
+from timo_offline.closed_loop import run_scenario
+from timo_offline.scenario import PAPER_SCENARIO, load_scenario, set_value
 
 pytestmark = pytest.mark.ros
 
@@ -350,7 +350,7 @@ def test_timo_twin_bringup_in_either_order(domain, order) -> None:
     import sys
     _, env, _, tmp_path = domain
     result = subprocess.run(
-        [sys.executable, '-m', 'timo_bringup.cli', 'twin', '--set', 'timo_plant.duration=0.3',
+        [sys.executable, '-m', 'timo_cli.cli', 'twin', '--set', 'timo_plant.duration=0.3',
          '--json', '--quiet', '--log-dir', str(tmp_path), *order],
         capture_output=True, text=True, timeout=120, env=env)
     assert result.returncode == 0, result.stdout + result.stderr

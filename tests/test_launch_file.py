@@ -5,9 +5,9 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-from timo_bringup.scenario import PAPER_SCENARIO
 from timo_bringup.twin import EXECUTABLES
 from timo_msgs_py import topics
+from timo_offline.scenario import PAPER_SCENARIO
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH = REPO / 'src' / 'timo_bringup' / 'launch' / 'twin.launch.py'

@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 import yaml
 from graph_support import graph_env, next_domain_id, wait_for_text
-from timo_recorder.bag_reader import format_info, open_bag
 
-from timo_bringup.scenario import PAPER_SCENARIO
 from timo_bringup.twin import start_node, stop_process
 from timo_msgs_py import convert, topics
+from timo_offline.scenario import PAPER_SCENARIO
 from timo_recorder import bag_writer
+from timo_recorder.bag_reader import format_info, open_bag
 
 DURATION = 0.5
 PERIODS = 1000
@@ -111,8 +111,8 @@ def recorded(tmp_path_factory):
 
 
 def _reference():
-    from timo_bringup.closed_loop import run_scenario
-    from timo_bringup.scenario import load_scenario
+    from timo_offline.closed_loop import run_scenario
+    from timo_offline.scenario import load_scenario
     record = run_scenario(load_scenario(overrides=(f'timo_plant.duration={DURATION}',)))
     return record['measurement'], np.column_stack([record['u'], record['gamma1'],
                                                    record['gamma2']])

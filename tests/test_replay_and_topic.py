@@ -22,14 +22,14 @@ from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from timo_bringup.replay import Bag, parse_offered_qos, qos_from_offered
-from timo_bringup.scenario import PAPER_SCENARIO
 from timo_bringup.twin import start_node, stop_process
 from timo_msgs_py import convert, topics
+from timo_offline.scenario import PAPER_SCENARIO
+from timo_recorder.replay import Bag, parse_offered_qos, qos_from_offered
 
 pytestmark = pytest.mark.ros
 
-TIMO = [sys.executable, '-m', 'timo_bringup.cli']
+TIMO = [sys.executable, '-m', 'timo_cli.cli']
 PERIOD_NS = 500_000
 SHARE = Path(sys.prefix) / 'share'
 

@@ -1,4 +1,4 @@
-"""Bags → arrays → metrics and figures (timo_bringup.analysis, timo_bringup.report).
+"""Bags → arrays → metrics and figures (timo_analysis.analysis, timo_analysis.report).
 
 Oracle: the in-process run (closed_loop.run_scenario) of the same scenario.  The bags are
 written here from that run with timo_msgs_py.convert's message builders, as the ROS graph
@@ -18,10 +18,10 @@ import pytest
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
-from timo_bringup.analysis import BagWriter, load_bag, write_run_bag  # noqa: E402
-from timo_bringup.closed_loop import ARRAY_DOCS, run_scenario  # noqa: E402
-from timo_bringup.report import metrics_from_arrays, write_report  # noqa: E402
-from timo_bringup.scenario import load_scenario  # noqa: E402
+from timo_analysis.analysis import BagWriter, load_bag, write_run_bag  # noqa: E402
+from timo_analysis.report import metrics_from_arrays, write_report  # noqa: E402
+from timo_offline.closed_loop import ARRAY_DOCS, run_scenario  # noqa: E402
+from timo_offline.scenario import load_scenario  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 OVERRIDES = ('timo_plant.duration=2.0',)
@@ -181,7 +181,7 @@ def test_report_of_one_bag(bags):
 
 
 def test_report_of_two_bags_has_both_loops(bags, tmp_path):
-    from timo_bringup.cli import main
+    from timo_cli.cli import main
 
     out = tmp_path / 'report'
     # Closed loop first: the roles come from the commands, not from the order.

@@ -9,7 +9,7 @@ import pytest
 
 
 def _timo(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, '-m', 'timo_bringup.cli', *args],
+    return subprocess.run([sys.executable, '-m', 'timo_cli.cli', *args],
                           capture_output=True, text=True, timeout=120)
 
 

@@ -24,9 +24,9 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import netns_support as netns  # noqa: E402
 
-from timo_bringup.closed_loop import run_scenario  # noqa: E402
-from timo_bringup.scenario import PAPER_SCENARIO, load_scenario  # noqa: E402
 from timo_bringup.twin import node_command, stop_process  # noqa: E402
+from timo_offline.closed_loop import run_scenario  # noqa: E402
+from timo_offline.scenario import PAPER_SCENARIO, load_scenario  # noqa: E402
 
 pytestmark = pytest.mark.ros
 

@@ -3,7 +3,7 @@
 <package format="3">
   <name>timo_bringup</name>
   <version>0.1.0</version>
-  <description>Bringup of the Timoshenko manipulator twin: the timo command line, the paper's scenario parameters and (later) launch files.</description>
+  <description>Bringup of the Timoshenko manipulator twin: the paper's scenario parameters, the launch file and the bringup without ros2 launch.</description>
   <maintainer email="timo@example.com">Timoshenko twin maintainers</maintainer>
   <license>Apache-2.0</license>
 
@@ -12,14 +12,13 @@
   <exec_depend>timo_sim_node</exec_depend>
   <exec_depend>timo_controller_node</exec_depend>
   <exec_depend>timo_recorder</exec_depend>
-  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- launch files come later; on a full ROS 2 install these run them -->
+  <!-- on a full ROS 2 install these run launch/twin.launch.py -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
 

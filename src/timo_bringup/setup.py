@@ -22,14 +22,13 @@ setup(
     maintainer='Timoshenko twin maintainers',
     maintainer_email='timo@example.com',
     description=(
-        "Bringup of the Timoshenko manipulator twin: the timo command line, the paper's "
-        'scenario parameters and (later) launch files.'
+        "Bringup of the Timoshenko manipulator twin: the paper's scenario parameters, the "
+        'launch file and the bringup without ros2 launch.'
     ),
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
-            'timo = timo_bringup.cli:main',
         ],
     },
 )

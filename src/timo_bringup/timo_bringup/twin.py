@@ -5,7 +5,7 @@
 resort) with ``--ros-args --params-file <scenario>`` and an optional namespace, in either
 order.  :class:`LoopMonitor` is an ordinary rclpy node that listens to ``boundary_state`` and
 ``command`` and keeps both streams (values and stamps) for the outcome report and the tests.
-``timo twin`` (:mod:`timo_bringup.verbs.twin`) and ``launch/twin.launch.py`` start the same
+``timo twin`` (:mod:`timo_cli.verbs.twin`) and ``launch/twin.launch.py`` start the same
 two nodes with the same arguments.
 """
 from __future__ import annotations

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from timo_bringup.scenario import Scenario
 from timo_controller_node.core import initial_state, update
 from timo_msgs_py import layout
+from timo_offline.scenario import Scenario
 from timo_sim_node.core import Plant
 
 #: Every array of a run record, with its shape and units (K+1 rows, P profile rows).

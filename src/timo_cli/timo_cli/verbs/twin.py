@@ -36,15 +36,15 @@ def add_twin_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from timo_bringup.closed_loop import ProgressLine
-    from timo_bringup.scenario import (
+    from timo_bringup.twin import LoopMonitor, outcome, start_node
+    from timo_offline.closed_loop import ProgressLine
+    from timo_offline.scenario import (
         CONTROLLER_SECTION,
         PAPER_SCENARIO,
         PLANT_SECTION,
         load_scenario,
         node_overrides,
     )
-    from timo_bringup.twin import LoopMonitor, outcome, start_node
 
     try:
         scenario = load_scenario(args.scenario, tuple(args.overrides))

@@ -89,8 +89,8 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
 
 
 def _run(args: argparse.Namespace) -> int:
-    from timo_bringup.report import write_report
-    from timo_bringup.scenario import PAPER_SCENARIO, load_scenario, node_overrides
+    from timo_analysis.report import write_report
+    from timo_offline.scenario import PAPER_SCENARIO, load_scenario, node_overrides
 
     try:
         scenario = load_scenario(args.scenario, tuple(args.overrides))

@@ -1,6 +1,6 @@
 """``timo play``: replay a recorded bag onto its topics (``ros2 bag play`` for a pip-only host).
 
-The logic lives in :mod:`timo_bringup.replay`; this module is the command line.
+The logic lives in :mod:`timo_recorder.replay`; this module is the command line.
 """
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def _progress_printer(bag, stream=sys.stderr):
 def _run(args: argparse.Namespace) -> int:
     import threading
 
-    from timo_bringup.replay import Bag, Player, install_pause_toggle
+    from timo_recorder.replay import Bag, Player, install_pause_toggle
 
     paused = threading.Event()
     if args.start_paused:

@@ -2,7 +2,7 @@
 
 Usage::
 
-    timo --version        # prints the version of timo_bringup
+    timo --version        # prints the version of timo_cli
     timo --help           # lists the verbs
     timo <verb> --help    # a verb's own options
 
@@ -28,21 +28,27 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from timo_bringup import __version__
+from timo_cli import __version__
+
+#: The twin's ament packages, in dependency order (``timo info`` lists where each is).
+PACKAGES: tuple[str, ...] = (
+    'timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_recorder', 'timo_bringup',
+    'timo_offline', 'timo_analysis', 'timo_cli',
+)
 
 #: The verbs, in the order ``timo --help`` lists them, as ``'module:add_<verb>_parser'``.
 VERBS: list[str] = [
-    'timo_bringup.verbs.sim:add_sim_parser',
-    'timo_bringup.verbs.stability:add_stability_parser',
-    'timo_bringup.verbs.twin:add_twin_parser',
-    'timo_bringup.verbs.record:add_record_parser',
-    'timo_bringup.verbs.bag:add_bag_parser',
-    'timo_bringup.verbs.report:add_report_parser',
-    'timo_bringup.verbs.play:add_play_parser',
-    'timo_bringup.verbs.topic:add_topic_parser',
-    'timo_bringup.verbs.shm:add_shm_parser',
-    'timo_bringup.verbs.demo:add_demo_parser',
-    'timo_bringup.cli:add_info_parser',
+    'timo_cli.verbs.sim:add_sim_parser',
+    'timo_cli.verbs.stability:add_stability_parser',
+    'timo_cli.verbs.twin:add_twin_parser',
+    'timo_cli.verbs.record:add_record_parser',
+    'timo_cli.verbs.bag:add_bag_parser',
+    'timo_cli.verbs.report:add_report_parser',
+    'timo_cli.verbs.play:add_play_parser',
+    'timo_cli.verbs.topic:add_topic_parser',
+    'timo_cli.verbs.shm:add_shm_parser',
+    'timo_cli.verbs.demo:add_demo_parser',
+    'timo_cli.cli:add_info_parser',
 ]
 
 
@@ -62,8 +68,7 @@ def _run_info(args: argparse.Namespace) -> int:
 
     print(f'timo {__version__}')
     status = 0
-    for package in ('timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_recorder',
-                    'timo_bringup'):
+    for package in PACKAGES:
         try:
             share = get_package_share_directory(package)
         except (PackageNotFoundError, ValueError) as error:

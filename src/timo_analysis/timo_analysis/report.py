@@ -1,7 +1,7 @@
 """The paper's figures 2-12 and a metrics table, from bags or in-process runs.
 
 :func:`metrics_from_arrays` takes the arrays of a run, either
-``timo_bringup.analysis.load_bag(path).arrays()`` or ``closed_loop.run_scenario(...)``, and
+``timo_analysis.analysis.load_bag(path).arrays()`` or ``closed_loop.run_scenario(...)``, and
 returns the same numbers for the same scenario (times are compared as integer nanoseconds, so
 the 1-ulp difference between ``k Tc`` and ``stamp / 1e9`` never moves a sample across a window
 edge).  :func:`write_report` writes the figures and ``metrics.md`` / ``metrics.json``.
@@ -467,7 +467,7 @@ def write_report(sources: Sequence[str | Path | Mapping[str, NDArray]],
     :param theta_desired: θd for the open-loop e and the θ(t) reference; default: inferred
         from a closed-loop run (θ − e), else the paper's π/3.
     """
-    from timo_bringup.analysis import load_arrays
+    from timo_analysis.analysis import load_arrays
 
     arrays_list, source_names = [], []
     for i, source in enumerate(sources):

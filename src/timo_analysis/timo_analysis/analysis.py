@@ -2,7 +2,7 @@
 
 Quick start (a notebook, with ``AMENT_PREFIX_PATH`` set so that rclpy finds the messages)::
 
-    from timo_bringup.analysis import load_bag
+    from timo_analysis.analysis import load_bag
     run = load_bag('bags/paper_closed')          # a bag directory or one .mcap file
     run.topics                                    # ['boundary_state', 'command', ...]
     bs = run['boundary_state']                    # a TopicArrays
@@ -28,7 +28,7 @@ Topic names are matched by their last component, so ``/boundary_state`` and
 :func:`load_bag` to pick one twin out of a bag that holds several.
 
 :meth:`Run.arrays` maps the topics to the array names of
-:data:`timo_bringup.closed_loop.ARRAY_DOCS`, aligned on the stamps of ``boundary_state``
+:data:`timo_offline.closed_loop.ARRAY_DOCS`, aligned on the stamps of ``boundary_state``
 (``t``); rows for which a topic has no message of that stamp are NaN.  Differences from an
 in-process run, all documented in :data:`BAG_ARRAY_NOTES`: the plant publishes the energy only
 with the profiles, so ``energy`` and ``beam_energy`` come with their own times ``t_energy``;
@@ -37,7 +37,7 @@ without ``command``/``controller_state`` topics has no ``u``, ``gamma1``, ``gamm
 estimates, ``e`` or ``zeta``.
 
 :func:`write_run_bag` does the reverse for tests and demos: it writes an in-process run
-(:func:`timo_bringup.closed_loop.run_scenario`) as the bag the ROS graph would record.
+(:func:`timo_offline.closed_loop.run_scenario`) as the bag the ROS graph would record.
 """
 from __future__ import annotations
 
@@ -50,10 +50,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from timo_recorder.bag_reader import bag_files
 
 from timo_msgs_py import layout
 from timo_msgs_py import topics as twin_topics
+from timo_recorder.bag_reader import bag_files
 
 #: Notes on the arrays of :meth:`Run.arrays` that differ from an in-process run's.
 BAG_ARRAY_NOTES: dict[str, str] = {
@@ -175,7 +175,7 @@ class Run:
         return bool(np.all(command.effort == 0.0))
 
     def arrays(self) -> dict[str, NDArray]:
-        """The run as the arrays of :data:`timo_bringup.closed_loop.ARRAY_DOCS`.
+        """The run as the arrays of :data:`timo_offline.closed_loop.ARRAY_DOCS`.
 
         Only the names the bag has data for are present; see :data:`BAG_ARRAY_NOTES` for the
         extra names and for what differs from an in-process run.  Rows are the stamps of

@@ -10,7 +10,7 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         'sim', help='run a scenario in one process (no ROS graph) and write a .npz',
         description='Couple the plant core and the controller core with sampled control and '
-        'write the run to a .npz (array names: timo_bringup.closed_loop.ARRAY_DOCS, or '
+        'write the run to a .npz (array names: timo_offline.closed_loop.ARRAY_DOCS, or '
         '--list-arrays).')
     parser.add_argument('--scenario', metavar='FILE',
                         help='scenario YAML (params-file layout); default: the paper scenario')
@@ -27,8 +27,8 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from timo_bringup.closed_loop import ARRAY_DOCS, ProgressLine, run_scenario, save_run
-    from timo_bringup.scenario import load_scenario
+    from timo_offline.closed_loop import ARRAY_DOCS, ProgressLine, run_scenario, save_run
+    from timo_offline.scenario import load_scenario
 
     if args.list_arrays:
         for name, doc in ARRAY_DOCS.items():

@@ -26,8 +26,20 @@ PLANT_SECTION = 'timo_plant'
 CONTROLLER_SECTION = 'timo_controller'
 ROS_PARAMETERS = 'ros__parameters'
 
-#: The shipped scenario files, next to this package's source (and in its share/config).
-CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config'
+
+
+def _config_dir() -> Path:
+    """``share/timo_bringup/config`` of the install (the ament index), else the source tree's
+    ``src/timo_bringup/config`` (a checkout used without the index)."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory('timo_bringup')) / 'config'
+    except (LookupError, ValueError, OSError):
+        return Path(__file__).resolve().parents[2] / 'timo_bringup' / 'config'
+
+
+#: The shipped scenario files: timo_bringup's config/ (ROS configuration lives in bringup).
+CONFIG_DIR = _config_dir()
 PAPER_SCENARIO = CONFIG_DIR / 'paper_scenario.yaml'
 
 #: Keys of the plant section that are not PlantParameters fields: the run's own settings.

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
+
 from timo_recorder.bag_reader import bag_files
 
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'

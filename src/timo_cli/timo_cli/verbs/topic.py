@@ -341,7 +341,7 @@ def _run_list(args: argparse.Namespace) -> int:
 def _run_echo(args: argparse.Namespace) -> int:
     import rclpy
 
-    from timo_bringup.replay import message_class
+    from timo_recorder.replay import message_class
     topic = _absolute(args.topic_name)
     limit = 1 if args.once else args.count
     truncate = None if args.full_length else args.truncate_length
@@ -399,7 +399,7 @@ def _run_hz(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
 
-    from timo_bringup.replay import message_class
+    from timo_recorder.replay import message_class
     topic = _absolute(args.topic_name)
     node = _node()
     try:

@@ -84,7 +84,7 @@ def _format(report: dict[str, Any]) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from timo_bringup.scenario import load_scenario
+    from timo_offline.scenario import load_scenario
 
     try:
         scenario = load_scenario(args.scenario, tuple(args.overrides))

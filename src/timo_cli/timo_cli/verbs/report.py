@@ -12,7 +12,7 @@ def add_report_parser(subparsers: argparse._SubParsersAction) -> None:
         '`timo sim` .npz works too), tell open loop from closed loop by their commands (no '
         'or all-zero commands = open loop), and write PNG figures (paper figs. 2-12, energy, '
         'tip deflection) plus metrics.md and metrics.json. Metric definitions: '
-        'timo_bringup.report (late window = [10 s, t_end] for runs of 19 s or more, else the '
+        'timo_analysis.report (late window = [10 s, t_end] for runs of 19 s or more, else the '
         'second half; settling bands 2 %% of |e(0)| and 0.01 rad).')
     parser.add_argument('bags', nargs='+', metavar='BAG',
                         help='one or two bags (e.g. an open-loop and a closed-loop run)')
@@ -30,7 +30,7 @@ def _run(args: argparse.Namespace) -> int:
     if len(args.bags) > 2:
         print('timo report: give one or two bags', file=sys.stderr)
         return 2
-    from timo_bringup.report import write_report
+    from timo_analysis.report import write_report
 
     try:
         report = write_report(args.bags, out=args.out, theta_desired=args.theta_desired,

@@ -1,0 +1,28 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>timo_cli</name>
+  <version>0.1.0</version>
+  <description>The timo command line of the Timoshenko manipulator twin: one entry point for offline simulation, stability, bringup, recording, replay, inspection, reports and the demo.</description>
+  <maintainer email="timo@example.com">Timoshenko twin maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>timo_msgs_py</exec_depend>
+  <exec_depend>timo_sim_node</exec_depend>
+  <exec_depend>timo_controller_node</exec_depend>
+  <exec_depend>timo_recorder</exec_depend>
+  <exec_depend>timo_bringup</exec_depend>
+  <exec_depend>timo_offline</exec_depend>
+  <exec_depend>timo_analysis</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
