@@ -98,3 +98,20 @@ def _types() -> dict[str, tuple[str, QoSProfile]]:
 
 #: Every twin topic (relative name) → (ROS type name, QoS).  The recorder records these.
 TOPICS: dict[str, tuple[str, QoSProfile]] = _types()
+
+#: Which of the twin's nodes publish each topic ('plant', 'controller'): an in-process reader
+#: (:mod:`timo_msgs_py.intra`) has a topic complete through the hand-off when every role that
+#: publishes it runs in its process.
+PUBLISHED_BY: dict[str, tuple[str, ...]] = {
+    BOUNDARY_STATE: ('plant',), DISTURBANCE: ('plant',), CLOCK: ('plant',),
+    DEFLECTION_PROFILE: ('plant',), ROTATION_PROFILE: ('plant',), ENERGY: ('plant',),
+    LINK_MARKER: ('plant',),
+    COMMAND: ('controller',), CONTROLLER_STATE: ('controller',),
+    DIAGNOSTICS: ('plant', 'controller'),
+}
+assert set(PUBLISHED_BY) == set(TOPICS)
+
+
+def in_process_topics(roles: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The twin topics (relative names) whose every publisher is one of ``roles``."""
+    return tuple(name for name, by in PUBLISHED_BY.items() if set(by) <= set(roles))
