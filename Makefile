@@ -52,9 +52,10 @@ colcon: setup
 	cd ros2_ws && $(VENV)/bin/colcon build
 
 # The main job: the paper's scenario over the ROS graph, open and closed loop, plant,
-# controller and recorder as separate processes, recorded to bags/ and reported.
+# controller and recorder composed in one process, recorded to bags/ and reported
+# (--overwrite: a second `make demo` replaces the first one's bags once its runs are complete).
 demo: setup
-	$(VENV)/bin/timo demo --out bags
+	$(VENV)/bin/timo demo --out bags --overwrite
 
 freeze: setup
 	$(PY) scripts/freeze_constraints.py > requirements/constraints.txt

@@ -36,7 +36,6 @@ Usage: ``.venv/bin/python bench/recorder.py [--duration 3] [--repeats 5] [--floo
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import shutil
@@ -101,11 +100,12 @@ def _recorder(bag: Path, env, log: Path, ns: str, priority: str = 'idle',
     return proc
 
 
-def _report(log: Path) -> dict:
-    line = _wait(log, 'RECORDER_REPORT ', 30)
-    if line is None:
+def _report(log: Path, bag: Path) -> dict:
+    """The recorder's report from the bag's metadata.yaml (once the recorder logged it)."""
+    if _wait(log, 'drops:', 30) is None:
         raise RuntimeError(log.read_text())
-    return json.loads(line.split(' ', 1)[1])
+    from timo_recorder.record_node import read_report
+    return read_report(bag)
 
 
 def loop_run(tmp: Path, domain: int, duration: float, record: str | None,
@@ -141,7 +141,7 @@ def loop_run(tmp: Path, domain: int, duration: float, record: str | None,
         if rec is not None:
             rec.send_signal(signal.SIGINT)
             rec.wait(timeout=30)
-            report = _report(tmp / 'recorder.log')
+            report = _report(tmp / 'recorder.log', tmp / 'bag')
             from timo_recorder.bag_reader import open_bag
             with open_bag(tmp / 'bag') as bag:
                 payload = sum(len(m.data) for m in bag.messages())
@@ -183,14 +183,16 @@ time.sleep(1.0)
         time.sleep(0.5)
         rec.send_signal(signal.SIGINT)
         rec.wait(timeout=60)
-        report = _report(tmp / 'recorder.log')
+        report = _report(tmp / 'recorder.log', tmp / 'bag')
         from timo_recorder.bag_reader import open_bag
         with open_bag(tmp / 'bag') as bag:
-            arrivals = [m.publish_time_ns for m in bag.messages(topics=[f'{ns}/disturbance'])]
+            received = sum(1 for _ in bag.messages(topics=[f'{ns}/disturbance']))
             payload = sum(len(m.data) for m in bag.messages(topics=[f'{ns}/disturbance']))
-        span = (max(arrivals) - min(arrivals)) / 1e9 if len(arrivals) > 1 else float('nan')
+        # the bag's publish time is its log time (the stamps): the rate is the publisher's,
+        # over the messages that arrived
+        span = count / published_rate
         return {'published': count, 'publish_rate': published_rate,
-                'received': len(arrivals), 'msgs_per_s': len(arrivals) / span,
+                'received': received, 'msgs_per_s': received / span,
                 'mb_per_s': payload / span / 1e6, 'lost_events': report['lost_events']}
     finally:
         stop_process(rec, timeout=5)

@@ -84,7 +84,7 @@ def test_a_bad_cpu_list_stops_each_node_with_its_name(tmp_path) -> None:
     env = graph_env(next_domain_id())
     bad = str(LAST + 1)
     message = f"cpu_affinity = '{bad}' is out of range"
-    for role, code in (('plant', 2), ('controller', 1), ('recorder', 2)):
+    for role, code in (('plant', 2), ('controller', 2), ('recorder', 2)):
         params = {'cpu_affinity': bad}
         if role == 'recorder':
             params['output'] = tmp_path / 'bag'

@@ -153,12 +153,12 @@ def test_invalid_runtime_parameters_are_refused(domain) -> None:
 
 
 def test_a_diverging_real_time_plant_stops_with_its_error(domain) -> None:
-    """A command of 1e300 N (finite, so accepted) blows the state up: the real-time thread's
-    overflow is logged as fatal and the plant exits with status 4, instead of the thread
-    dying while the node goes on reporting a silent controller."""
+    """A command of 1e300 N (finite, so accepted) blows the state up: the plant says that the
+    closed loop diverged, when and with which parameters, and exits with status 4, instead of
+    going on (or reporting a silent controller)."""
     from sensor_msgs.msg import JointState
 
-    from timo_sim_node.plant_node import REALTIME_ERROR_EXIT_CODE
+    from timo_sim_node.plant_node import DIVERGED_EXIT_CODE
     _, env, procs, tmp_path = domain
     plant_proc, plant_log = start_node('plant', PAPER_SCENARIO, None, {'mode': 'realtime'},
                                        env=env, log_dir=tmp_path)
@@ -170,8 +170,12 @@ def test_a_diverging_real_time_plant_stops_with_its_error(domain) -> None:
     while plant_proc.poll() is None and time.monotonic() < deadline:
         publisher.publish(convert.command_to_msg([1e300, 0.0, 0.0], probe.latest_stamp()))
         probe.spin(0.01)
-    assert plant_proc.poll() == REALTIME_ERROR_EXIT_CODE, plant_log.read_text()[-2000:]
-    assert 'real-time loop stopped at t = ' in plant_log.read_text()
+    assert plant_proc.poll() == DIVERGED_EXIT_CODE, plant_log.read_text()[-2000:]
+    text = plant_log.read_text()
+    assert 'closed loop diverged at t = ' in text and 'tip_mass = 2.0' in text
+    assert 'Traceback' not in text and 'FATAL' not in text
+    # nothing non-finite was published
+    assert all(all(math.isfinite(v) for v in values) for values in probe.measurements.values())
 
 
 def test_malformed_commands_are_refused_and_counted(domain) -> None:
@@ -341,10 +345,13 @@ def test_two_namespaced_twins_run_side_by_side(domain) -> None:
         assert np.array_equal(command, reference_command), namespace
 
 
-@pytest.mark.parametrize('order', [[], ['--controller-first']], ids=['plant-first',
-                                                                     'controller-first'])
-def test_timo_twin_bringup_in_either_order(domain, order) -> None:
-    """`timo twin` starts both nodes, waits for the end, stops them with SIGINT (exit 0)."""
+@pytest.mark.parametrize('order', [['--layout', 'processes'],
+                                   ['--layout', 'processes', '--controller-first'],
+                                   ['--layout', 'composed']],
+                         ids=['processes-plant-first', 'processes-controller-first', 'composed'])
+def test_timo_twin_bringup(domain, order) -> None:
+    """`timo twin` starts both nodes (two processes in either order, or composed in its own
+    process), waits for the end, stops them cleanly (exit 0)."""
     import json
     import subprocess
     import sys
@@ -355,5 +362,8 @@ def test_timo_twin_bringup_in_either_order(domain, order) -> None:
         capture_output=True, text=True, timeout=120, env=env)
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(result.stdout)
-    assert report['completed'] and report['exit_codes'] == {'plant': 0, 'controller': 0}
+    expected = ({'container': 0} if 'composed' in order
+                else {'plant': 0, 'controller': 0})
+    assert report['completed'] and report['exit_codes'] == expected
+    assert report['layout'] == order[1]
     assert report['final_time_s'] == pytest.approx(0.3)

@@ -7,7 +7,6 @@ A second, longer run is SIGKILLed mid-way to check what is left and its repair.
 """
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -27,6 +26,7 @@ from timo_msgs_py import convert, topics
 from timo_offline.scenario import PAPER_SCENARIO
 from timo_recorder import bag_writer
 from timo_recorder.bag_reader import format_info, open_bag
+from timo_recorder.record_node import read_report
 
 DURATION = 0.5
 PERIODS = 1000
@@ -64,11 +64,9 @@ def _start_twin(tmp: Path, env, duration: float, listeners: int = 1):
     return controller, plant, plant_log
 
 
-def _report(log: Path) -> dict:
-    for line in log.read_text().splitlines():
-        if line.startswith('RECORDER_REPORT '):
-            return json.loads(line.split(' ', 1)[1])
-    raise AssertionError(f'no report in the recorder log:\n{log.read_text()}')
+def _report(bag: Path) -> dict:
+    """The recorder's report, from the bag's metadata.yaml (custom_data)."""
+    return read_report(bag)
 
 
 def _recorded_run(tmp: Path, bag: Path, duration: float, during=None,
@@ -99,7 +97,7 @@ def _recorded_run(tmp: Path, bag: Path, duration: float, during=None,
     finally:
         for proc in (recorder, controller, plant):
             stop_process(proc, timeout=5.0)
-    return _report(tmp / 'recorder.log')
+    return _report(bag)
 
 
 @pytest.fixture(scope='module')
@@ -222,7 +220,8 @@ def test_counts_equal_what_was_published_and_nothing_is_dropped(recorded) -> Non
         assert counts[f'{NS}/{name}'] == PERIODS // 20 + 1, name          # profile_decimation 20
     assert counts[f'{NS}/diagnostics'] >= 1
     assert report['drops'] == 0 and report['lost_events'] == 0
-    assert report['stamp_gaps'] == {'boundary_state': 0, 'command': 0, 'clock': 0}
+    assert report['stamp_gaps'] == {name: 0 for name in topics.TOPICS}
+    assert report['cache_drops'] == {name: 0 for name in topics.TOPICS}
     with open_bag(bag) as reader:
         summary = reader.summary()
         assert {t: i.count for t, i in summary.topics.items()} == counts
@@ -240,7 +239,9 @@ def test_bag_info_prints_the_ros2_bag_info_layout(recorded) -> None:
                   'Start:', 'End:', f"Messages:          {report['message_count']}"):
         assert label in out, out
     line = next(li for li in out.splitlines() if f'Topic: {NS}/boundary_state ' in li)
-    assert line.startswith(f'Topic information: Topic: {NS}/boundary_state')
+    first = next(li for li in out.splitlines() if 'Topic: ' in li)
+    assert first.startswith(f'Topic information: Topic: {NS}/')        # channel order of the file
+    assert line.split('Topic: ', 1)[1].startswith(f'{NS}/boundary_state ')
     assert [part.strip() for part in line.split('|')][1:] == [
         'Type: sensor_msgs/msg/JointState', 'Count: 1001', 'Serialization Format: cdr']
     with open_bag(_mcap(bag)) as reader:                    # the bare file opens too
@@ -325,9 +326,7 @@ def test_a_starved_recorder_loses_nothing_reliable_and_counts_clock_gaps(tmp_pat
     counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
     periods = 6001
     gaps = report['stamp_gaps']
-    with open_bag(bag) as reader:
-        received = [m.publish_time_ns for m in reader.messages(topics=[f'{NS}/command'])]
-    pause = max(b - a for a, b in zip(received, received[1:], strict=False)) * 1e-9
+    pause = report['longest_pause_s']
     assert pause > 0.15, f'the hogs did not starve the recorder (longest pause {pause:.3f} s)'
     for name in ('boundary_state', 'command', 'clock'):
         assert counts[name] + gaps[name] == periods, (name, counts[name], gaps[name])
@@ -357,9 +356,7 @@ def _stopped_recorder_run(tmp: Path, environment: dict | None = None) -> tuple[d
 
     report = _recorded_run(tmp, bag, 3.0, during=stop, run_timeout=120.0, stop_timeout=60.0,
                            environment=environment)
-    with open_bag(bag) as reader:
-        received = [m.publish_time_ns for m in reader.messages(topics=[f'{NS}/command'])]
-    return report, max(b - a for a, b in zip(received, received[1:], strict=False)) * 1e-9
+    return report, report['longest_pause_s']
 
 
 @pytest.mark.ros
@@ -429,9 +426,13 @@ def test_topics_parameter_records_only_the_named_topics(tmp_path) -> None:
     report = _recorded_run(tmp_path, bag, DURATION,
                            recorder_params={'topics': "'boundary_state, /command'"})
     assert report['drops'] == 0
-    assert report['counts'] == {f'{NS}/boundary_state': PERIODS + 1,
-                                f'{NS}/command': PERIODS + 1}
+    assert set(report['counts']) == {f'{NS}/boundary_state', f'{NS}/command'}
+    with open_bag(bag) as reader:     # every period once (a slow start may add re-sends)
+        for name in ('boundary_state', 'command'):
+            stamps = {m.log_time_ns for m in reader.messages(topics=[f'{NS}/{name}'])}
+            assert stamps == {k * 500_000 for k in range(PERIODS + 1)}, name
     assert set(report['stamp_gaps']) == {'boundary_state', 'command'}
+    assert set(report['cache_drops']) == {'boundary_state', 'command'}
     metadata = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert sorted(t['topic_metadata']['name'] for t in metadata['topics_with_message_count']) \
         == [f'{NS}/boundary_state', f'{NS}/command']
@@ -466,9 +467,10 @@ def test_message_definition_parses_with_mcap_ros2_and_decodes_our_bytes(tmp_path
     with bag_writer.BagWriter(tmp_path / 'unit') as writer:
         channel = writer.add_topic('/js', 'sensor_msgs/msg/JointState', topics.CONTROL_QOS)
         assert writer.stamped(channel)
-        writer.write(channel, data, publish_time=123)
+        writer.write(channel, data)
     ((_, message, decoded),) = list(_decoded(tmp_path / 'unit' / 'unit_0.mcap'))
-    assert message.log_time == 3_000_000_250 and message.publish_time == 123
+    # log time = the stamp; foxglove-sdk's writer sets publish time = log time
+    assert message.log_time == message.publish_time == 3_000_000_250
     assert list(decoded.name) == ['a', 'bc']
     assert list(decoded.position) == [1.5, -2.0]
     assert decoded.header.frame_id == 'hub'

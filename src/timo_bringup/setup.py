@@ -29,6 +29,8 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
+            # lib/timo_bringup/twin_container: `ros2 run timo_bringup twin_container`
+            'twin_container = timo_bringup.container:main',
         ],
     },
 )

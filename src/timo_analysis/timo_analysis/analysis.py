@@ -468,8 +468,7 @@ class BagWriter:
         if channel is None:
             qos = contract.TOPICS.get(full.rsplit('/', 1)[-1], (None, contract.CONTROL_QOS))[1]
             channel = self._channels[full] = self._bag.add_topic(full, type_name, qos)
-        self._bag.write(channel, serialize_message(message), log_time=int(log_time_ns),
-                        publish_time=int(log_time_ns))
+        self._bag.write(channel, serialize_message(message), log_time=int(log_time_ns))
 
     def close(self) -> None:
         self._bag.close()

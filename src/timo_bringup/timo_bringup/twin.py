@@ -1,12 +1,23 @@
-"""Bringup without ``ros2 launch``: plant and controller as separate processes, and a monitor.
+"""Bringup without ``ros2 launch``: the twin's nodes as processes, and a monitor of the loop.
 
-:func:`start_twin` starts ``plant_node`` and ``controller_node`` (the installed executables:
-``lib/<pkg>/<exe>`` of a colcon install, the venv's console scripts, or ``python -m`` as a last
-resort) with ``--ros-args --params-file <scenario>`` and an optional namespace, in either
-order.  :class:`LoopMonitor` is an ordinary rclpy node that listens to ``boundary_state`` and
-``command`` and keeps both streams (values and stamps) for the outcome report and the tests.
-``timo twin`` (:mod:`timo_cli.verbs.twin`) and ``launch/twin.launch.py`` start the same
-two nodes with the same arguments.
+Two layouts (``timo twin --layout``, ``timo demo --layout``, ``twin.launch.py layout:=``):
+
+* ``composed`` (default): plant, controller (and recorder) in one process, the container of
+  :mod:`timo_bringup.container` (``twin_container``), either started here as a process
+  (:func:`start_container`) or run in the caller's own process (``timo twin``);
+* ``processes``: each node its own process (:func:`start_node`, :func:`start_twin`): how a
+  user runs a real controller against the twin.
+
+Executables are the installed ones (``lib/<pkg>/<exe>`` of a colcon install, the venv's
+console scripts, or ``python -m`` as a last resort), started with ``--ros-args --params-file
+<scenario>`` and per-node overrides in a second params file (:func:`overrides_file`: the way
+``ros2 launch`` passes node parameters, which also works for several nodes in one process).
+Children get SIGTERM when the process that started them dies (Linux ``PR_SET_PDEATHSIG``), so
+a killed ``timo twin`` leaves no node behind.
+
+:class:`LoopMonitor` keeps the ``boundary_state`` and ``command`` streams (values and stamps)
+for the outcome report and the tests: over DDS (an ordinary node), or in the container's own
+process through the intra-process hand-off (``in_process=True``: no DDS delivery).
 """
 from __future__ import annotations
 
@@ -23,7 +34,12 @@ from pathlib import Path
 EXECUTABLES = {'plant': ('timo_sim_node', 'plant_node'),
                'controller': ('timo_controller_node', 'controller_node')}
 #: Tools started beside the nodes (not by ``start_twin``).
-TOOLS = {'recorder': ('timo_recorder', 'recorder')}
+TOOLS = {'recorder': ('timo_recorder', 'recorder'),
+         'container': ('timo_bringup', 'twin_container')}
+LAYOUTS = ('composed', 'processes')
+#: Node name of each role: the params-file section of its overrides.
+NODE_NAMES = {'plant': 'timo_plant', 'controller': 'timo_controller',
+              'recorder': 'timo_recorder'}
 
 
 def executable(role: str) -> list[str]:
@@ -37,6 +53,70 @@ def executable(role: str) -> list[str]:
     if Path(found).is_file():
         return [str(found)]
     return [sys.executable, '-m', f'{package}.{name}']
+
+
+def overrides_file(parameters: dict[str, dict[str, object]], directory: Path | None = None
+                   ) -> Path:
+    """A params file with ``{node name: {parameter: value}}`` in ``/**/<node>`` sections (any
+    namespace), given after the scenario so that its values win; as ``ros2 launch`` does it."""
+    import tempfile
+
+    import yaml
+    document = {f'/**/{node}': {'ros__parameters': dict(values)}
+                for node, values in parameters.items() if values}
+    handle = tempfile.NamedTemporaryFile('w', suffix='.yaml', prefix='timo_overrides_',
+                                         dir=directory, delete=False)
+    with handle:
+        yaml.safe_dump(document, handle)
+    return Path(handle.name)
+
+
+def _die_with_parent() -> None:
+    """preexec_fn: SIGTERM this child when the process that started it dies (Linux)."""
+    import ctypes
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)      # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def popen(cmd: list[str], out, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """A child process of the twin: output to ``out``, no stdin, dies with its parent."""
+    return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
+                            stdin=subprocess.DEVNULL,
+                            preexec_fn=_die_with_parent if sys.platform.startswith('linux')
+                            else None)
+
+
+def container_command(roles: list[str] | tuple[str, ...], scenario: str | Path,
+                      namespace: str | None = None,
+                      parameters: dict[str, dict[str, object]] | None = None,
+                      directory: Path | None = None) -> list[str]:
+    """``twin_container <roles> --ros-args --params-file <scenario> [--params-file <overrides>]
+    [-r __ns:=<ns>]`` with ``parameters`` = {node name: {parameter: value}}."""
+    cmd = executable('container') + list(roles) + ['--ros-args', '--params-file', str(scenario)]
+    if parameters and any(parameters.values()):
+        cmd += ['--params-file', str(overrides_file(parameters, directory))]
+    if namespace:
+        cmd += ['-r', f'__ns:={namespace}']
+    return cmd
+
+
+def start_container(roles: list[str] | tuple[str, ...], scenario: str | Path,
+                    namespace: str | None = None,
+                    parameters: dict[str, dict[str, object]] | None = None,
+                    env: dict[str, str] | None = None, log_dir: Path | None = None
+                    ) -> tuple[subprocess.Popen, Path | None]:
+    """Start the one-process twin; its output goes to ``log_dir/container.log`` if given."""
+    cmd = container_command(roles, scenario, namespace, parameters, log_dir)
+    log_path = None
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        log_path = log_dir / 'container.log'
+        out = open(log_path, 'w')
+    else:
+        out = subprocess.DEVNULL
+    return popen(cmd, out, env), log_path
 
 
 def node_command(role: str, scenario: str | Path, namespace: str | None = None,
@@ -92,9 +172,7 @@ def start_node(role: str, scenario: str | Path, namespace: str | None = None,
         out = open(log_path, 'w')
     else:
         out = subprocess.DEVNULL
-    proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
-                            stdin=subprocess.DEVNULL)
-    return proc, log_path
+    return popen(cmd, out, env), log_path
 
 
 def start_twin(scenario: str | Path, namespace: str | None = None, mode: str | None = None,
@@ -119,58 +197,105 @@ def start_twin(scenario: str | Path, namespace: str | None = None, mode: str | N
 
 
 class LoopMonitor:
-    """A node that records ``boundary_state`` and ``command`` (values in arrival order).
+    """The ``boundary_state`` and ``command`` streams of a twin, by stamp.
 
     ``measurements`` and ``commands`` map a stamp (ns) to the values of the first message
-    with that stamp; re-sent duplicates are counted in ``duplicates``.
+    with that stamp; re-sent duplicates are counted in ``duplicates``.  Over DDS it is a node
+    of its own (``timo_monitor``) with raw, deep readers; with ``in_process=True`` it takes the
+    bytes that this process's plant and controller publish (:mod:`timo_msgs_py.intra`) and
+    decodes them only when asked.  ``plant_diagnostics`` holds the values of the plant's
+    latest diagnostics (lateness, stale commands, ...), over DDS only.
     """
 
-    def __init__(self, namespace: str | None = None, context=None) -> None:
+    def __init__(self, namespace: str | None = None, context=None,
+                 in_process: bool = False) -> None:
+        import collections
+
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.qos import QoSProfile
         from sensor_msgs.msg import JointState
 
-        from timo_msgs_py import convert, topics
+        from timo_msgs_py import convert, intra, topics
         self._convert = convert
-        self.node = rclpy.create_node('timo_monitor', namespace=namespace or '',
-                                      context=context, start_parameter_services=False)
-        self.measurements: dict[int, list[float]] = {}
-        self.commands: dict[int, list[float]] = {}
+        self._measurements: dict[int, list[float]] = {}
+        self._commands: dict[int, list[float]] = {}
         self.duplicates = 0
         self.malformed = 0
+        self.plant_diagnostics: dict[str, str] = {}
+        self._raw = {topics.BOUNDARY_STATE: collections.deque(),
+                     topics.COMMAND: collections.deque()}
+        self._handles = []
+        self.node = None
+        if in_process:
+            prefix = (namespace or '').rstrip('/')
+            for name, items in self._raw.items():
+                self._handles.append(intra.subscribe(f'{prefix}/{name}', items.append, context))
+            return
+        self.node = rclpy.create_node('timo_monitor', namespace=namespace or '',
+                                      context=context, start_parameter_services=False)
         # A deep reader history: DDS keeps receiving while Python is busy elsewhere, so the
         # monitor loses nothing even when it is spun slower than the loop runs.
         qos = QoSProfile(depth=200_000, reliability=topics.CONTROL_QOS.reliability,
                          durability=topics.CONTROL_QOS.durability)
+        # (a lambda: rclpy inspects the callback's signature, which a builtin method lacks)
+        states, commands = self._raw[topics.BOUNDARY_STATE], self._raw[topics.COMMAND]
         self.state_subscription = self.node.create_subscription(
-            JointState, topics.BOUNDARY_STATE, self._on_state, qos)
+            JointState, topics.BOUNDARY_STATE, lambda data: states.append(data), qos, raw=True)
         self.command_subscription = self.node.create_subscription(
-            JointState, topics.COMMAND, self._on_command, qos)
+            JointState, topics.COMMAND, lambda data: commands.append(data), qos, raw=True)
+        self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics,
+                                      topics.DIAGNOSTICS_QOS)
 
-    def _on_state(self, msg) -> None:
-        try:
-            values, stamp = self._convert.measurement_from_msg(msg)
-        except self._convert.MalformedMessage:
-            self.malformed += 1
-            return
-        if stamp in self.measurements:
-            self.duplicates += 1
-        else:
-            self.measurements[stamp] = values
+    def _on_diagnostics(self, msg) -> None:
+        from timo_msgs_py import topics
+        for status in msg.status:
+            if status.name == topics.PLANT_NODE:
+                self.plant_diagnostics = {kv.key: kv.value for kv in status.values}
 
-    def _on_command(self, msg) -> None:
-        try:
-            values, stamp = self._convert.command_from_msg(msg)
-        except self._convert.MalformedMessage:
-            self.malformed += 1
-            return
-        if stamp in self.commands:
-            self.duplicates += 1
-        else:
-            self.commands[stamp] = values
+    def _decode(self) -> None:
+        """Decode what arrived since the last call into ``measurements`` / ``commands``."""
+        from timo_msgs_py import topics
+        convert = self._convert
+        for name, into, decode in (
+                (topics.BOUNDARY_STATE, self._measurements, convert.measurement_from_cdr),
+                (topics.COMMAND, self._commands, convert.command_from_cdr)):
+            items = self._raw[name]
+            while items:
+                try:
+                    values, stamp = decode(items.popleft())
+                except convert.MalformedMessage:
+                    self.malformed += 1
+                    continue
+                if stamp in into:
+                    self.duplicates += 1
+                else:
+                    into[stamp] = values
+
+    @property
+    def measurements(self) -> dict[int, list[float]]:
+        self._decode()
+        return self._measurements
+
+    @property
+    def commands(self) -> dict[int, list[float]]:
+        self._decode()
+        return self._commands
 
     def latest_stamp(self) -> int:
-        return max(self.commands, default=-1)
+        """The stamp of the latest command (-1 before the first): cheap, decodes one message."""
+        items = self._raw[self._topic_command]
+        if items:
+            try:
+                return self._convert.command_from_cdr(items[-1])[1]
+            except self._convert.MalformedMessage:
+                pass
+        return max(self._commands, default=-1)
+
+    @property
+    def _topic_command(self) -> str:
+        from timo_msgs_py import topics
+        return topics.COMMAND
 
     def spin_until(self, condition, timeout: float, executor=None) -> bool:
         """Spin until ``condition()`` is true or ``timeout`` wall seconds pass."""
@@ -188,13 +313,17 @@ class LoopMonitor:
     def arrays(self):
         """(t [s], measurement (K, 10), command (K, 3)) over the stamps seen on both."""
         import numpy as np
-        stamps = sorted(set(self.measurements) & set(self.commands))
+        measurements, commands = self.measurements, self.commands
+        stamps = sorted(set(measurements) & set(commands))
         t = np.array(stamps, dtype=np.int64) * 1e-9
-        return (t, np.array([self.measurements[s] for s in stamps]).reshape(-1, 10),
-                np.array([self.commands[s] for s in stamps]).reshape(-1, 3))
+        return (t, np.array([measurements[s] for s in stamps]).reshape(-1, 10),
+                np.array([commands[s] for s in stamps]).reshape(-1, 3))
 
     def destroy(self) -> None:
-        self.node.destroy_node()
+        for handle in self._handles:
+            handle.cancel()
+        if self.node is not None:
+            self.node.destroy_node()
 
 
 def outcome(t, measurement, theta_desired: float) -> dict[str, float]:

@@ -40,13 +40,29 @@ Open loop (``open_loop``, read only, default false)
     Every measurement is answered with u = γ1 = γ2 = 0 and the estimates stay at their initial
     values, as in the one-process open-loop run; e and ζ are still published.
 
-Idempotence (a lock-step plant re-sends a measurement whose answer did not arrive in time)
+Idempotence and order (a lock-step plant re-sends a measurement whose answer did not arrive)
     * stamp == last answered stamp: a re-send; the cached command and controller_state are
       published again unchanged and the adaptive laws are *not* advanced again;
-    * stamp < last answered stamp: time went backwards, the plant was reset; the estimates go
-      back to ``initial_state(gains)`` (logged, counted), then the measurement is answered;
+    * stamp == 0 < last answered stamp: the plant was reset (it starts again at t = 0); the
+      estimates go back to ``initial_state(gains)`` (logged, counted), then it is answered;
+    * any other stamp < last, or a stamp more than ``max_stamp_jump`` seconds ahead of the last
+      one: not the plant's next measurement (a stray or foreign publisher, a bag replayed into
+      the twin); refused, counted and warned about, the estimates untouched;
     * a malformed measurement (wrong names or lengths, NaN, infinity) is refused: counted,
       warned about (throttled), not answered, and the estimates are left untouched.
+
+One plant, one controller: a second publisher on ``boundary_state`` or ``command`` (a second
+twin in the same namespace, ``timo play`` into a live twin) would mix two loops.  The node
+checks the graph every 20 ms: with more than one publisher on either topic it stops answering,
+logs an error naming the publishing nodes and exits with status 5 (:data:`CONFLICT_EXIT_CODE`).
+
+A command that comes out non-finite (the estimates overflowed) is not published: the error
+says the closed loop diverged and the node exits with status 4.
+
+Wire format: ``boundary_state`` is read raw and decoded by :mod:`timo_msgs_py.cdr` (one
+``struct`` call; other layouts fall back to a full deserialization with the same checks), and
+``command`` / ``controller_state`` are published as CDR bytes through
+:class:`timo_msgs_py.intra.Publisher`.
 
 Run: ``ros2 run timo_controller_node controller_node --ros-args --params-file
 paper_scenario.yaml`` (or ``python -m timo_controller_node.controller_node``).
@@ -58,7 +74,6 @@ import math
 import sys
 from collections.abc import Iterable
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -67,15 +82,18 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from timo_controller_node.core.gains import ControllerGains
 from timo_controller_node.core.laws import initial_state, update
-from timo_msgs_py import convert, runtime, topics
+from timo_msgs_py import convert, intra, runtime, topics
+
+#: Exit status when the closed loop diverged (a non-finite command).
+DIVERGED_EXIT_CODE = 4
+#: Exit status when a second plant or controller publishes on the loop's topics.
+CONFLICT_EXIT_CODE = 5
 
 #: Strictly positive parameters: the ROS range is inclusive, so it starts at 0 and the on-set
 #: callback refuses 0 itself (ControllerGains validation).
@@ -182,6 +200,12 @@ class ControllerNode(Node):
                 description='answer every measurement with u = γ1 = γ2 = 0 and leave the '
                 'estimates at their initial values (the paper\'s open-loop run, figs. 2-3)',
                 read_only=True)).value
+        self._max_jump_ns = round(1e9 * self.declare_parameter(
+            'max_stamp_jump', 1.0, ParameterDescriptor(
+                description='s: a measurement stamped more than this ahead of the last one is '
+                'not the plant\'s next one and is refused', read_only=True,
+                floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6,
+                                                         step=0.0)])).value)
         cpu_affinity = runtime.declare_cpu_affinity(self)
         if runtime.apply_cpu_affinity(cpu_affinity):
             self.get_logger().info(f'on CPU {cpu_affinity}')
@@ -194,27 +218,32 @@ class ControllerNode(Node):
         self._last_stamp_ns: int | None = None
         self._answered = 0
         self._refused = 0
+        self._out_of_order = 0
         self._refused_at_last_report = 0
         self._resends = 0
         self._resets = 0
         self._deferred = 0
-        # One message object per topic, refilled for every answer; after an answer they hold
-        # exactly what was published, which is what a re-send gets again.
-        self._command_msg = JointState()
-        self._state_msg = JointState()
+        #: Exit status for runtime.run_nodes (4 diverged, 5 a second plant or controller).
+        self.exit_code = 0
+        self._stopped = False
+        # The last answer's bytes: what a re-send gets again.
+        self._command_cdr = b''
+        self._state_cdr = b''
 
-        self._command_pub = self.create_publisher(JointState, topics.COMMAND, topics.CONTROL_QOS)
-        self._state_pub = self.create_publisher(
-            JointState, topics.CONTROLLER_STATE, topics.CONTROL_QOS)
-        self._diagnostics_pub = self.create_publisher(
-            DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self._command_pub = intra.Publisher(self, JointState, topics.COMMAND, topics.CONTROL_QOS)
+        self._state_pub = intra.Publisher(self, JointState, topics.CONTROLLER_STATE,
+                                          topics.CONTROL_QOS)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
+                                                      topics.DIAGNOSTICS_QOS)
         self._measurement_sub = self.create_subscription(
             JointState, topics.BOUNDARY_STATE, self._on_measurement,
-            topics.MEASUREMENT_READER_QOS)
+            topics.MEASUREMENT_READER_QOS, raw=True)
         # Wall time on purpose: with use_sim_time a paused or lock-stepped plant must not stop
         # the health report.
-        self._diagnostics_timer = self.create_timer(
-            1.0, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diagnostics_timer = self.create_timer(1.0, self._publish_diagnostics,
+                                                    clock=steady)
+        self.create_timer(0.02, self._check_graph, clock=steady)
         self.get_logger().info(
             f'controller ready: Tc = {self._gains.control_period} s, '
             f'θd = {self._gains.theta_desired} rad')
@@ -242,9 +271,11 @@ class ControllerNode(Node):
 
     # --- hot path ----------------------------------------------------------------------------
 
-    def _on_measurement(self, msg: JointState) -> None:
+    def _on_measurement(self, data: bytes) -> None:
+        if self._stopped:
+            return
         try:
-            measurement, stamp_ns = convert.measurement_from_msg(msg)
+            measurement, stamp_ns = convert.measurement_from_cdr(data)
         except convert.MalformedMessage as exc:
             self._refused += 1
             self.get_logger().warning(f'refused measurement: {exc}', throttle_duration_sec=5.0)
@@ -259,36 +290,74 @@ class ControllerNode(Node):
         if last is not None:
             if stamp_ns == last:
                 self._resends += 1
-                self._command_pub.publish(self._command_msg)
-                self._state_pub.publish(self._state_msg)
+                self._command_pub.publish_bytes(self._command_cdr)
+                self._state_pub.publish_bytes(self._state_cdr)
                 return
-            if stamp_ns < last:
-                self._reset_estimates(stamp_ns, last)
+            if stamp_ns == 0:
+                self._reset_estimates(last)
+            elif stamp_ns < last or stamp_ns - last > self._max_jump_ns:
+                self._out_of_order += 1
+                self.get_logger().warning(
+                    f'refused measurement stamped {stamp_ns * 1e-9:.6f} s after '
+                    f'{last * 1e-9:.6f} s: not the plant\'s next measurement (a stray or '
+                    'foreign publisher?)', throttle_duration_sec=5.0)
+                return
         gains = self._gains
         state = self._state
         command, new_state, errors = update(state, measurement, gains, gains.control_period)
         if self._open_loop:
             command, new_state = _ZERO_COMMAND, state
-        self._command_pub.publish(convert.command_to_msg(command, stamp_ns, self._command_msg))
-        self._state_pub.publish(
-            convert.controller_state_to_msg(state, errors, stamp_ns, self._state_msg))
+        elif not (math.isfinite(command[0]) and math.isfinite(command[1])
+                  and math.isfinite(command[2])):
+            self._stop(DIVERGED_EXIT_CODE,
+                       f'closed loop diverged at t = {stamp_ns * 1e-9:.6f} s: the command is '
+                       f'not finite (u, γ1, γ2 = {tuple(command)}, e = {errors[0]!r})')
+            return
+        self._command_cdr = data = convert.command_to_cdr(command, stamp_ns)
+        self._command_pub.publish_bytes(data)
+        self._state_cdr = data = convert.controller_state_to_cdr(state, errors, stamp_ns)
+        self._state_pub.publish_bytes(data)
         self._state = new_state
         self._last_stamp_ns = stamp_ns
         self._answered += 1
 
-    def _reset_estimates(self, stamp_ns: int, last_ns: int) -> None:
+    def _reset_estimates(self, last_ns: int) -> None:
         self._state = initial_state(self._gains)
         self._resets += 1
         self.get_logger().info(
-            f'measurement stamp {stamp_ns * 1e-9:.6f} s is older than the last answered '
-            f'{last_ns * 1e-9:.6f} s: plant reset, estimates back to their initial values')
+            f'measurement of t = 0 after {last_ns * 1e-9:.6f} s: plant reset, estimates back '
+            'to their initial values')
+
+    def _check_graph(self) -> None:
+        """A second plant or controller on the loop's topics ends this node (status 5)."""
+        if self._stopped:
+            return
+        for topic in (topics.BOUNDARY_STATE, topics.COMMAND):
+            name = self.resolve_topic_name(topic)
+            if self.count_publishers(name) > 1:
+                nodes = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
+                               for i in self.get_publishers_info_by_topic(name))
+                self._stop(CONFLICT_EXIT_CODE,
+                           f'{len(nodes)} publishers on {name} ({", ".join(nodes)}): a second '
+                           'plant or controller (another twin in this namespace, or a bag '
+                           'played into it) would mix two loops; stopping')
+                return
+
+    def _stop(self, code: int, reason: str) -> None:
+        self._stopped = True
+        self.exit_code = code
+        self.get_logger().error(reason)
+        self._publish_diagnostics(error=reason)
+        runtime.stop_requested.set()
 
     # --- diagnostics -------------------------------------------------------------------------
 
-    def _publish_diagnostics(self) -> None:
+    def _publish_diagnostics(self, error: str = '') -> None:
         refused_now = self._refused - self._refused_at_last_report
         self._refused_at_last_report = self._refused
-        if refused_now:
+        if error:
+            level, message = DiagnosticStatus.ERROR, error
+        elif refused_now:
             level = DiagnosticStatus.WARN
             message = f'{refused_now} malformed measurement(s) refused in the last report period'
         else:
@@ -301,6 +370,7 @@ class ControllerNode(Node):
             values={
                 'answered': self._answered,
                 'refused_measurements': self._refused,
+                'out_of_order_measurements': self._out_of_order,
                 'resends_answered': self._resends,
                 'resets': self._resets,
                 'deferred_before_start': self._deferred,
@@ -311,22 +381,9 @@ class ControllerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point of ``controller_node``; returns 0 on SIGINT, 1 on invalid start-up params."""
-    runtime.init(args)
-    node = None
-    try:
-        node = ControllerNode()
-        runtime.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, ParameterException) as exc:
-        rclpy.logging.get_logger(topics.CONTROLLER_NODE).fatal(f'invalid parameters: {exc}')
-        return 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    """Entry point of ``controller_node``: 0 after SIGINT/SIGTERM, 2 for invalid start-up
+    parameters, 4 when the loop diverged, 5 with a second plant or controller."""
+    return runtime.run_nodes(lambda: [ControllerNode()], args, name=topics.CONTROLLER_NODE)
 
 
 if __name__ == '__main__':

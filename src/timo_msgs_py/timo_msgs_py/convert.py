@@ -6,8 +6,12 @@ torque, so ``ros2 topic echo`` shows what each number is.  Stamps are simulation
 
 ``*_from_msg`` functions refuse malformed messages (wrong names or lengths, NaN, infinity) by
 raising :class:`MalformedMessage`; callers count and report those and never integrate them.
-Hot-path ``*_to_msg`` functions fill a message object they are given, so nodes can reuse one
-message per topic instead of building a new one every period.
+Hot path: the loop's own messages (boundary_state, command, controller_state, disturbance,
+clock) have fixed layouts; ``*_to_cdr`` writes their CDR bytes in one ``struct`` call and
+``*_from_cdr`` reads them back (:mod:`timo_msgs_py.cdr`: the same bytes as rclpy's serializer),
+which the nodes publish and take with ``raw=True``.  Bytes of any other layout fall back to a
+full deserialization and the message checks below, so a malformed message is refused with the
+same reason either way.  The ``*_to_msg`` functions fill a message object for the tools.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker
 
-from timo_msgs_py import layout
+from timo_msgs_py import cdr, layout
 
 #: Names of the command entries (effort = u [N], γ1 [N m], γ2 [N m]).
 COMMAND_NAMES: list[str] = list(layout.COMMAND_FIELDS)
@@ -38,6 +42,15 @@ ENERGY_NAMES: list[str] = ['total', 'beam', 'beam_kinetic', 'beam_rotary', 'bend
                            'tip_kinetic', 'tip_rotary', 'hub_kinetic']
 
 _BOUNDARY_NAMES = list(layout.BOUNDARY_QUANTITIES)
+
+#: CDR layouts of the loop's messages (position, velocity, effort counts as on the wire).
+MEASUREMENT = cdr.JointStateLayout(_BOUNDARY_NAMES, position=len(_BOUNDARY_NAMES),
+                                   velocity=len(_BOUNDARY_NAMES))
+COMMAND = cdr.JointStateLayout(COMMAND_NAMES, effort=layout.COMMAND_SIZE)
+CONTROLLER_STATE = cdr.JointStateLayout(CONTROLLER_STATE_NAMES,
+                                        position=len(CONTROLLER_STATE_NAMES))
+DISTURBANCE = cdr.JointStateLayout(DISTURBANCE_NAMES, effort=len(DISTURBANCE_NAMES))
+CLOCK = cdr.ClockLayout()
 
 
 class MalformedMessage(ValueError):
@@ -118,6 +131,81 @@ def command_from_msg(msg: JointState) -> tuple[list[float], int]:
         raise MalformedMessage(f'command: {len(effort)} efforts, expected {layout.COMMAND_SIZE}')
     _finite(effort, 'command')
     return effort, nanoseconds_from_stamp(msg.header.stamp)
+
+
+# --- the loop's messages as CDR bytes ------------------------------------------------------
+
+def measurement_to_cdr(measurement: Sequence[float], stamp_ns: int) -> bytes:
+    """boundary_state bytes of the measurement (``layout.MEASUREMENT_FIELDS`` order)."""
+    return MEASUREMENT.encode(stamp_ns, measurement[0::2], measurement[1::2])
+
+
+def measurement_from_cdr(data: bytes) -> tuple[list[float], int]:
+    """(measurement in ``MEASUREMENT_FIELDS`` order, stamp in ns) of boundary_state bytes.
+
+    :raises MalformedMessage: as :func:`measurement_from_msg` (names, lengths, NaN, ...).
+    """
+    try:
+        stamp, position, velocity, _ = MEASUREMENT.decode(data)
+    except cdr.LayoutMismatch:
+        return measurement_from_msg(_deserialize(data, 'boundary_state'))
+    values = [0.0] * layout.MEASUREMENT_SIZE
+    values[0::2] = position
+    values[1::2] = velocity
+    _finite(values, 'boundary_state')
+    return values, stamp
+
+
+def command_to_cdr(command: Sequence[float], stamp_ns: int) -> bytes:
+    """command bytes of (u, γ1, γ2), stamped with the answered measurement."""
+    return COMMAND.encode(stamp_ns, (), (), command)
+
+
+def command_from_cdr(data: bytes) -> tuple[list[float], int]:
+    """((u, γ1, γ2), stamp in ns) of command bytes; raises MalformedMessage."""
+    try:
+        stamp, _, _, effort = COMMAND.decode(data)
+    except cdr.LayoutMismatch:
+        return command_from_msg(_deserialize(data, 'command'))
+    _finite(effort, 'command')
+    return list(effort), stamp
+
+
+def controller_state_to_cdr(estimates: Sequence[float], errors: Sequence[float],
+                            stamp_ns: int) -> bytes:
+    """controller_state bytes: estimates (K̂, M̂, EÎ, Ĵ, Îh, D̂1-3), then e, ζ1-3."""
+    return CONTROLLER_STATE.encode(stamp_ns, (*estimates, *errors))
+
+
+def disturbance_to_cdr(disturbance: Sequence[float], stamp_ns: int) -> bytes:
+    """disturbance bytes of (d1, d2, d3)."""
+    return DISTURBANCE.encode(stamp_ns, (), (), disturbance)
+
+
+def clock_to_cdr(stamp_ns: int) -> bytes:
+    return CLOCK.encode(stamp_ns)
+
+
+ENERGY = cdr.JointStateLayout(ENERGY_NAMES, position=len(ENERGY_NAMES))
+
+
+def energy_to_cdr(total: float, beam: float, parts: Sequence[float], stamp_ns: int) -> bytes:
+    """energy bytes: E, V_e (eq. 29) and the seven parts of E (J)."""
+    return ENERGY.encode(stamp_ns, (total, beam, *parts))
+
+
+def profile_layout(names: list[str]) -> cdr.JointStateLayout:
+    """The layout of a profile ω(z) or φ(z) with these node names (position and velocity)."""
+    return cdr.JointStateLayout(names, position=len(names), velocity=len(names))
+
+
+def _deserialize(data: bytes, topic: str) -> JointState:
+    from rclpy.serialization import deserialize_message
+    try:
+        return deserialize_message(data, JointState)
+    except Exception as error:  # noqa: BLE001 - rclpy raises several kinds for bad bytes
+        raise MalformedMessage(f'{topic}: {len(data)} bytes that are not a JointState '
+                               f'({type(error).__name__})') from None
 
 
 # --- telemetry -----------------------------------------------------------------------------

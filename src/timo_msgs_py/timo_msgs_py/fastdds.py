@@ -226,8 +226,10 @@ def _zombie_note() -> str:
     if not zombies:
         return ''
     size = sum(file_bytes(path) for path in zombies)
+    import shutil
+    command = 'timo shm clean' if shutil.which('timo') else 'ros2 run timo_cli timo shm clean'
     return (f'; {len(zombies)} Fast DDS shared-memory files of killed processes in '
-            f'{SHM_DIRECTORY} ({size / 1e6:.0f} MB): timo shm clean removes them')
+            f'{SHM_DIRECTORY} ({size / 1e6:.0f} MB): {command} removes them')
 
 
 def configure(environ: MutableMapping[str, str] | None = None) -> str:

@@ -14,7 +14,9 @@ same bytes to an in-process reader costs a list append.
   bytes on DDS (every other reader, in this process or not, gets them as usual) and then gives
   them to each :func:`subscribe` sink of the same topic in the same context.
 * :func:`subscribe` registers ``sink(data: bytes)`` for a resolved topic name; it is called in
-  the publisher's thread, so it must be cheap (append to a buffer) and must not block.
+  the publisher's thread, so it must be cheap (``collections.deque(maxlen=n).append``: no
+  Python frame at all) and must not block.  :func:`published` counts what the sinks were
+  given, so a reader whose bounded deque dropped messages counts exactly how many.
   A sink that raises is removed and the error kept in :data:`sink_errors`: a reader's bug must
   not stop the plant.
 * Which topics to take this way is the reader's choice: a topic whose every publisher runs in
@@ -36,6 +38,9 @@ _lock = threading.Lock()
 #: (id of the rclpy context, resolved topic) → the sinks of that topic (one list object per key,
 #: shared with every Publisher of the key, so a sink added later is seen at once).
 _sinks: dict[tuple[int, str], list[Sink]] = {}
+#: (context id, topic) → [messages published to sinks]: a reader compares it with what it
+#: took to count what it lost (a sink may be a bounded ``deque.append`` that drops silently).
+_published: dict[tuple[int, str], list[int]] = {}
 #: Errors of sinks that raised (and were removed), as (topic, repr of the error).
 sink_errors: list[tuple[str, str]] = []
 
@@ -50,6 +55,12 @@ def _key(context, topic: str) -> tuple[int, str]:
 def _sink_list(context, topic: str) -> list[Sink]:
     with _lock:
         return _sinks.setdefault(_key(context, topic), [])
+
+
+def published(topic: str, context=None) -> int:
+    """Messages published on ``topic`` in this process while it had sinks."""
+    with _lock:
+        return _published.setdefault(_key(context, topic), [0])[0]
 
 
 @dataclass
@@ -89,10 +100,15 @@ class Publisher:
         self.topic: str = self.publisher.topic_name
         self.msg_type = msg_type
         self._sinks = _sink_list(node.context, self.topic)
+        with _lock:
+            self._published = _published.setdefault(_key(node.context, self.topic), [0])
 
     def publish_bytes(self, data: bytes) -> None:
         """Publish serialized CDR ``data`` on DDS, then hand it to the in-process sinks."""
         self.publisher.publish(data)
+        if not self._sinks:
+            return
+        self._published[0] += 1
         failed = None
         for sink in self._sinks:
             try:
@@ -101,11 +117,6 @@ class Publisher:
                 failed = (failed or []) + [(sink, error)]
         if failed:
             self._remove(failed)
-
-    def publish(self, msg) -> None:
-        """Serialize ``msg`` (rclpy's serializer) and :meth:`publish_bytes` it."""
-        from rclpy.serialization import serialize_message
-        self.publish_bytes(serialize_message(msg))
 
     def _remove(self, failed: list[tuple[Sink, Exception]]) -> None:
         with _lock:

@@ -14,13 +14,29 @@ their threads changes the loop's rate by ±20 % from one start to the next on tw
 included) to the CPUs of a list in ``taskset -c`` form ('1', '0,2', '0-3').
 
 Every twin process starts ROS through :func:`init`: the Fast DDS shared-memory sizing of
-:mod:`timo_msgs_py.fastdds` first (how long a reader may stall without losses), then
-``rclpy.init``.
+:mod:`timo_msgs_py.fastdds` first (how long a reader may stall without losses), a timer slack
+of 1 ns (Linux: a thread's short sleeps and waits otherwise overshoot by the default 50 µs
+slack; measured here, an idle ``spin_once(0)`` costs 90 µs with it and 35 µs without), then
+``rclpy.init`` without rclpy's signal handlers: :func:`spin` ends on SIGINT or SIGTERM by
+returning, so that every node is destroyed and every file closed before the context goes
+(rclpy's handlers shut the context down at once, and a node still publishing then fails
+with "publisher's context is invalid").
+
+:func:`spin` drives one executor for any number of nodes of one process (a node alone, or a
+composed twin) and the nodes that pace themselves by the wall clock (:class:`Paced`: the
+real-time plant): it runs their due periods between executor events, in the same thread, so
+no period and no callback ever run at the same time.
 """
 from __future__ import annotations
 
+import ctypes
 import os
-from collections.abc import Callable
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Protocol, runtime_checkable
 
 import rclpy
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -127,36 +143,162 @@ def declare_cpu_affinity(node: Node) -> str:
 
 #: What :func:`init` did about Fast DDS (for the node's start-up log).
 middleware_setup = ''
+#: Set by SIGINT or SIGTERM once :func:`init` ran: :func:`spin` returns, the caller cleans up.
+stop_requested = threading.Event()
+#: Signals received since :func:`init` (a second one lets callers skip slow clean-up steps).
+signals_received = 0
+
+_PR_SET_TIMERSLACK = 29
 
 
-def init(args: list[str] | None = None, **kwargs) -> str:
-    """``rclpy.init(args, **kwargs)`` after :func:`timo_msgs_py.fastdds.configure`; returns
-    (and keeps in :data:`middleware_setup`) what was done about Fast DDS."""
-    global middleware_setup
+def set_timer_slack(nanoseconds: int = 1) -> bool:
+    """Linux timer slack of the calling thread (threads started later inherit it)."""
+    if not sys.platform.startswith('linux'):
+        return False
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, nanoseconds,
+                                                       0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _on_signal(signum, frame) -> None:
+    global signals_received
+    signals_received += 1
+    stop_requested.set()
+
+
+#: 'flag' once :func:`init` installed the twin's own handlers (nodes, the container).
+_signal_mode = 'rclpy'
+
+
+def install_signal_handlers() -> None:
+    """SIGINT and SIGTERM set :data:`stop_requested` (main thread only; else a no-op), when
+    :func:`init` was called with ``signals='flag'``."""
+    if _signal_mode == 'flag' and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _on_signal)
+
+
+def init(args: list[str] | None = None, signals: str = 'rclpy', **kwargs) -> str:
+    """``rclpy.init(args, **kwargs)`` after :func:`timo_msgs_py.fastdds.configure` and the
+    timer slack; returns (and keeps in :data:`middleware_setup`) what was done about Fast DDS.
+
+    :param signals: ``'flag'`` (the nodes and the container): no rclpy signal handlers, SIGINT
+        and SIGTERM set :data:`stop_requested` and :func:`spin` returns; ``'rclpy'`` (tools and
+        tests): rclpy's handlers as usual (a KeyboardInterrupt on SIGINT).
+    """
+    global middleware_setup, _signal_mode
+    from rclpy.signals import SignalHandlerOptions
+
+    if signals not in ('flag', 'rclpy'):
+        raise ValueError(f"signals = {signals!r} is not known: 'flag' or 'rclpy'")
     middleware_setup = fastdds.configure()
+    set_timer_slack()
+    _signal_mode = signals
+    if signals == 'flag':
+        kwargs.setdefault('signal_handler_options', SignalHandlerOptions.NO)
     rclpy.init(args=args, **kwargs)
+    install_signal_handlers()
     return middleware_setup
 
 
-def make_executor(kind: str | None = None) -> Executor:
+def make_executor(kind: str | None = None, context=None) -> Executor:
     """An executor of ``kind`` ('events' or 'single'; default ``$TIMO_EXECUTOR`` or events)."""
     kind = kind or os.environ.get('TIMO_EXECUTOR', 'events')
     if kind not in EXECUTORS:
         raise ValueError(f'TIMO_EXECUTOR = {kind!r} is not known: must be one of {EXECUTORS}')
     if kind == 'events':
         from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
-    return SingleThreadedExecutor()
+        executor = EventsExecutor(context=context)
+        # It installs asio handlers for SIGINT and SIGTERM that shut the context down at the
+        # next spin_once (before the nodes are destroyed, and only for the first signal): the
+        # twin's own handlers go back on top.
+        install_signal_handlers()
+        return executor
+    return SingleThreadedExecutor(context=context)
 
 
-def spin(node: Node, kind: str | None = None) -> None:
-    """Spin ``node`` until shutdown; exceptions raised in callbacks propagate."""
-    executor = make_executor(kind)
-    executor.add_node(node)
+@runtime_checkable
+class Paced(Protocol):
+    """A node with periods of its own on the wall clock (the real-time plant)."""
+
+    def next_deadline(self) -> float | None:
+        """Monotonic time (s) of the next period, or None while there is none."""
+
+    def on_deadline(self, now: float) -> None:
+        """Run the period that is due at ``now`` (monotonic s)."""
+
+
+#: Longest wait of :func:`spin` between two looks at the stop flag and the deadlines, s.
+MAX_WAIT_S = 0.1
+
+
+def spin(nodes: Node | Iterable[Node], kind: str | None = None,
+         until: Callable[[], bool] | None = None, executor: Executor | None = None) -> None:
+    """Spin ``nodes`` on one executor until shutdown, :data:`stop_requested` or ``until()``.
+
+    Between executor events the due periods of :class:`Paced` nodes run in this thread; with
+    no period due, the executor waits for events until the nearest deadline.  Exceptions
+    raised in callbacks and periods propagate.
+
+    spin_once in a loop rather than spin(): this rclpy's EventsExecutor.spin() busy-loops,
+    ignores signals and has no time-out; spin_once serves timers and returns.
+    """
+    nodes = [nodes] if isinstance(nodes, Node) else list(nodes)
+    own = executor is None
+    if own:
+        executor = make_executor(kind, context=nodes[0].context if nodes else None)
+        for node in nodes:
+            executor.add_node(node)
+    paced = [node for node in nodes if isinstance(node, Paced)]
+    context = nodes[0].context if nodes else rclpy.get_default_context()
+    monotonic = time.monotonic
     try:
-        # spin_once in a loop rather than spin(): this rclpy's EventsExecutor.spin() starved
-        # the node's timers in a trial here (they never fired), spin_once serves them.
-        while node.context.ok():
-            executor.spin_once(timeout_sec=0.1)
+        while context.ok() and not stop_requested.is_set() and not (until and until()):
+            wait = MAX_WAIT_S
+            for node in paced:
+                deadline = node.next_deadline()
+                if deadline is None:
+                    continue
+                now = monotonic()
+                if deadline <= now:
+                    node.on_deadline(now)
+                    wait = 0.0
+                else:
+                    wait = min(wait, deadline - now)
+            executor.spin_once(timeout_sec=wait)
     finally:
-        executor.shutdown()
+        if own:
+            executor.shutdown()
+
+
+def run_nodes(build: Callable[[], list[Node]], args: list[str] | None = None,
+              name: str = 'timo') -> int:
+    """The ``main`` of a twin executable: :func:`init`, ``build()`` the nodes, :func:`spin`
+    them until a signal or shutdown, then destroy them and shut down; returns the exit code.
+
+    Exit codes: 0 after a signal or a normal end; 2 if the nodes refuse their parameters
+    (the reason is logged, no traceback); a node's own ``exit_code`` attribute if it set one
+    (e.g. the plant's 3 = gave up on a silent controller, 4 = the loop diverged).
+    """
+    from rclpy.exceptions import ParameterException
+    from rclpy.executors import ExternalShutdownException
+
+    init(args, signals='flag')
+    nodes: list[Node] = []
+    code = 0
+    try:
+        nodes = build()
+        spin(nodes)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, TypeError, ParameterException) as error:
+        rclpy.logging.get_logger(name).error(f'invalid parameters: {error}')
+        code = 2
+    finally:
+        for node in reversed(nodes):
+            code = code or int(getattr(node, 'exit_code', 0) or 0)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

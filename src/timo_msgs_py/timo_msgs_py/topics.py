@@ -112,6 +112,16 @@ PUBLISHED_BY: dict[str, tuple[str, ...]] = {
 assert set(PUBLISHED_BY) == set(TOPICS)
 
 
+#: Topics whose bytes the twin writes itself (fixed-layout CDR, :mod:`timo_msgs_py.cdr`) and hands
+#: to in-process readers; ``link_marker`` and ``diagnostics`` are published as messages (rclpy
+#: serializes them) and reach every reader, in-process ones too, over DDS (a few a second).
+HANDED_OFF: tuple[str, ...] = (BOUNDARY_STATE, COMMAND, DISTURBANCE, CONTROLLER_STATE, CLOCK,
+                               DEFLECTION_PROFILE, ROTATION_PROFILE, ENERGY)
+
+
 def in_process_topics(roles: tuple[str, ...] | list[str]) -> tuple[str, ...]:
-    """The twin topics (relative names) whose every publisher is one of ``roles``."""
-    return tuple(name for name, by in PUBLISHED_BY.items() if set(by) <= set(roles))
+    """The twin topics (relative names) that an in-process reader gets completely through the
+    hand-off when the nodes of ``roles`` run in its process: every publisher of the topic is
+    one of them, and the topic is handed off."""
+    return tuple(name for name, by in PUBLISHED_BY.items()
+                 if set(by) <= set(roles) and name in HANDED_OFF)

@@ -73,6 +73,9 @@ class Scenario:
 
     def __post_init__(self) -> None:
         _ = self.run  # validates (the rules live in timo_sim_node.core.run)
+        if self.duration == 0:
+            raise ValueError(f'duration = {self.duration!r} s (run until stopped) is for the ROS '
+                             'nodes: a scenario run needs duration > 0')
         if abs(self.gains.control_period - self.control_period) > 1e-12 * self.control_period:
             raise ValueError(f'control_period = {self.gains.control_period!r} s of '
                              f'{CONTROLLER_SECTION} must equal control_period = '

@@ -18,13 +18,17 @@ The MCAP file follows what rosbag2_storage_mcap (Jazzy) writes:
 * zstd-compressed chunks with message indexes, chunk indexes, statistics, summary offsets, and
   a metadata record ``rosbag2`` with ``ROS_DISTRO``.
 
-Robustness: the file is written unbuffered and a chunk is closed when it holds ``chunk_size``
-bytes or has been open for ``chunk_interval`` seconds of wall time, so a SIGKILL loses at most
-the open chunk; :func:`repair` rewrites a complete file from the readable chunks.
+Robustness: a chunk is closed when it holds ``chunk_size`` bytes or has been open for
+``chunk_interval`` seconds of wall time, so a SIGKILL loses at most the open chunk;
+:func:`repair` rewrites a complete file from the readable chunks.
 
 Time stamps: ``log_time`` is the message's own stamp where it has one (a first field
 ``std_msgs/Header`` or ``builtin_interfaces/Time``: simulation time in the twin), decoded
-cheaply from the CDR bytes by :func:`cdr_stamp_ns`; ``publish_time`` is the receive wall time.
+cheaply from the CDR bytes by :func:`cdr_stamp_ns`; ``publish_time`` equals ``log_time``
+(foxglove-sdk's writer).
+
+The file is written by foxglove-sdk's MCAP writer (:class:`BagWriter`); :func:`repair` uses the
+``mcap`` package's reader and writer.
 """
 from __future__ import annotations
 
@@ -33,9 +37,8 @@ import os
 import re
 import struct
 import time
-from array import array
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -260,26 +263,30 @@ def qos_yaml(profiles: Iterable[Mapping[str, Any]]) -> str:
 
 # --- drops in stamped streams --------------------------------------------------------------------
 
-@dataclass
 class GapCounter:
-    """Stamps of one stream; at the end, the periods missing between consecutive stamps.
+    """The samples missing from one stamped stream, counted as it goes (bounded memory).
 
-    The period is the smallest positive step seen; a step of k periods means k - 1 missing
-    samples.  Repeated stamps (re-sends) are not gaps.
+    The period is the smallest positive step between consecutive stamps; a step of k periods
+    means k - 1 missing samples.  Repeated stamps (re-sends) are not gaps, and a step back (a
+    reset of the plant to t = 0) starts the count again from there.
     """
 
-    stamps: array = field(default_factory=lambda: array('q'))
+    def __init__(self) -> None:
+        self._last: int | None = None
+        self._steps: dict[int, int] = {}
 
     def add(self, stamp: int) -> None:
-        self.stamps.append(stamp)
+        last = self._last
+        if last is not None and stamp > last:
+            step = stamp - last
+            self._steps[step] = self._steps.get(step, 0) + 1
+        self._last = stamp
 
     def missing(self) -> int:
-        unique = sorted(set(self.stamps))
-        steps = [b - a for a, b in zip(unique, unique[1:], strict=False)]
-        if not steps:
+        if not self._steps:
             return 0
-        period = min(steps)
-        return sum(round(step / period) - 1 for step in steps)
+        period = min(self._steps)
+        return sum((round(step / period) - 1) * count for step, count in self._steps.items())
 
 
 # --- the writer ----------------------------------------------------------------------------------
@@ -334,6 +341,7 @@ class _Channel:
     qos_text: str
     type_hash: str
     stamped: bool
+    handle: Any = None
     count: int = 0
 
 
@@ -350,35 +358,48 @@ class BagWriter:
 
         with BagWriter('bags/run1') as bag:
             ch = bag.add_topic('/boundary_state', 'sensor_msgs/msg/JointState', qos)
-            bag.write(ch, cdr_bytes, publish_time=time.time_ns())   # log_time: the stamp
+            bag.write(ch, cdr_bytes)                  # log_time: the message's stamp
         print(bag.counts())
 
-    :param chunk_size: uncompressed bytes after which a chunk is closed (and reaches the disk).
-    :param chunk_interval: wall seconds after which an open chunk is closed, checked on write.
+    The MCAP file is written by foxglove-sdk's writer (Rust: about 1 µs a message from Python
+    against 4 µs for the ``mcap`` package's pure-Python writer, measured here), which sets
+    every message's ``publish_time`` to its ``log_time``; sequence numbers count per channel.
+
+    :param chunk_size: uncompressed bytes after which a chunk is closed (and reaches the disk);
+        also bounds how long one write can take (a chunk is compressed when it closes).
+    :param chunk_interval: wall seconds after which an open chunk is closed (checked on write
+        and by :meth:`tick`), so a killed recorder loses at most that much.
+    :param compression: ``'zstd'`` or ``'none'``.
     :param custom_data: strings for ``metadata.yaml``'s ``custom_data``.
     """
 
-    def __init__(self, bag: str | Path, chunk_size: int = 1 << 20, chunk_interval: float = 1.0,
+    def __init__(self, bag: str | Path, chunk_size: int = 1 << 18, chunk_interval: float = 1.0,
                  compression: str = 'zstd', custom_data: Mapping[str, str] | None = None,
                  msg_locator: Callable[[str, str], Path] | None = None,
                  overwrite: bool = False) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        if compression not in ('zstd', 'none'):
+            raise ValueError(f"compression = {compression!r} is not known: 'zstd' or 'none'")
         self.directory, self.path = bag_paths(bag)
+        if self.directory.exists() and not self.directory.is_dir():
+            raise FileExistsError(f'{self.directory} exists and is not a bag directory')
         if self.directory.exists() and any(self.directory.iterdir()) and not overwrite:
             raise FileExistsError(f'bag directory {self.directory} exists and is not empty')
         self.directory.mkdir(parents=True, exist_ok=True)
-        self._sink = _UnbufferedSink(self.path)
-        self._writer = Writer(
-            _Stream(self._sink), chunk_size=chunk_size,
-            compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE,
-            index_types=IndexType.ALL, use_chunking=True, use_statistics=True,
-            use_summary_offsets=True, enable_crcs=True)
-        self._writer.start(profile='ros2', library=LIBRARY)
+        self._context = foxglove.Context()
+        # compression_threads=0: zstd in the writing thread; with worker threads a chunk's
+        # close waited up to 2.7 ms here, in the thread itself at most ~0.1 ms for 256 KiB.
+        self._writer = foxglove.open_mcap(
+            str(self.path), allow_overwrite=overwrite, context=self._context,
+            writer_options=MCAPWriteOptions(
+                compression=MCAPCompression.Zstd if compression == 'zstd' else None,
+                profile='ros2', chunk_size=chunk_size, compression_threads=0))
         self._chunk_interval = chunk_interval
         self._chunk_opened = time.monotonic()
-        self._chunk_bytes = 0
-        self._chunk_size = chunk_size
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[int, _Channel] = {}
+        self._schemas: dict[str, Any] = {}
+        self._channels: list[_Channel] = []
         self._locator = msg_locator
         self.custom_data: dict[str, str] = dict(custom_data or {})
         self.start_ns: int | None = None
@@ -395,6 +416,8 @@ class BagWriter:
             list of them, or the ready ``offered_qos_profiles`` YAML text.
         :param definition: the full ros2msg text; default: built from the installed .msg files.
         """
+        from foxglove import Channel, Schema
+
         if isinstance(qos, str):
             qos_text = qos
             profiles = yaml.safe_load(qos) or []
@@ -405,60 +428,71 @@ class BagWriter:
         if definition is None:
             definition = message_definition(type_name, self._locator)
         if type_name not in self._schemas:
-            self._schemas[type_name] = self._writer.register_schema(
-                name=type_name, encoding='ros2msg', data=definition.encode())
-        channel_id = self._writer.register_channel(
-            topic=topic, message_encoding='cdr', schema_id=self._schemas[type_name],
-            metadata={'offered_qos_profiles': qos_text, 'topic_type_hash': type_hash})
-        self._channels[channel_id] = _Channel(topic, type_name, profiles, qos_text, type_hash,
-                                              stamp_is_first_field(definition, type_name))
-        return channel_id
+            self._schemas[type_name] = Schema(name=type_name, encoding='ros2msg',
+                                              data=definition.encode())
+        handle = Channel(topic, message_encoding='cdr', schema=self._schemas[type_name],
+                         context=self._context,
+                         metadata={'offered_qos_profiles': qos_text,
+                                   'topic_type_hash': type_hash})
+        self._channels.append(_Channel(topic, type_name, profiles, qos_text, type_hash,
+                                       stamp_is_first_field(definition, type_name), handle))
+        return len(self._channels) - 1
 
     def stamped(self, channel_id: int) -> bool:
         """True if the channel's messages carry a stamp at the start (log_time = the stamp)."""
         return self._channels[channel_id].stamped
 
     # -- the hot path
-    def write(self, channel_id: int, data: bytes, log_time: int | None = None,
-              publish_time: int | None = None) -> int:
+    def write(self, channel_id: int, data: bytes, log_time: int | None = None) -> int:
         """Append one serialized (CDR) message; returns its log time.
 
-        :param log_time: ns; default: the message's stamp if the type has one first, else
-            ``publish_time``.
-        :param publish_time: ns; default: now (wall clock).
+        :param log_time: ns; default: the message's stamp if the type has one first, else the
+            wall clock now.
         """
         channel = self._channels[channel_id]
-        if publish_time is None:
-            publish_time = time.time_ns()
         if log_time is None:
             log_time = cdr_stamp_ns(data) if channel.stamped else None
             if log_time is None:
-                log_time = publish_time
-        self._writer.add_message(channel_id, log_time, data, publish_time)
+                log_time = time.time_ns()
+        channel.handle.log(data, log_time=log_time)
         channel.count += 1
         self.message_count += 1
         if self.start_ns is None or log_time < self.start_ns:
             self.start_ns = log_time
         if self.end_ns is None or log_time > self.end_ns:
             self.end_ns = log_time
-        self._chunk_bytes += len(data) + 31
-        if self._chunk_bytes > self._chunk_size:          # mcap closed it (approximately)
-            self._chunk_bytes = 0
-            self._chunk_opened = time.monotonic()
-        elif self._chunk_interval and time.monotonic() - self._chunk_opened > self._chunk_interval:
-            self.flush()
         return log_time
+
+    def raw_log(self, channel_id: int) -> Callable[[bytes, int, None], None]:
+        """The channel's bare log function ``f(data, log_time, None)`` for a writer loop that
+        accounts for what it wrote with :meth:`account` (about 0.5 µs a message less)."""
+        return self._channels[channel_id].handle.base.log
+
+    def account(self, channel_id: int, count: int, first_ns: int, last_ns: int) -> None:
+        """Count ``count`` messages written with :meth:`raw_log`, log times in
+        [``first_ns``, ``last_ns``]."""
+        if count:
+            self._channels[channel_id].count += count
+            self.message_count += count
+            if self.start_ns is None or first_ns < self.start_ns:
+                self.start_ns = first_ns
+            if self.end_ns is None or last_ns > self.end_ns:
+                self.end_ns = last_ns
+
+    def tick(self) -> None:
+        """Close the open chunk if it has been open for ``chunk_interval`` (call it often)."""
+        if self._chunk_interval and time.monotonic() - self._chunk_opened > self._chunk_interval:
+            self.flush()
 
     def flush(self) -> None:
         """Close the open chunk now (it reaches the disk; the file stays open)."""
         self._writer.flush()
-        self._chunk_bytes = 0
         self._chunk_opened = time.monotonic()
 
     # -- the end
     def counts(self) -> dict[str, int]:
         """Messages written per topic (every registered topic, zeros included)."""
-        return {c.topic: c.count for c in self._channels.values()}
+        return {c.topic: c.count for c in self._channels}
 
     def close(self) -> dict:
         """Finish the MCAP file (summary, indexes, statistics) and write metadata.yaml.
@@ -467,14 +501,12 @@ class BagWriter:
         """
         if self.closed:
             return self.metadata
-        self._writer.add_metadata('rosbag2', {'ROS_DISTRO': ROS_DISTRO})
-        self._writer.finish()
-        self._sink.fsync()
-        self._sink.close()
         self.closed = True
+        self._writer.write_metadata('rosbag2', {'ROS_DISTRO': ROS_DISTRO})
+        self._writer.close()
         self.metadata = write_metadata(self.directory, self.path, [
             (c.topic, c.type_name, c.qos_profiles, c.type_hash, c.count)
-            for c in self._channels.values()], self.start_ns, self.end_ns, self.custom_data)
+            for c in self._channels], self.start_ns, self.end_ns, self.custom_data)
         return self.metadata
 
     def __enter__(self) -> BagWriter:

@@ -4,69 +4,81 @@ Run::
 
     recorder --ros-args -p output:=bags/run1 [-r __ns:=/arm2] [-p topics:='boundary_state command']
     timo record --output bags/run1 [--namespace /arm2] [--domain 61] [--topics boundary_state ...]
+    twin_container plant controller recorder --ros-args -p output:=bags/run1   # composed
 
-It subscribes to every topic of :data:`timo_msgs_py.topics.TOPICS`, or those of the
-parameter ``topics`` (relative names, so a namespace moves the recorder with its twin), with
-``raw=True``: the serialized CDR bytes go to the file as they came, nothing is decoded on the
-hot path but the stamp (8 bytes at a fixed offset, :func:`timo_recorder.bag_writer.cdr_stamp_ns`).
-Each reader has the topic's reliability and durability and a history of ``depth`` (100000)
-samples, so DDS keeps delivering while Python writes.
+Input.  It takes every topic of :data:`timo_msgs_py.topics.TOPICS`, or those of the parameter
+``topics`` (relative names, so a namespace moves the recorder with its twin), as serialized
+CDR bytes, never decoded: with ``raw=True`` DDS subscriptions (each reader with the topic's
+reliability and durability and a history of ``depth`` samples, so DDS keeps delivering while
+Python is busy), or, in the one-process twin, through the intra-process hand-off
+(:mod:`timo_msgs_py.intra`) for the topics whose every publisher is composed with it
+(``in_process_roles``): the same bytes, without a DDS delivery (which costs the publishing
+loop about 8 µs a message, a third of the composed loop's rate for five messages a period).
+
+Cache and writer thread.  Every message goes into a bounded cache (``cache_depth`` messages
+per topic, the counterpart of ``ros2 bag record --max-cache-size``) and a thread of its own
+writes the cache to the bag, so a slow disk never stalls the callbacks or, in the container,
+the loop.  A full cache drops its oldest messages, counted per topic, as rosbag2 counts
+what its full cache lost.
 
 Time stamps: ``log_time`` = the message's simulation-time stamp (``header.stamp``, or
 ``clock`` for rosgraph_msgs/Clock), so a bag's start is t = 0 of the run and its duration the
-simulated time; ``publish_time`` = the recorder's receive wall time (ns since the epoch).
-``diagnostics`` is the exception: each node stamps it with its own clock (the controller's is
-wall time), so it is logged at the latest simulation stamp received before it.
+simulated time; ``publish_time`` = ``log_time`` (foxglove-sdk's writer).  ``diagnostics`` is
+the exception: each node stamps it with its own clock (the controller's is wall time), so it
+is logged at the latest simulation stamp received before it.
 
-Start and stop: the recorder is started before the twin when a run must be recorded from
-t = 0 (give plant and controller ``start_subscribers:=2``: they then wait for it).  SIGINT or
-SIGTERM: the recorder keeps taking what DDS still holds until the topics have been quiet for
-``drain_idle`` s (at most ``drain_timeout`` s), then finishes the file (summary, indexes,
-statistics) and metadata.yaml, and prints the counts per topic and the drops.  A second signal
-stops at once (the file is still finished).  SIGKILL leaves the chunks already written
-(closed every ``chunk_size`` bytes or ``chunk_interval`` s): ``timo bag repair BAG``.
+Start and stop: started alone, the recorder is started before the twin when a run must be
+recorded from t = 0 (give plant and controller ``start_subscribers:=2``: they then wait for
+it); in the container it exists before the loop starts.  SIGINT or SIGTERM: the recorder
+keeps taking what DDS still holds until the topics have been quiet for ``drain_idle`` s (at
+most ``drain_timeout`` s), the writer empties the cache, and the file is finished (summary,
+indexes, statistics) with metadata.yaml; the counts and losses go to the log and into
+metadata.yaml's ``custom_data`` (``timo_recorder.report``, JSON).  A second signal stops at
+once (the file is still finished).  SIGKILL leaves the chunks already written (closed every
+``chunk_size`` bytes or ``chunk_interval`` s): ``timo bag repair BAG``.
 
-CPU priority (parameter ``cpu_priority``, default ``idle``): the recorder puts all its
-threads under ``SCHED_IDLE`` (:mod:`timo_recorder.cpu_priority`), so it only uses CPU time the
-plant and the controller leave over and never delays a lock-step period; ``normal`` keeps the
-default policy.  On two cores this is the difference between a loop slowed 1.4x and one
-slowed by a few percent (bench/recorder.py).
+CPU priority (parameter ``cpu_priority``, default ``idle``; alone only): the recorder puts
+all its threads under ``SCHED_IDLE`` (:mod:`timo_recorder.cpu_priority`), so it only uses CPU
+time the plant and the controller leave over.  In the container it shares the process's
+priority (a SCHED_IDLE thread holding the GIL would stall the loop).
 
-Drops: rmw "message lost" events (QoS event callbacks; parameter ``message_lost_events``, off
-by default under the EventsExecutor, which hangs at the first such event in this rclpy) plus
-the samples missing from the stamp sequences of ``boundary_state``, ``command`` and
-``clock`` (gaps in the stamps; a re-sent stamp is not a gap).  Both are printed at the end
-and stored in metadata.yaml's ``custom_data``.  A recorder that falls behind (starved of
-CPU) loses nothing on the reliable topics as long as the writers' histories still hold what
-it missed (CONTROL_QOS: 1000 samples, 0.5 s at the control rate); beyond that, and always
-for the best-effort ``clock``, what it missed is gone, and counted.
+Losses, counted per topic: messages the full cache refused (``cache_drops``), plus samples
+missing from the stamp sequence of every periodic topic (``stamp_gaps``: every topic but
+``diagnostics``; a re-sent stamp is not a gap), plus rmw "message lost" events (parameter
+``message_lost_events``, off by default under the EventsExecutor, which hangs at the first
+such event in this rclpy).  A recorder that falls behind loses nothing on the reliable topics
+as long as the writers' histories still hold what it missed (CONTROL_QOS: 1000 samples, 0.5 s
+at the control rate); beyond that, and always for the best-effort ``clock``, what it missed is
+gone, and counted.  Through the hand-off nothing can be missed but cache drops.
 """
 from __future__ import annotations
 
+import collections
 import importlib
 import json
-import signal
 import sys
+import threading
 import time
+
+from rclpy.node import Node
 
 from timo_recorder import cpu_priority
 from timo_recorder.bag_writer import BagWriter, GapCounter
 
 NODE_NAME = 'timo_recorder'
 READER_DEPTH = 100_000
-#: Topics with one sample per control period: a gap in their stamps is a lost sample.
-GAP_TOPICS = ('boundary_state', 'command', 'clock')
-#: Topics stamped by the publishing node's clock rather than the simulation's.
+#: Messages per topic the cache holds before the oldest are dropped: 50 s of a 2 kHz topic
+#: (about 20 MB of boundary_state; rosbag2 bounds its cache in bytes, 100 MiB by default).
+CACHE_DEPTH = 100_000
+#: Topics stamped by the publishing node's clock rather than the simulation's: no gap count.
 WALL_STAMPED_TOPICS = ('diagnostics',)
+#: How often the writer thread looks at the cache when it is empty, s.
+WRITER_POLL_S = 0.005
 
 
 def _message_class(type_name: str):
     package, kind, name = type_name.split('/')
     return getattr(importlib.import_module(f'{package}.{kind}'), name)
-
-
-def _not_yet(data) -> None:
-    raise RuntimeError('recorder callback used before its channel was registered')
 
 
 def _type_hash(node, topic: str) -> str:
@@ -83,143 +95,281 @@ def default_output() -> str:
     return time.strftime('bags/rosbag2_%Y_%m_%d-%H_%M_%S')
 
 
-class Recorder:
-    """The node and its bag; :meth:`finish` closes the bag and returns the report."""
+class TopicCache:
+    """The bounded cache of one topic between its producer (DDS callbacks or the in-process
+    hand-off, in the executor's thread) and the writer thread: a ``deque(maxlen=depth)``, whose
+    ``append`` is the producer's whole cost.  A full deque drops its oldest message; the drops
+    are counted exactly as given - written - still cached."""
 
-    def __init__(self, context=None, namespace: str | None = None,
-                 parameter_overrides=None) -> None:
+    def __init__(self, depth: int) -> None:
+        self.items: collections.deque = collections.deque(maxlen=depth)
+        self.given = 0                 # DDS arrivals (the hand-off counts in timo_msgs_py.intra)
+        self.written = 0
+
+    def dropped(self, given: int) -> int:
+        return given - self.written - len(self.items)
+
+
+class RecorderNode(Node):
+    """The recorder (see the module docstring); :meth:`finish` closes the bag (idempotent)."""
+
+    def __init__(self, in_process_roles: tuple[str, ...] | list[str] = (), **kwargs) -> None:
         from rcl_interfaces.msg import ParameterDescriptor
-        from rclpy.node import Node
         from rclpy.qos import HistoryPolicy, QoSProfile
 
-        from timo_msgs_py import runtime, topics
+        from timo_msgs_py import intra, runtime, topics
 
-        kwargs = {'context': context, 'start_parameter_services': False}
-        if namespace:
-            kwargs['namespace'] = namespace
-        if parameter_overrides:
-            kwargs['parameter_overrides'] = parameter_overrides
-        self.node = node = Node(NODE_NAME, **kwargs)
-        output = node.declare_parameter('output', '').value or default_output()
-        chunk_size = int(node.declare_parameter('chunk_size', 1 << 20).value)
-        chunk_interval = float(node.declare_parameter('chunk_interval', 1.0).value)
-        self.drain_idle = float(node.declare_parameter('drain_idle', 0.3).value)
-        self.drain_timeout = float(node.declare_parameter('drain_timeout', 5.0).value)
-        depth = int(node.declare_parameter('depth', READER_DEPTH).value)
+        super().__init__(NODE_NAME, **kwargs)
+        output = self.declare_parameter('output', '').value or default_output()
+        chunk_size = int(self.declare_parameter('chunk_size', 1 << 18).value)
+        chunk_interval = float(self.declare_parameter('chunk_interval', 1.0).value)
+        compression = str(self.declare_parameter('compression', 'zstd').value)
+        cache_depth = int(self.declare_parameter('cache_depth', CACHE_DEPTH).value)
+        self.drain_idle = float(self.declare_parameter('drain_idle', 0.3).value)
+        self.drain_timeout = float(self.declare_parameter('drain_timeout', 5.0).value)
+        depth = int(self.declare_parameter('depth', READER_DEPTH).value)
         self.cpu_priority = cpu_priority.check(
-            str(node.declare_parameter('cpu_priority', 'idle').value))
-        self.cpu_affinity = runtime.declare_cpu_affinity(node)
-        selected = topic_selection(node.declare_parameter('topics', '', ParameterDescriptor(
+            str(self.declare_parameter('cpu_priority', 'idle').value))
+        self.cpu_affinity = runtime.declare_cpu_affinity(self)
+        selected = topic_selection(self.declare_parameter('topics', '', ParameterDescriptor(
             description="the twin topics to record, relative names ('boundary_state command' "
             "or a string array; '': all of them, as ros2 bag record -a)", read_only=True,
             dynamic_typing=True)).value)
+        if cache_depth < 1:
+            raise ValueError(f'cache_depth = {cache_depth} is out of range: must be >= 1')
         # rmw message-lost events: off by default under the EventsExecutor, because with it
         # this rclpy hangs the process at the first lost event (seen here in a 20000-message
         # flood); on with TIMO_EXECUTOR=single.  Stamp gaps are counted either way.
         import os
-        watch_lost = bool(node.declare_parameter(
+        watch_lost = bool(self.declare_parameter(
             'message_lost_events', os.environ.get('TIMO_EXECUTOR', 'events') == 'single').value)
+        self.in_process_roles = tuple(in_process_roles)
         self.bag = BagWriter(output, chunk_size=chunk_size, chunk_interval=chunk_interval,
-                             custom_data={
-                                 'timo_recorder.log_time': 'simulation time (message stamp)',
-                                 'timo_recorder.publish_time': 'receive wall time'})
+                             compression=compression, custom_data={
+                                 'timo_recorder.log_time': 'simulation time (message stamp)'})
+        self.output = self.bag.directory
         self.lost_events = 0
         self.lost_by_topic: dict[str, int] = {}
-        self.gaps: dict[str, GapCounter] = {}
-        self._sim_now = [0, time.monotonic()]
-        self.subscriptions = []
+        self._topics: list[str] = []
+        self._caches: list[TopicCache] = []
+        self._tapped: list[int | None] = []     # intra.published() at subscription, or None
+        self._gaps: list[GapCounter | None] = []
+        self._wall_stamped: list[bool] = []
+        self._sim_now = 0                     # the latest simulation stamp written
+        self._last_arrival = time.monotonic()
+        self._first_arrival = False
+        #: The longest wall time between two messages taken over DDS (a stalled recorder).
+        self.longest_pause_s = 0.0
+        self.subscriptions_dds = []
+        self._intra = []
+        tapped = set(topics.in_process_topics(self.in_process_roles))
+        selected_topics = [name for name in topics.TOPICS if name in selected]
         try:
             from rclpy.event_handler import SubscriptionEventCallbacks
         except ImportError:                                   # older rclpy
             from rclpy.qos_event import SubscriptionEventCallbacks
-        for relative, (type_name, topic_qos) in topics.TOPICS.items():
-            if relative not in selected:
-                continue
-            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                             reliability=topic_qos.reliability,
-                             durability=topic_qos.durability)
-            resolved = node.resolve_topic_name(relative)
-            gap = GapCounter() if relative in GAP_TOPICS else None
-            if gap is not None:
-                self.gaps[relative] = gap
-            callbacks = SubscriptionEventCallbacks(
-                message_lost=lambda info, topic=resolved: self._on_lost(topic, info))
-            subscription = node.create_subscription(
-                _message_class(type_name), relative, _not_yet, qos, raw=True,
-                event_callbacks=callbacks if watch_lost else None)
-            # The channel records the type hash as rosbag2 does (topic_type_hash); the
-            # subscription knows it (it is in the local graph at once).  The callback is set
-            # before the node is spun.
-            channel = self.bag.add_topic(resolved, type_name, topic_qos,
-                                         type_hash=_type_hash(node, resolved))
-            subscription.callback = self._callback(channel, gap,
-                                                    relative in WALL_STAMPED_TOPICS)
-            self.subscriptions.append(subscription)
-        self.output = self.bag.directory
+        for relative in selected_topics:
+            type_name, topic_qos = topics.TOPICS[relative]
+            resolved = self.resolve_topic_name(relative)
+            cache = TopicCache(cache_depth)
+            wall = relative in WALL_STAMPED_TOPICS
+            if relative in tapped:
+                self._tapped.append(intra.published(resolved, self.context))
+                self._intra.append(intra.subscribe(resolved, cache.items.append, self.context))
+                type_hash = ''
+                gap = None              # the hand-off misses nothing: losses are cache drops
+            else:
+                self._tapped.append(None)
+                qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                 reliability=topic_qos.reliability,
+                                 durability=topic_qos.durability)
+                callbacks = SubscriptionEventCallbacks(
+                    message_lost=lambda info, topic=resolved: self._on_lost(topic, info))
+                self.subscriptions_dds.append(self.create_subscription(
+                    _message_class(type_name), relative, self._arrival(cache), qos, raw=True,
+                    event_callbacks=callbacks if watch_lost else None))
+                type_hash = _type_hash(self, resolved)
+                gap = None if wall else GapCounter()
+            # The channel records the type hash as rosbag2 does (topic_type_hash) where this
+            # node has a subscription that knows it.
+            self.bag.add_topic(resolved, type_name, topic_qos, type_hash=type_hash)
+            self._topics.append(resolved)
+            self._caches.append(cache)
+            self._wall_stamped.append(wall)
+            self._gaps.append(gap)
+        self.error: str | None = None
+        self._stop_writer = threading.Event()
+        self._writer = threading.Thread(target=self._write_loop, name='timo_recorder_writer',
+                                        daemon=True)
+        self._writer.start()
+        self._finished_report: dict | None = None
+        self.get_logger().info(
+            f'recording {len(selected_topics)} topics to {self.output} ('
+            + (f'{len(self._intra)} in-process, ' if self.in_process_roles else '')
+            + f'{len(self.subscriptions_dds)} over DDS; cache {cache_depth} messages a topic)')
 
-    def _callback(self, channel: int, gap: GapCounter | None, wall_stamped: bool):
-        write = self.bag.write
-        clock = time.time_ns
+    @property
+    def topic_count(self) -> int:
+        return len(self._topics)
+
+    def _arrival(self, cache: TopicCache):
         monotonic = time.monotonic
-        now = self._sim_now                    # [latest simulation stamp seen, last arrival]
+        append = cache.items.append
 
-        if wall_stamped:
-            # diagnostics: stamped by each node's own clock (wall time for the controller):
-            # logged at the simulation time of its arrival instead, so the bag's time line
-            # stays the simulation's.
-            def on_message(data: bytes) -> None:
-                write(channel, data, now[0], clock())
-                now[1] = monotonic()
-        elif gap is None:
-            def on_message(data: bytes) -> None:
-                stamp = write(channel, data, None, clock())
-                if stamp > now[0]:
-                    now[0] = stamp
-                now[1] = monotonic()
-        else:
-            add = gap.add
-
-            def on_message(data: bytes) -> None:
-                stamp = write(channel, data, None, clock())
-                add(stamp)
-                if stamp > now[0]:
-                    now[0] = stamp
-                now[1] = monotonic()
+        def on_message(data: bytes) -> None:
+            now = monotonic()
+            if now - self._last_arrival > self.longest_pause_s and self._first_arrival:
+                self.longest_pause_s = now - self._last_arrival
+            self._last_arrival = now
+            self._first_arrival = True
+            cache.given += 1
+            append(data)
         return on_message
 
     @property
     def last_message(self) -> float:
-        """Monotonic time of the last message received."""
-        return self._sim_now[1]
+        """Monotonic time of the last message received over DDS."""
+        return self._last_arrival
 
     def _on_lost(self, topic: str, info) -> None:
         lost = int(getattr(info, 'total_count_change', 1) or 1)
         self.lost_events += lost
         self.lost_by_topic[topic] = self.lost_by_topic.get(topic, 0) + lost
 
+    # --- the writer thread -----------------------------------------------------------------
+
+    def _write_loop(self) -> None:
+        """Empty the caches into the bag until :meth:`finish`, topic by topic (so a chunk holds
+        runs of one topic, each in time order; readers order by log time through the
+        indexes); a write error (a full disk) ends the recording: what was written is kept
+        and the error reported."""
+        import struct
+
+        bag = self.bag
+        stamp_le = struct.Struct('<iI').unpack_from
+        stamp_be = struct.Struct('>iI').unpack_from
+        channels = [(k, cache.items, cache, bag.raw_log(k),
+                     bag.stamped(k) and not self._wall_stamped[k], self._gaps[k])
+                    for k, cache in enumerate(self._caches)]
+        sleep = time.sleep
+        try:
+            while True:
+                busy = False
+                for k, items, cache, log, stamped, gap in channels:
+                    if not items:
+                        continue
+                    busy = True
+                    pop = items.popleft
+                    written = 0
+                    first = last = self._sim_now
+                    if stamped:
+                        add = gap.add if gap is not None else None
+                        first = None
+                        last = self._sim_now
+                        while items:
+                            data = pop()
+                            try:                   # little-endian CDR (encapsulation 00 01)
+                                sec, nanosec = (stamp_le if data[1] & 1 else stamp_be)(data, 4)
+                            except (struct.error, IndexError):
+                                sec, nanosec = -1, 0
+                            if sec >= 0:
+                                last = sec * 1_000_000_000 + nanosec
+                            log(data, last, None)
+                            written += 1
+                            if first is None:
+                                first = last
+                            if add is not None:
+                                add(last)
+                        if last > self._sim_now:
+                            self._sim_now = last
+                    else:
+                        while items:
+                            log(pop(), last, None)
+                            written += 1
+                    cache.written += written
+                    bag.account(k, written, min(first, last), last)
+                if not busy:
+                    if self._stop_writer.is_set():
+                        break
+                    bag.tick()
+                    sleep(WRITER_POLL_S)
+        except (OSError, RuntimeError) as error:
+            self.error = f'writing {bag.path} failed: {error}'
+            self.get_logger().error(f'{self.error}; the recording stops, what was written is '
+                                    'kept')
+            for cache in self._caches:
+                cache.items.clear()
+
+    # --- the end -----------------------------------------------------------------------------
+
+    def drain(self, executor) -> None:
+        """Keep taking what DDS still holds until the topics are quiet for ``drain_idle`` s (at
+        most ``drain_timeout`` s); a second signal stops at once."""
+        from timo_msgs_py import runtime
+        if not self.subscriptions_dds:
+            return
+        signals = runtime.signals_received
+        start = time.monotonic()
+        deadline = start + self.drain_timeout
+        while (runtime.signals_received <= max(signals, 1) and self.context.ok()
+               and time.monotonic() < deadline
+               and time.monotonic() - max(self.last_message, start) < self.drain_idle):
+            executor.spin_once(timeout_sec=0.05)
+
     def finish(self) -> dict:
-        """Close the bag (summary, metadata.yaml); the report: path, counts, drops."""
-        gaps = {topic: counter.missing() for topic, counter in self.gaps.items()}
+        """Stop taking messages, let the writer empty the cache, close the bag (summary,
+        metadata.yaml with the report in custom_data) and log the report; idempotent."""
+        if self._finished_report is not None:
+            return self._finished_report
+        for handle in self._intra:
+            handle.cancel()
+        self._stop_writer.set()
+        self._writer.join()
+        from timo_msgs_py import intra
+        # keyed by relative name (the twin's topic names), as the counts are by full name
+        relative = [topic.rsplit('/', 1)[-1] for topic in self._topics]
+        gaps = {name: (0 if gap is None else gap.missing())
+                for name, gap in zip(relative, self._gaps, strict=True)}
+        cache_drops = {}
+        for name, topic, cache, base in zip(relative, self._topics, self._caches, self._tapped,
+                                            strict=True):
+            given = cache.given if base is None else intra.published(topic, self.context) - base
+            cache_drops[name] = cache.dropped(given)
+        counts = self.bag.counts()
+        report = {'output': str(self.bag.directory), 'file': str(self.bag.path),
+                  'message_count': self.bag.message_count, 'counts': counts,
+                  'lost_events': self.lost_events, 'lost_by_topic': dict(self.lost_by_topic),
+                  'stamp_gaps': gaps, 'cache_drops': cache_drops,
+                  'drops': self.lost_events + sum(gaps.values()) + sum(cache_drops.values()),
+                  'in_process_topics': len(self._intra), 'error': self.error,
+                  'longest_pause_s': round(self.longest_pause_s, 6)}
         self.bag.custom_data.update({
             'timo_recorder.messages_lost_events': str(self.lost_events),
             'timo_recorder.stamp_gaps': json.dumps(gaps, sort_keys=True),
+            'timo_recorder.cache_drops': json.dumps(cache_drops, sort_keys=True),
+            'timo_recorder.report': json.dumps(report, sort_keys=True),
         })
-        self.bag.close()
-        return {'output': str(self.bag.directory), 'file': str(self.bag.path),
-                'message_count': self.bag.message_count, 'counts': self.bag.counts(),
-                'lost_events': self.lost_events, 'lost_by_topic': dict(self.lost_by_topic),
-                'stamp_gaps': gaps, 'drops': self.lost_events + sum(gaps.values())}
+        try:
+            self.bag.close()
+        except OSError as error:
+            report['error'] = self.error = f'closing {self.bag.path} failed: {error}'
+        self._finished_report = report
+        log = self.get_logger()
+        log.info(f"wrote {report['message_count']} messages to {report['output']}: "
+                 + ', '.join(f'{t.rsplit("/", 1)[-1]} {n}' for t, n in counts.items()))
+        losses = {name: gaps[name] + cache_drops[name] + self.lost_by_topic.get(topic, 0)
+                  for name, topic in zip(relative, self._topics, strict=True)}
+        (log.warning if report['drops'] else log.info)(
+            f"drops: {report['drops']}"
+            + (' (' + ', '.join(f'{t} {n}' for t, n in losses.items() if n)
+               + ')' if report['drops'] else ''))
+        if self.error:
+            log.error(self.error)
+        return report
 
-
-def print_report(report: dict, stream=sys.stdout) -> None:
-    print(f"timo_recorder: wrote {report['message_count']} messages to {report['output']}",
-          file=stream)
-    width = max((len(t) for t in report['counts']), default=0)
-    for topic, count in report['counts'].items():
-        print(f'  {topic:<{width}}  {count}', file=stream)
-    print(f"timo_recorder: drops: {report['drops']} (message-lost events "
-          f"{report['lost_events']}, stamp gaps {report['stamp_gaps']})", file=stream)
-    print('RECORDER_REPORT ' + json.dumps(report, sort_keys=True), file=stream, flush=True)
+    def destroy_node(self) -> None:
+        self.finish()
+        super().destroy_node()
 
 
 def topic_selection(value: object) -> tuple[str, ...]:
@@ -237,59 +387,50 @@ def topic_selection(value: object) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names)) or tuple(topics.TOPICS)
 
 
+def read_report(bag) -> dict:
+    """The report a recorder left in the bag's metadata.yaml (``timo_recorder.report``)."""
+    import yaml
+
+    from timo_recorder.bag_writer import bag_paths
+    directory, _ = bag_paths(bag)
+    info = yaml.safe_load((directory / 'metadata.yaml').read_text())
+    return json.loads(info['rosbag2_bagfile_information']['custom_data']['timo_recorder.report'])
+
+
 def main(args=None) -> int:
-    """``recorder [--ros-args ...]``: record until SIGINT/SIGTERM."""
+    """``recorder [--ros-args ...]``: record until SIGINT/SIGTERM; 0, 2 for a parameter out
+    of range, 1 if the bag could not be written completely (a full disk)."""
     import rclpy
-    from rclpy.signals import SignalHandlerOptions
 
     from timo_msgs_py import runtime
 
-    runtime.init(args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = {'requests': 0}
-
-    def on_signal(signum, frame) -> None:
-        stop['requests'] += 1
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    runtime.init(args, signals='flag')
     recorder = None
     executor = None
     try:
         try:
-            recorder = Recorder()
-        except ValueError as error:                     # a parameter out of its range
-            print(f'timo_recorder: error: {error}', file=sys.stderr, flush=True)
+            recorder = RecorderNode()
+        except (ValueError, FileExistsError) as error:     # a parameter out of its range
+            rclpy.logging.get_logger(NODE_NAME).error(str(error))
             return 2
         # The twin's executor (timo_msgs_py.runtime: EventsExecutor unless TIMO_EXECUTOR says
-        # otherwise); spun here rather than by runtime.spin so that a signal first drains
-        # what DDS still holds instead of shutting the context down at once.
+        # otherwise), shared by spin and drain.
         executor = runtime.make_executor()
-        executor.add_node(recorder.node)
+        executor.add_node(recorder)
         applied = cpu_priority.apply(recorder.cpu_priority)
         if runtime.apply_cpu_affinity(recorder.cpu_affinity):
             applied += f', CPU {recorder.cpu_affinity}'
-        print(f'timo_recorder: recording {len(recorder.subscriptions)} topics to '
-              f'{recorder.output} (CPU priority {applied}; {runtime.middleware_setup})',
-              flush=True)
-        while not stop['requests'] and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-        drain_start = time.monotonic()
-        deadline = drain_start + recorder.drain_timeout
-        while (stop['requests'] < 2 and rclpy.ok() and time.monotonic() < deadline
-               and time.monotonic() - max(recorder.last_message, drain_start)
-               < recorder.drain_idle):
-            executor.spin_once(timeout_sec=0.05)
+        recorder.get_logger().info(f'CPU priority {applied}; {runtime.middleware_setup}')
+        runtime.spin([recorder], executor=executor)
+        recorder.drain(executor)
     finally:
         report = recorder.finish() if recorder is not None else None
         if executor is not None:
             executor.shutdown()
         if recorder is not None:
-            recorder.node.destroy_node()
+            recorder.destroy_node()
         rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    if report is not None:
-        print_report(report)
-    return 0
+    return 1 if report is not None and report['error'] else 0
 
 
 if __name__ == '__main__':

@@ -25,44 +25,64 @@ Modes (parameter ``mode``, read-only):
   matched (as in lock-step, t = 0 waits for ``start_subscribers``).  Every period the latest
   command is held; a command that does not answer the latest measurement is counted as stale;
   after ``controller_timeout`` without any command the input falls back to zero with a warning.
+  The periods run in the thread that spins the node (:func:`timo_msgs_py.runtime.spin` calls
+  :meth:`PlantNode.on_deadline`), between its callbacks: no thread of its own, so a period
+  never overlaps a callback, and in one process with the controller the answer is taken as
+  soon as it is published.  How late each period started is kept (p50/p99/max in
+  ``diagnostics`` and at the end of the run).
 
 The run stops integrating after ``duration`` (the last measurement, at t = duration, is still
-published and answered); the node keeps serving until it is stopped, and ``reset`` starts the
-run again.  Parameter changes are validated as a whole (a refused change names the parameter
-and the allowed range and leaves the running value); plant, grid and run settings take effect
-at the next ``reset``, ``real_time_factor`` and the time-outs at once.
+published and answered); ``duration`` 0 runs until the node is stopped.  The node keeps
+serving until it is stopped, and ``reset`` starts the run again.
+
+Divergence: the run ends when a boundary measurement stops being finite or the sum of the
+magnitudes of its ten values exceeds ``divergence_bound`` (SI units; default 1e6): the node
+logs that the closed loop diverged, when and with which plant parameters, reports it in
+``diagnostics`` (ERROR) and exits with status 4 (:data:`DIVERGED_EXIT_CODE`); what it
+published before stays published (and recorded).
+
+Parameter changes are validated as a whole (a refused change names the parameter and the
+allowed range and leaves the running value; the callback never raises); plant, grid and run
+settings take effect at the next ``reset``, ``real_time_factor`` and the time-outs at once.
+
+Wire format: the loop's messages are written as CDR bytes by :mod:`timo_msgs_py.cdr` (the
+bytes rclpy would write, in one ``struct`` call) and published through
+:class:`timo_msgs_py.intra.Publisher`, so in-process readers (the container's recorder) get
+them without a DDS delivery; ``command`` is read raw and decoded the same way.
 """
 from __future__ import annotations
 
 import math
 import sys
-import threading
 import time
 from dataclasses import dataclass, fields
 from typing import Any
 
-import rclpy
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
     ParameterDescriptor,
     SetParametersResult,
 )
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker
 
-from timo_msgs_py import convert, runtime, topics
+from timo_msgs_py import convert, intra, runtime, topics
 from timo_sim_node.core import Plant, PlantParameters
 from timo_sim_node.core.run import RunSettings
+from timo_sim_node.pacing import LatenessHistogram, Schedule
 
 MODES = ('lockstep', 'realtime')
 GIVE_UP_EXIT_CODE = 3
-REALTIME_ERROR_EXIT_CODE = 4
+#: Exit status of a plant whose closed loop diverged (state not finite or beyond the bound).
+DIVERGED_EXIT_CODE = 4
+#: Largest grid the node accepts: every check before a reset is O(N), a reset builds O(N)
+#: arrays, and the profiles carry N + 1 entries every profile_decimation periods.
+MAX_SEGMENTS = 10_000
 
 
 def _float_range(low: float, high: float) -> list[FloatingPointRange]:
@@ -81,13 +101,13 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     'tip_inertia': (0.1, 'J, payload inertia, kg m² (>= 0; eq. 6)', _float_range(0.0, 1e6)),
     'hub_inertia': (1.0, 'Ih, hub inertia, kg m² (> 0; eq. 7)', _float_range(0.0, 1e6)),
     'shear_stiffness': (2.0, 'K = kGA, N (> 0; eqs. 2, 3, 5, 7)', _float_range(0.0, 1e9)),
-    'segments': (20, 'N, finite-difference segments (>= 2)',
-                 [IntegerRange(from_value=2, to_value=100000, step=1)]),
+    'segments': (20, f'N, finite-difference segments (2 to {MAX_SEGMENTS})',
+                 [IntegerRange(from_value=2, to_value=MAX_SEGMENTS, step=1)]),
     'time_step': (0.5e-3, 'Δt, plant step, s (0 < Δt < 2/ω_max of the grid)',
                   _float_range(0.0, 1.0)),
     'hub_clamped': (False, 'hold θ fixed instead of integrating eq. (7)', None),
-    'duration': (19.0, 'simulated time of a run, s (a whole number of control periods)',
-                 _float_range(0.0, 1e7)),
+    'duration': (19.0, 'simulated time of a run, s (a whole number of control periods; 0: '
+                 'until the node is stopped)', _float_range(0.0, 1e7)),
     'control_period': (0.5e-3, 'Tc, s: measurement published and command applied every Tc '
                        '(a whole multiple of time_step)', _float_range(0.0, 10.0)),
     'initial_shape': ('paper', "'paper' (ω = φ = z/(2l)) or 'rest'", None),
@@ -99,6 +119,10 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
              None),
     'real_time_factor': (1.0, 'realtime mode: simulated seconds per wall second',
                          _float_range(0.001, 1000.0)),
+    'answer_grace': (0.25, 'realtime mode: a period due while the answer to the previous '
+                     'measurement has been on its way for less than this fraction of a control '
+                     'period waits for it (the plant\'s own lateness is not charged to the '
+                     'controller)', _float_range(0.0, 1.0)),
     'controller_timeout': (2.0, 'wall s without a command before the controller is reported '
                            'silent (lockstep) or the input falls back to zero (realtime)',
                            _float_range(0.001, 3600.0)),
@@ -107,6 +131,9 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     'give_up_timeout': (0.0, 'lockstep: wall s of silence after which the node exits with '
                         'status 3 (0: wait for ever)', _float_range(0.0, 1e7)),
     'frame_id': ('hub', 'frame of the link marker (the hub, rotating with θ = 0 along x)', None),
+    'divergence_bound': (1e6, 'the run ends as diverged when the sum of the magnitudes of the '
+                         'boundary measurement exceeds this (SI units) or is not finite',
+                         _float_range(1.0, 1e300)),
     'start_subscribers': (1, 'matched boundary_state subscribers (the controller, plus '
                           'recorders or monitors) to wait for before t = 0',
                           [IntegerRange(from_value=1, to_value=1000, step=1)]),
@@ -126,10 +153,12 @@ class NodeSettings:
 
     mode: str = 'lockstep'
     real_time_factor: float = 1.0
+    answer_grace: float = 0.25
     controller_timeout: float = 2.0
     resend_interval: float = 0.5
     give_up_timeout: float = 0.0
     frame_id: str = 'hub'
+    divergence_bound: float = 1e6
     start_subscribers: int = 1
     start_listeners: int = 0
     cpu_affinity: str = ''
@@ -143,6 +172,12 @@ class NodeSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f'{name} = {value!r} is out of range: must be > 0')
+        if not (math.isfinite(self.answer_grace) and 0.0 <= self.answer_grace <= 1.0):
+            raise ValueError(f'answer_grace = {self.answer_grace!r} is out of range: must be '
+                             'in [0, 1] (a fraction of the control period)')
+        if not (math.isfinite(self.divergence_bound) and self.divergence_bound >= 1.0):
+            raise ValueError(f'divergence_bound = {self.divergence_bound!r} is out of range: '
+                             'must be >= 1')
         if not (math.isfinite(self.give_up_timeout) and self.give_up_timeout >= 0):
             raise ValueError(f'give_up_timeout = {self.give_up_timeout!r} is out of range: '
                              'must be >= 0 (0: never)')
@@ -150,7 +185,14 @@ class NodeSettings:
 
 def build_configuration(values: dict[str, Any]
                         ) -> tuple[PlantParameters, RunSettings, NodeSettings]:
-    """Validate a complete set of parameter values (raises ValueError naming the culprit)."""
+    """Validate a complete set of parameter values (raises ValueError naming the culprit).
+
+    Cheap for any accepted value: the grid is checked against :data:`MAX_SEGMENTS` first, and
+    the stability bound is O(N) beyond small grids.
+    """
+    segments = values['segments']
+    if isinstance(segments, int) and not isinstance(segments, bool) and segments > MAX_SEGMENTS:
+        raise ValueError(f'segments = {segments!r} is out of range: must be 2 to {MAX_SEGMENTS}')
     plant = PlantParameters(**{k: values[k] for k in PLANT_FIELDS})
     run = RunSettings(time_step=plant.time_step, **{k: values[k] for k in RUN_FIELDS})
     node = NodeSettings(**{k: values[k] for k in fields_of(NodeSettings)})
@@ -161,15 +203,11 @@ def fields_of(cls: type) -> tuple[str, ...]:
     return tuple(f.name for f in fields(cls))
 
 
-class GiveUp(RuntimeError):
-    """The controller stayed silent longer than ``give_up_timeout``."""
-
-
 class PlantNode(Node):
     """ROS shell of the plant core (see the module docstring)."""
 
-    def __init__(self) -> None:
-        super().__init__(topics.PLANT_NODE)
+    def __init__(self, **kwargs) -> None:
+        super().__init__(topics.PLANT_NODE, **kwargs)
         for name, (default, description, value_range) in PARAMETERS.items():
             descriptor = ParameterDescriptor(description=description,
                                              read_only=name in READ_ONLY,
@@ -184,13 +222,15 @@ class PlantNode(Node):
         self._pending_values: dict[str, Any] = values
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self._lock = threading.Lock()
         self.plant = Plant(self.params, self.run.initial_state(self.params),
                            self.run.disturbance)
         # Load the compiled kernel before t = 0: otherwise the first period pays for it.
         self.plant.warm_up()
+        #: Exit status for runtime.run_nodes: 3 gave up on a silent controller, 4 diverged.
+        self.exit_code = 0
+        self.diverged: str | None = None
         self._period_index = 0
-        self._progress_every = max(1, self.run.periods // 10)   # a log line per 10 % of the run
+        self._progress_every = self._progress_interval()
         self._pending_stamp = -1          # stamp (ns) of the measurement awaiting its answer
         self._started = False
         self._finished = False
@@ -199,45 +239,39 @@ class PlantNode(Node):
                             resends=0, fallback_periods=0, controller_silences=0)
         self._last_command_wall = time.monotonic()
         self._silent_reported = False
+        self._fallback_warned = False
         self._latest_command: tuple[list[float], int] | None = None
         self._rate_mark = (time.monotonic(), 0)
         self._measured_rtf = 0.0
-        self._give_up: GiveUp | None = None
-        self.realtime_error: Exception | None = None
+        self._schedule = Schedule()
+        self._published_at = 0.0
+        self.lateness = LatenessHistogram()
+        self._last_state_cdr = b''
 
-        self._msg_state = JointState()
-        self._msg_disturbance = JointState()
-        self._msg_clock = Clock()
+        self._profile_layouts = self._layouts()
         self._msg_marker = Marker()
-        self._profile_names = (convert.node_names('w', self.plant.z),
-                               convert.node_names('phi', self.plant.z))
-        self._pub_state = self.create_publisher(JointState, topics.BOUNDARY_STATE,
+        self._pub_state = intra.Publisher(self, JointState, topics.BOUNDARY_STATE,
+                                          topics.CONTROL_QOS)
+        self._pub_disturbance = intra.Publisher(self, JointState, topics.DISTURBANCE,
                                                 topics.CONTROL_QOS)
-        self._pub_disturbance = self.create_publisher(JointState, topics.DISTURBANCE,
-                                                      topics.CONTROL_QOS)
-        self._pub_clock = self.create_publisher(Clock, topics.CLOCK, topics.CLOCK_QOS)
-        self._pub_deflection = self.create_publisher(JointState, topics.DEFLECTION_PROFILE,
-                                                     topics.TELEMETRY_QOS)
-        self._pub_rotation = self.create_publisher(JointState, topics.ROTATION_PROFILE,
-                                                   topics.TELEMETRY_QOS)
-        self._pub_energy = self.create_publisher(JointState, topics.ENERGY, topics.TELEMETRY_QOS)
+        self._pub_clock = intra.Publisher(self, Clock, topics.CLOCK, topics.CLOCK_QOS)
+        self._pub_deflection = intra.Publisher(self, JointState, topics.DEFLECTION_PROFILE,
+                                               topics.TELEMETRY_QOS)
+        self._pub_rotation = intra.Publisher(self, JointState, topics.ROTATION_PROFILE,
+                                             topics.TELEMETRY_QOS)
+        self._pub_energy = intra.Publisher(self, JointState, topics.ENERGY, topics.TELEMETRY_QOS)
+        # messages rclpy serializes (rare): plain publishers, in-process readers use DDS
         self._pub_marker = self.create_publisher(Marker, topics.LINK_MARKER,
                                                  topics.TELEMETRY_QOS)
-        from diagnostic_msgs.msg import DiagnosticArray
         self._pub_diagnostics = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
                                                       topics.DIAGNOSTICS_QOS)
         self._sub_command = self.create_subscription(JointState, topics.COMMAND,
-                                                     self._on_command, topics.CONTROL_QOS)
+                                                     self._on_command, topics.CONTROL_QOS,
+                                                     raw=True)
         self.create_service(Trigger, topics.RESET_SERVICE, self._on_reset)
         self.create_service(SetBool, topics.PAUSE_SERVICE, self._on_pause)
         self.create_timer(1.0, self._publish_diagnostics)
-        self._realtime_thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        if self.settings.mode == 'lockstep':
-            self.create_timer(0.02, self._lockstep_watchdog)
-        else:
-            self._realtime_thread = threading.Thread(target=self._realtime_loop, daemon=True)
-            self._realtime_thread.start()
+        self.create_timer(0.02, self._watchdog)
         cpus = runtime.apply_cpu_affinity(self.settings.cpu_affinity)
         if runtime.middleware_setup:
             self.get_logger().info(runtime.middleware_setup)
@@ -245,20 +279,21 @@ class PlantNode(Node):
             ('' if not cpus else f'on CPU {self.settings.cpu_affinity}: ')
             + f'{self.settings.mode} plant: N = {self.params.segments}, Δt = '
             f'{self.params.time_step} s, Tc = {self.run.control_period} s, '
-            f'{self.run.periods} periods ({self.run.duration} s), disturbance '
-            f'{self.run.disturbance!r}; waiting for a controller')
+            + (f'{self.run.periods} periods ({self.run.duration} s)' if self.run.periods
+               else 'until stopped (duration 0)')
+            + f', disturbance {self.run.disturbance!r}; waiting for a controller')
 
     # --- parameters ------------------------------------------------------------------------
 
     def _on_set_parameters(self, parameters: list) -> SetParametersResult:
-        candidate = dict(self._pending_values)
-        for p in parameters:
-            if p.name not in PARAMETERS:
-                continue
-            candidate[p.name] = p.value
+        """Validate the change as a whole; never raises (a refusal carries the reason)."""
         try:
+            candidate = dict(self._pending_values)
+            for p in parameters:
+                if p.name in PARAMETERS:
+                    candidate[p.name] = p.value
             _, _, settings = build_configuration(candidate)
-        except (ValueError, TypeError) as error:
+        except Exception as error:  # noqa: BLE001 - a bad value must never take the node down
             return SetParametersResult(successful=False, reason=str(error))
         self._pending_values = candidate
         self.settings = settings                 # pacing and time-outs apply at once
@@ -269,62 +304,116 @@ class PlantNode(Node):
 
     # --- one control period ----------------------------------------------------------------
 
+    def _layouts(self) -> tuple:
+        """The CDR layouts of the two profiles on this grid (names w_z…, phi_z…)."""
+        return (convert.profile_layout(convert.node_names('w', self.plant.z)),
+                convert.profile_layout(convert.node_names('phi', self.plant.z)))
+
+    def _progress_interval(self) -> int:
+        """A progress line per 10 % of the run (every 2000 periods when it has no end)."""
+        return max(1, self.run.periods // 10) if self.run.periods else 2000
+
     def _stamp(self) -> int:
         return convert.sim_time_nanoseconds(self.plant.step_index, self.params.time_step)
 
     def _publish_sample(self) -> None:
-        """Publish the measurement of the current instant (and the telemetry due now)."""
+        """Publish the measurement of the current instant (and the telemetry due now), or end
+        the run as diverged if the measurement is not finite or beyond the bound."""
         plant = self.plant
         stamp = self._stamp()
-        convert.measurement_to_msg(plant.measurement().tolist(), stamp, self._msg_state)
+        measurement = plant.measurement().tolist()
+        magnitude = sum(map(abs, measurement))
+        if not magnitude <= self.settings.divergence_bound:       # NaN compares false
+            self._diverge(magnitude)
+            return
         self._pending_stamp = stamp
-        self._pub_state.publish(self._msg_state)
-        convert.disturbance_to_msg(plant.last_disturbance.tolist(), stamp,
-                                   self._msg_disturbance)
-        self._pub_disturbance.publish(self._msg_disturbance)
-        self._pub_clock.publish(convert.clock_to_msg(stamp, self._msg_clock))
+        self._last_state_cdr = data = convert.measurement_to_cdr(measurement, stamp)
+        self._published_at = time.monotonic()
+        self._pub_state.publish_bytes(data)
+        self._pub_disturbance.publish_bytes(
+            convert.disturbance_to_cdr(plant.last_disturbance.tolist(), stamp))
+        self._pub_clock.publish_bytes(convert.clock_to_cdr(stamp))
         if self._period_index % self.run.profile_decimation == 0:
             self._publish_profiles(stamp)
 
     def _publish_profiles(self, stamp: int) -> None:
         plant = self.plant
-        w_names, phi_names = self._profile_names
-        self._pub_deflection.publish(convert.profile_to_msg(
-            w_names, plant.w.tolist(), plant.deflection_rate().tolist(), stamp))
-        self._pub_rotation.publish(convert.profile_to_msg(
-            phi_names, plant.phi.tolist(), plant.phid.tolist(), stamp))
+        w_layout, phi_layout = self._profile_layouts
+        self._pub_deflection.publish_bytes(w_layout.encode(
+            stamp, plant.w.tolist(), plant.deflection_rate().tolist()))
+        self._pub_rotation.publish_bytes(phi_layout.encode(
+            stamp, plant.phi.tolist(), plant.phid.tolist()))
         parts = plant.energy()
-        self._pub_energy.publish(convert.energy_to_msg(parts.total, parts.beam, list(parts),
-                                                       stamp))
+        self._pub_energy.publish_bytes(convert.energy_to_cdr(parts.total, parts.beam,
+                                                             list(parts), stamp))
         self._pub_marker.publish(convert.link_marker(
             plant.z.tolist(), plant.w.tolist(), float(plant.hub[0]), stamp,
             self.settings.frame_id, self._msg_marker))
+
+    def _diverge(self, magnitude: float) -> None:
+        """End the run: the closed loop diverged (see the module docstring)."""
+        p = self.params
+        self.diverged = (
+            f'closed loop diverged at t = {self.plant.time:.6g} s (period {self._period_index}):'
+            f' the boundary measurement reached {magnitude:.3g} (divergence_bound = '
+            f'{self.settings.divergence_bound:g}); plant: '
+            + ', '.join(f'{name} = {getattr(p, name)!r}' for name in PLANT_FIELDS))
+        self._finished = True
+        self._schedule.stop()
+        self.exit_code = DIVERGED_EXIT_CODE
+        self.get_logger().error(self.diverged)
+        self._publish_diagnostics()
+        runtime.stop_requested.set()
 
     def _integrate(self, command: list[float]) -> None:
         """Apply ``command`` over one control period and publish the next sample."""
         self.plant.advance(self.run.steps_per_period, command)
         self._period_index += 1
-        if self._period_index >= self.run.periods:
+        if self.run.periods and self._period_index >= self.run.periods:
             self._finished = True
         elif self._period_index % self._progress_every == 0:
             self.get_logger().info(f'progress: t = {self.plant.time:.6g} s ({self._period_index}'
-                                   f'/{self.run.periods} periods)')
+                                   + (f'/{self.run.periods}' if self.run.periods else '')
+                                   + ' periods)')
         self._publish_sample()
-        if self._finished:
-            self.get_logger().info(f'run finished at t = {self.plant.time:.6g} s '
-                                   f'({self._period_index} periods)')
+        if self._finished and self.diverged is None:
+            self._schedule.stop()
+            self.get_logger().info(self._end_of_run_summary())
+            self._publish_diagnostics()
 
-    # --- lock-step ---------------------------------------------------------------------------
+    def _end_of_run_summary(self) -> str:
+        text = f'run finished at t = {self.plant.time:.6g} s ({self._period_index} periods)'
+        if self.settings.mode == 'realtime':
+            c = self._counts
+            late = self.lateness.summary_us()
+            text += (f': {c["stale_commands"]} stale commands ('
+                     f'{100 * c["stale_commands"] / max(self._period_index, 1):.3f} % of the '
+                     f'periods), {c["fallback_periods"]} periods on zero-input fallback; '
+                     f'period start lateness p50 {late["p50"]:.0f} µs, p99 {late["p99"]:.0f} µs,'
+                     f' max {late["max"]:.0f} µs')
+        return text
 
-    def _on_command(self, msg: JointState) -> None:
+    def _start_run(self) -> None:
+        self._started = True
+        self._last_command_wall = time.monotonic()
+        self.get_logger().info('controller matched: starting the run')
+        self._publish_sample()
+        if self.settings.mode == 'realtime' and not self._finished:
+            self._schedule.start(time.monotonic(), self._interval())
+
+    def _interval(self) -> float:
+        return self.run.control_period / self.settings.real_time_factor
+
+    # --- commands ------------------------------------------------------------------------------
+
+    def _on_command(self, data: bytes) -> None:
         try:
-            command, stamp = convert.command_from_msg(msg)
+            command, stamp = convert.command_from_cdr(data)
         except convert.MalformedMessage as error:
             self._counts['refused_commands'] += 1
             self.get_logger().warn(f'refused command: {error}', throttle_duration_sec=1.0)
             return
-        now = time.monotonic()
-        self._last_command_wall = now
+        self._last_command_wall = time.monotonic()
         if self._silent_reported:
             self._silent_reported = False
             self.get_logger().info('controller answering again: loop resumed')
@@ -339,8 +428,7 @@ class PlantNode(Node):
         if self._paused:
             self._latest_command = (command, stamp)
             return
-        with self._lock:
-            self._integrate(command)
+        self._integrate(command)
 
     def _controller_present(self, subscribers: int = 1, listeners: int = 0) -> bool:
         """A controller is matched, ``subscribers`` readers on boundary_state and
@@ -355,25 +443,26 @@ class PlantNode(Node):
         return (self._pub_disturbance, self._pub_clock, self._pub_deflection,
                 self._pub_rotation, self._pub_energy, self._pub_marker)
 
-    def _lockstep_watchdog(self) -> None:
+    def _watchdog(self) -> None:
+        """Every 20 ms: start the run once a controller is matched; lock-step: re-send an
+        unanswered measurement, report a silent controller, give up; real time: warn when the
+        input falls back to zero."""
         now = time.monotonic()
         if not self._started:
             if self._controller_present(self.settings.start_subscribers,
                                         self.settings.start_listeners):
-                self._started = True
-                self._last_command_wall = now
-                self.get_logger().info('controller matched: starting the run')
-                with self._lock:
-                    self._publish_sample()
+                self._start_run()
             return
         if self._finished or self._paused:
             self._last_command_wall = now
             return
         silent = now - self._last_command_wall
+        if self.settings.mode == 'realtime':
+            return
         if silent > self.settings.resend_interval and self._controller_present():
             # re-send (same stamp): the controller answers a re-send with its cached command
             self._counts['resends'] += 1
-            self._pub_state.publish(self._msg_state)
+            self._pub_state.publish_bytes(self._last_state_cdr)
         if silent > self.settings.controller_timeout and not self._silent_reported:
             self._silent_reported = True
             self._counts['controller_silences'] += 1
@@ -383,90 +472,79 @@ class PlantNode(Node):
                 + (f' (giving up after {self.settings.give_up_timeout:g} s)'
                    if self.settings.give_up_timeout > 0 else ''))
             self._publish_diagnostics()
-        if 0 < self.settings.give_up_timeout < silent:
-            self._give_up = GiveUp(
-                f'no command for {silent:.1f} s (give_up_timeout = '
+        if 0 < self.settings.give_up_timeout < silent and not self.exit_code:
+            self.exit_code = GIVE_UP_EXIT_CODE
+            self.get_logger().error(
+                f'giving up: no command for {silent:.1f} s (give_up_timeout = '
                 f'{self.settings.give_up_timeout:g} s) at t = {self.plant.time:.6g} s')
-            raise self._give_up
+            runtime.stop_requested.set()
 
-    # --- real time -----------------------------------------------------------------------------
+    # --- real time (runtime.Paced) -----------------------------------------------------------
 
-    def _realtime_loop(self) -> None:
-        """The real-time thread: on an error (e.g. a diverged state overflowing) it logs it,
-        keeps it for :func:`main` (exit status 4) and shuts the node's context down, instead
-        of dying silently while the node goes on reporting a silent controller."""
-        try:
-            self._realtime_periods()
-        except Exception as error:  # noqa: BLE001 - reported, then the process ends
-            self.realtime_error = error
-            self.get_logger().fatal(f'real-time loop stopped at t = {self.plant.time:.6g} s: '
-                                    f'{type(error).__name__}: {error}')
-            self.context.try_shutdown()
+    def next_deadline(self) -> float | None:
+        """When the next real-time period is due (monotonic s); None in lock-step, before the
+        start, while paused and after the end.  A period whose predecessor's measurement went
+        out late (the plant fell behind its schedule) waits up to ``answer_grace`` periods
+        after that publication for the controller's answer."""
+        due = self._schedule.due
+        if due is None:
+            return None
+        latest = self._latest_command
+        if latest is None or latest[1] != self._pending_stamp:
+            grace_end = self._published_at + self.settings.answer_grace * self._interval()
+            return due if due >= grace_end else grace_end
+        return due
 
-    def _realtime_periods(self) -> None:
-        """Pace the periods at Tc / real_time_factor of wall time."""
-        while not self._stop.is_set() and not self._controller_present(
-                self.settings.start_subscribers, self.settings.start_listeners):
-            time.sleep(0.02)
-        self._started = True
-        self.get_logger().info('controller matched: starting the run')
-        self._last_command_wall = time.monotonic()
-        with self._lock:
-            self._publish_sample()
-        deadline = time.monotonic()
-        fallback_warned = False
-        while not self._stop.is_set():
-            deadline += self.run.control_period / self.settings.real_time_factor
-            delay = deadline - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.1:
-                deadline = time.monotonic()      # far behind: do not try to catch up
-            if self._paused or self._finished:
-                continue
-            latest = self._latest_command
-            silent = time.monotonic() - self._last_command_wall
-            if latest is None or silent > self.settings.controller_timeout:
-                command = [0.0, 0.0, 0.0]
-                self._counts['fallback_periods'] += 1
-                if not fallback_warned and latest is not None:
-                    fallback_warned = True
-                    self._counts['controller_silences'] += 1
-                    self.get_logger().warn(f'no command for {silent:.2f} s: input falls back '
-                                           'to zero until commands return')
+    def on_deadline(self, now: float) -> None:
+        """Run the real-time period that is due: the latest command held (stale if it does not
+        answer the latest measurement; zero after ``controller_timeout`` of silence)."""
+        self.lateness.add(self._schedule.advance(now, self._interval()))
+        latest = self._latest_command
+        silent = now - self._last_command_wall
+        if latest is None or silent > self.settings.controller_timeout:
+            command = [0.0, 0.0, 0.0]
+            self._counts['fallback_periods'] += 1
+            if not self._fallback_warned and latest is not None:
+                self._fallback_warned = True
+                self._counts['controller_silences'] += 1
+                self.get_logger().warn(f'no command for {silent:.2f} s: input falls back to '
+                                       'zero until commands return')
+        else:
+            command, stamp = latest
+            self._fallback_warned = False
+            if stamp == self._pending_stamp:
+                self._counts['answered'] += 1
             else:
-                command, stamp = latest
-                fallback_warned = False
-                if stamp == self._pending_stamp:
-                    self._counts['answered'] += 1
-                else:
-                    self._counts['stale_commands'] += 1
-            with self._lock:
-                self._integrate(command)
+                self._counts['stale_commands'] += 1
+        self._integrate(command)
 
     # --- services and diagnostics ----------------------------------------------------------
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response
                   ) -> Trigger.Response:
-        with self._lock:
-            try:
-                self.params, self.run, self.settings = build_configuration(self._pending_values)
-                self.plant = Plant(self.params, self.run.initial_state(self.params),
-                                   self.run.disturbance)
-            except ValueError as error:        # validated on set; kept for safety
-                response.success, response.message = False, str(error)
-                return response
-            self._profile_names = (convert.node_names('w', self.plant.z),
-                                   convert.node_names('phi', self.plant.z))
-            self._period_index = 0
-            self._progress_every = max(1, self.run.periods // 10)
-            self._finished = False
-            self._latest_command = None
-            self._last_command_wall = time.monotonic()
-            if self._started:
-                self._publish_sample()
+        try:
+            self.params, self.run, self.settings = build_configuration(self._pending_values)
+            plant = Plant(self.params, self.run.initial_state(self.params),
+                          self.run.disturbance)
+        except Exception as error:  # noqa: BLE001 - validated on set; kept for safety
+            response.success, response.message = False, str(error)
+            return response
+        self.plant = plant
+        self._profile_layouts = self._layouts()
+        self._period_index = 0
+        self._progress_every = self._progress_interval()
+        self._finished = False
+        self.diverged = None
+        self._latest_command = None
+        self._last_command_wall = time.monotonic()
+        self._schedule.stop()
+        if self._started:
+            self._publish_sample()
+            if self.settings.mode == 'realtime' and not self._paused:
+                self._schedule.start(time.monotonic(), self._interval())
         response.success = True
-        response.message = f'reset to t = 0 ({self.run.periods} periods)'
+        response.message = (f'reset to t = 0 ({self.run.periods} periods)' if self.run.periods
+                            else 'reset to t = 0 (until stopped)')
         self.get_logger().info(response.message)
         return response
 
@@ -474,15 +552,18 @@ class PlantNode(Node):
                   ) -> SetBool.Response:
         if request.data:
             self._paused = True
+            self._schedule.stop()
             response.message = f'paused at t = {self.plant.time:.6g} s'
         else:
             self._paused = False
             self._last_command_wall = time.monotonic()
             latest = self._latest_command
-            if (self.settings.mode == 'lockstep' and latest is not None
-                    and latest[1] == self._pending_stamp and not self._finished):
-                with self._lock:
-                    self._integrate(latest[0])
+            if self.settings.mode == 'realtime':
+                if self._started and not self._finished:
+                    self._schedule.start(time.monotonic(), self._interval())
+            elif (latest is not None and latest[1] == self._pending_stamp
+                  and not self._finished):
+                self._integrate(latest[0])
             response.message = f'resumed at t = {self.plant.time:.6g} s'
         response.success = True
         self.get_logger().info(response.message)
@@ -506,9 +587,15 @@ class PlantNode(Node):
             'started': self._started,
             'finished': self._finished,
             'paused': self._paused,
+            'diverged': self.diverged or '',
             'controller_silent_s': f'{now - self._last_command_wall:.2f}',
         }
         values.update(self._counts)
+        if self.settings.mode == 'realtime':
+            late = self.lateness.summary_us()
+            stale = self._counts['stale_commands'] / max(self._period_index, 1)
+            values.update(lateness_p50_us=late['p50'], lateness_p99_us=late['p99'],
+                          lateness_max_us=late['max'], stale_fraction=f'{stale:.6f}')
         return values
 
     def _publish_diagnostics(self) -> None:
@@ -527,40 +614,17 @@ class PlantNode(Node):
                 values['controller_silent_s']) > self.settings.controller_timeout
                 and not self._finished):
             level, message = DiagnosticStatus.ERROR, 'controller silent'
+        if self.diverged:
+            level, message = DiagnosticStatus.ERROR, 'diverged'
         self._pub_diagnostics.publish(convert.diagnostics_to_msg(
             name=topics.PLANT_NODE, hardware_id=self.get_fully_qualified_name(), level=level,
             message=message, values=values, stamp_ns=self._stamp()))
 
-    def destroy_node(self) -> None:
-        self._stop.set()
-        if self._realtime_thread is not None:
-            self._realtime_thread.join(timeout=1.0)
-        super().destroy_node()
-
 
 def main(args: list[str] | None = None) -> int:
-    runtime.init(args)
-    node = None
-    code = 0
-    try:
-        node = PlantNode()
-        runtime.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except GiveUp as error:
-        if node is not None:
-            node.get_logger().fatal(f'giving up: {error}')
-        code = GIVE_UP_EXIT_CODE
-    except ValueError as error:                      # bad parameter file
-        print(f'plant_node: {error}', file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            if node.realtime_error is not None:
-                code = REALTIME_ERROR_EXIT_CODE
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    """``plant_node [--ros-args ...]``: 0 after SIGINT/SIGTERM, 2 for refused parameters, 3
+    after ``give_up_timeout``, 4 when the closed loop diverged."""
+    return runtime.run_nodes(lambda: [PlantNode()], args, name=topics.PLANT_NODE)
 
 
 if __name__ == '__main__':

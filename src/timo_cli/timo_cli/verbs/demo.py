@@ -1,12 +1,17 @@
 """``timo demo``: the main job — the paper's scenario over ROS, recorded, analysed.
 
-For the open loop and then the closed loop: start the recorder (into ``<out>/paper_<loop>``),
-the controller (``open_loop`` for the open loop) and the plant, as three processes in a DDS
-domain of their own; the nodes wait for the recorder (``start_subscribers:=2``,
-``start_listeners:=1``) so the bag holds every message from t = 0.  When the plant reports
-the end of the run, stop the three with SIGINT (the recorder finishes the file), then write
-the report of the two bags (the paper's figures 2-12, energy, metrics) and print where
-everything is.
+For the open loop and then the closed loop, in a DDS domain of its own: plant, controller
+(``open_loop`` for the open loop) and recorder composed in one process (``twin_container``,
+``--layout composed``, the default), or as three processes (``--layout processes``; the nodes
+then wait for the recorder, ``start_subscribers:=2``, ``start_listeners:=1``), so the bag holds
+every message from t = 0.  When the plant reports the end of the run, stop them with SIGINT
+(the recorder finishes the file), then write the report of the two bags (the paper's figures
+2-12, energy, metrics) and print where everything is.
+
+Nothing recorded is lost: the scenario is checked before anything starts; each run records
+into ``<out>/.partial/<bag>`` and only complete runs move to ``<out>/<bag>``; earlier bags and
+reports in ``--out`` are replaced only with ``--overwrite`` (``make demo`` passes it), else the
+demo refuses to start.  A node's refusal (a parameter out of range) is printed with its reason.
 """
 from __future__ import annotations
 
@@ -14,13 +19,15 @@ import argparse
 import os
 import re
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 FINISHED = re.compile(r'run finished at t = ')
 PROGRESS = re.compile(r'progress: t = ([0-9.e+-]+) s \((\d+)/(\d+) periods\)')
+#: Log lines that say why a node stopped (a refused parameter, a divergence, a conflict).
+REASONS = re.compile(r'\[(?:ERROR|FATAL)\] \[[^]]*\] \[[^]]*\]: (.*)')
+LABELS = (('open loop', True), ('closed loop', False))
 
 
 def add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -35,41 +42,56 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--domain', type=int, default=None, metavar='ID',
                         help='ROS_DOMAIN_ID for the run (default: $ROS_DOMAIN_ID if set, '
                         'else one derived from the pid)')
+    parser.add_argument('--layout', choices=('composed', 'processes'), default='composed',
+                        help='composed (default): plant, controller and recorder in one '
+                        'process; processes: three processes')
+    parser.add_argument('--overwrite', action='store_true',
+                        help="replace the bags and report of an earlier demo in --out")
     parser.set_defaults(func=_run)
+
+
+def bag_of(out: Path, label: str) -> Path:
+    return out / f"paper_{label.replace(' ', '_')}"
 
 
 def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
                overrides: dict[str, dict[str, object]], label: str,
-               periods: int) -> dict[str, int]:
-    """Run one scenario over the graph with the recorder; return the exit codes."""
-    from timo_bringup.twin import executable, start_node, stop_process
+               periods: int, layout: str = 'composed') -> dict[str, int]:
+    """Run one scenario over the graph with the recorder into ``bag`` (which must not exist);
+    return the exit codes.  Raises RuntimeError with the nodes' own reasons if one stops."""
+    from timo_bringup.twin import executable, start_container, start_node, stop_process
 
     log_dir = bag.parent / f'{bag.name}_logs'
     log_dir.mkdir(parents=True, exist_ok=True)
-    if bag.exists():
-        shutil.rmtree(bag)
-    recorder_log = open(log_dir / 'recorder.log', 'w')
-    recorder = subprocess.Popen(executable('recorder') + ['--ros-args', '-p', f'output:={bag}'],
-                                stdout=recorder_log, stderr=subprocess.STDOUT, env=env,
-                                stdin=subprocess.DEVNULL)
-    wait = {'start_subscribers': 2, 'start_listeners': 1}
-    controller, _ = start_node('controller', path, None,
-                               {**wait, 'open_loop': open_loop,
-                                **overrides.get('timo_controller', {})}, env, log_dir)
-    plant, plant_log = start_node('plant', path, None,
-                                  {**wait, **overrides.get('timo_plant', {})}, env, log_dir)
+    plant_params = dict(overrides.get('timo_plant', {}))
+    ctrl_params = {'open_loop': open_loop, **overrides.get('timo_controller', {})}
+    procs: dict = {}
+    if layout == 'composed':
+        procs['container'], watched = start_container(
+            ['plant', 'controller', 'recorder'], path, None,
+            {'timo_plant': plant_params, 'timo_controller': ctrl_params,
+             'timo_recorder': {'output': str(bag)}}, env, log_dir)
+    else:
+        recorder_log = open(log_dir / 'recorder.log', 'w')
+        from timo_bringup.twin import popen
+        procs['recorder'] = popen(executable('recorder') + ['--ros-args', '-p',
+                                                           f'output:={bag}'], recorder_log, env)
+        wait = {'start_subscribers': 2, 'start_listeners': 1}
+        procs['controller'], _ = start_node('controller', path, None,
+                                            {**wait, **ctrl_params}, env, log_dir)
+        procs['plant'], watched = start_node('plant', path, None, {**wait, **plant_params},
+                                             env, log_dir)
     start = time.monotonic()
     codes: dict[str, int] = {}
     try:
         last = -1
         while True:
-            text = plant_log.read_text() if plant_log.exists() else ''
+            text = watched.read_text() if watched.exists() else ''
             if FINISHED.search(text):
                 break
-            for name, proc in (('plant', plant), ('controller', controller),
-                               ('recorder', recorder)):
+            for name, proc in procs.items():
                 if proc.poll() is not None:
-                    raise RuntimeError(f'{name} exited early ({proc.returncode}); see {log_dir}')
+                    raise RuntimeError(_why(name, proc.returncode, log_dir))
             elapsed = time.monotonic() - start
             marks = PROGRESS.findall(text)
             done = int(marks[-1][1]) if marks else 0
@@ -81,11 +103,21 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
         print(f'{label}: 100% ({periods} periods over ROS in {time.monotonic() - start:.1f} s; '
               'recorder finishing the bag)', file=sys.stderr, flush=True)
     finally:
-        codes['plant'] = stop_process(plant)
-        codes['controller'] = stop_process(controller)
-        codes['recorder'] = stop_process(recorder, timeout=60.0)
-        recorder_log.close()
+        for name in ('plant', 'controller', 'container', 'recorder'):
+            if name in procs:
+                codes[name] = stop_process(procs[name], timeout=60.0 if name in (
+                    'recorder', 'container') else 10.0)
     return codes
+
+
+def _why(name: str, code: int, log_dir: Path) -> str:
+    """'<name> exited early (<code>): <the error lines of the logs>'."""
+    reasons = []
+    for log in sorted(log_dir.glob('*.log')):
+        reasons += REASONS.findall(log.read_text(errors='replace'))
+    text = f'{name} exited early ({code})'
+    return text + (': ' + '; '.join(dict.fromkeys(reasons)) if reasons else
+                   f'; see {log_dir}')
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -98,31 +130,63 @@ def _run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, TypeError) as error:
         print(f'timo demo: {error}', file=sys.stderr)
         return 2
+    out = Path(args.out)
+    report_dir = out / 'paper_report'
+    targets = [bag_of(out, label) for label, _ in LABELS] + [report_dir]
+    existing = [t for t in targets if t.exists()]
+    if existing and not args.overwrite:
+        print(f'timo demo: {", ".join(map(str, existing))} exist(s): pass --overwrite to '
+              'replace them (only once the new runs are complete), or --out DIR',
+              file=sys.stderr)
+        return 2
     from timo_msgs_py import fastdds
     removed, held = fastdds.remove_zombies()
     if removed:
         print(f'timo demo: removed {removed} Fast DDS shared-memory files of killed processes '
               f'({held / 1e6:.0f} MB) from {fastdds.SHM_DIRECTORY}', file=sys.stderr)
     path = Path(args.scenario) if args.scenario else PAPER_SCENARIO
-    out = Path(args.out)
     # a domain of its own (the run must not mix with another twin), unless one is given
     domain = args.domain if args.domain is not None else int(
         os.environ.get('ROS_DOMAIN_ID') or 100 + os.getpid() % 100)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
     env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
     start = time.monotonic()
+    partial = {}
+    try:
+        for label, open_loop in LABELS:
+            partial[label] = bag_of(out / '.partial', label)
+            for stale in (partial[label], partial[label].with_name(
+                    partial[label].name + '_logs')):
+                if stale.exists():
+                    shutil.rmtree(stale)           # an incomplete run of ours, never a bag
+            codes = record_run(path, partial[label], open_loop, env, overrides, label,
+                               scenario.periods, args.layout)
+            if any(codes.values()):
+                print(f'timo demo: {label}: exit codes {codes}', file=sys.stderr)
+                return 1
+    except RuntimeError as error:
+        print(f'timo demo: {error}', file=sys.stderr)
+        return 1
     bags = {}
-    for label, open_loop in (('open loop', True), ('closed loop', False)):
-        bag = out / f"paper_{label.replace(' ', '_')}"
-        codes = record_run(path, bag, open_loop, env, overrides, label, scenario.periods)
-        if any(codes.values()):
-            print(f'timo demo: {label}: exit codes {codes}', file=sys.stderr)
-            return 1
+    for label, _ in LABELS:                # both runs complete: they take the bags' names
+        bag = bag_of(out, label)
+        if bag.exists():
+            shutil.rmtree(bag)
+        partial[label].rename(bag)
+        logs = partial[label].with_name(bag.name + '_logs')
+        if logs.exists():
+            target = bag.with_name(bag.name + '_logs')
+            if target.exists():
+                shutil.rmtree(target)
+            logs.rename(target)
         bags[label] = bag
+    shutil.rmtree(out / '.partial', ignore_errors=True)
     print('report: writing figures and metrics', file=sys.stderr, flush=True)
-    report = write_report([bags['closed loop'], bags['open loop']], out / 'paper_report',
+    if report_dir.exists():
+        shutil.rmtree(report_dir)
+    report = write_report([bags['closed loop'], bags['open loop']], report_dir,
                           theta_desired=scenario.gains.theta_desired)
-    print(f'timo demo: done in {time.monotonic() - start:.0f} s')
+    print(f'timo demo: done in {time.monotonic() - start:.0f} s ({args.layout})')
     for label, bag in bags.items():
         print(f'  {label:12s} bag: {bag}/  (timo bag info {bag})')
     print(f'  report:          {report.out}/  (metrics.md, metrics.json, '

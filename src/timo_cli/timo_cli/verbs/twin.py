@@ -1,4 +1,5 @@
-"""``timo twin``: the pip-only bringup — plant and controller as two processes over DDS."""
+"""``timo twin``: the pip-only bringup — the twin's nodes composed in one process (default) or
+as separate processes over DDS, the scenario run, its outcome reported."""
 from __future__ import annotations
 
 import argparse
@@ -12,20 +13,26 @@ from pathlib import Path
 
 def add_twin_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        'twin', help='start plant and controller nodes, run the scenario, stop them cleanly',
-        description='Start plant_node and controller_node as separate processes with the '
-        'scenario as their --params-file, wait for the end of the scenario (watching the '
-        'topics), stop both with SIGINT and report the outcome. Mirrors '
-        'launch/twin.launch.py.')
+        'twin', help='run the scenario on the ROS graph (plant and controller nodes) and report',
+        description='Run plant and controller with the scenario as their --params-file until '
+        'the end of the scenario (watching the topics), stop them cleanly and report the '
+        'outcome. --layout composed (default): both nodes in this process on one executor, '
+        'as twin_container runs them; --layout processes: two processes over DDS, as '
+        'ros2 run starts them. Mirrors launch/twin.launch.py. Ctrl-C stops the run cleanly.')
     parser.add_argument('--scenario', metavar='FILE', help='scenario YAML (default: paper)')
     parser.add_argument('--set', dest='overrides', action='append', default=[],
                         metavar='SECTION.NAME=VALUE',
-                        help='override a value (passed to that node as -p NAME:=VALUE)')
+                        help='override a value of that node (timo_plant.duration=5.0)')
+    parser.add_argument('--layout', choices=('composed', 'processes'), default='composed',
+                        help='composed (default): one process; processes: one per node')
     parser.add_argument('--mode', choices=('lockstep', 'realtime'), default=None,
                         help="plant mode (default: the scenario's, lockstep)")
     parser.add_argument('--namespace', metavar='NS', help='run the twin in a namespace')
+    parser.add_argument('--record', metavar='BAG',
+                        help='also record every twin topic into this bag (composed: the '
+                        'recorder in the same process)')
     parser.add_argument('--controller-first', action='store_true',
-                        help='start the controller before the plant')
+                        help='processes layout: start the controller before the plant')
     parser.add_argument('--timeout', type=float, default=None, metavar='S',
                         help='wall-clock limit (default: generous, from the scenario)')
     parser.add_argument('--log-dir', metavar='DIR', help='where the nodes write their logs')
@@ -36,7 +43,6 @@ def add_twin_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from timo_bringup.twin import LoopMonitor, outcome, start_node
     from timo_offline.closed_loop import ProgressLine
     from timo_offline.scenario import (
         CONTROLLER_SECTION,
@@ -46,78 +52,214 @@ def _run(args: argparse.Namespace) -> int:
         node_overrides,
     )
 
+    overrides = list(args.overrides)
     try:
-        scenario = load_scenario(args.scenario, tuple(args.overrides))
-        overrides = node_overrides(args.overrides)
+        overrides_by_node = node_overrides(overrides)
+        endless = float(overrides_by_node[PLANT_SECTION].get('duration', 1.0)) == 0.0
+        # duration 0 (until stopped) is for the nodes: check the rest with a finite one
+        scenario = load_scenario(args.scenario, tuple(
+            o for o in overrides if not (endless and o.startswith(f'{PLANT_SECTION}.duration'))))
     except (OSError, ValueError, TypeError) as error:
         print(f'timo twin: {error}', file=sys.stderr)
         return 2
+    if args.record and Path(args.record).exists():
+        print(f'timo twin: --record {args.record} exists: name a new bag directory',
+              file=sys.stderr)
+        return 2
     path = Path(args.scenario) if args.scenario else PAPER_SCENARIO
-    plant_params = overrides[PLANT_SECTION]
-    ctrl_params = overrides[CONTROLLER_SECTION]
+    plant_params = overrides_by_node[PLANT_SECTION]
+    ctrl_params = overrides_by_node[CONTROLLER_SECTION]
     if args.mode:
         plant_params['mode'] = args.mode
-    # the monitor of this command listens too: both nodes wait for it before t = 0
-    plant_params.setdefault('start_subscribers', 2)
-    ctrl_params.setdefault('start_subscribers', 2)
     mode = plant_params.get('mode', 'lockstep')
-    final_stamp = round(scenario.duration * 1e9)
-    timeout = args.timeout or (60.0 + (20.0 if mode == 'lockstep' else 2.0) * scenario.duration)
+    final_stamp = None if endless else round(scenario.duration * 1e9)
+    timeout = args.timeout or (None if endless else 60.0 + (
+        20.0 if mode == 'lockstep' else 2.0) * scenario.duration)
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix='timo_twin_'))
+    progress = None if args.quiet else ProgressLine(f'timo twin ({args.layout}, {mode})')
+    run = _composed if args.layout == 'composed' else _processes
+    result = run(args, path, plant_params, ctrl_params, final_stamp, timeout, log_dir,
+                 progress, scenario.periods)
+    result = _report(result, args, scenario, mode, log_dir)
+    ok = result['completed'] or result['stopped_by_signal']
+    return 0 if ok and not any(result['exit_codes'].values()) else 1
 
+
+def _done(monitor, final_stamp, progress, total, last_report: list[int]) -> bool:
+    """True once the command answering the final measurement was seen."""
+    latest = monitor.latest_stamp()
+    if latest >= 0 and not hasattr(monitor, 'loop_start'):
+        monitor.loop_start = time.monotonic()          # the first answer: the loop runs
+    if progress is not None and total and latest >= 0:
+        k = round(latest / final_stamp * total) if final_stamp else 0
+        if k > last_report[0] and (k - last_report[0] >= total // 50 or k >= total):
+            last_report[0] = k
+            progress(k, total)
+    return final_stamp is not None and latest >= final_stamp
+
+
+def _composed(args, path, plant_params, ctrl_params, final_stamp, timeout, log_dir, progress,
+              total) -> dict:
+    """Plant and controller (and the recorder) in this process: timo_bringup.container."""
+    from timo_bringup import container
+    from timo_bringup.twin import LoopMonitor, overrides_file
+
+    roles = ['plant', 'controller'] + (['recorder'] if args.record else [])
+    parameters = {'timo_plant': plant_params, 'timo_controller': ctrl_params}
+    if args.record:
+        parameters['timo_recorder'] = {'output': str(Path(args.record).resolve())}
+    ros_args = ['timo_twin', '--ros-args', '--params-file', str(path), '--params-file',
+                str(overrides_file(parameters, log_dir))]
+    if args.namespace:
+        ros_args += ['-r', f'__ns:={args.namespace}']
+    state: dict = {}
+    last_report = [-1]
+    start = time.monotonic()
+
+    def started(nodes, executor) -> None:
+        state['nodes'] = nodes
+        state['monitor'] = LoopMonitor(args.namespace, nodes[0].context, in_process=True)
+
+    def until() -> bool:
+        monitor = state.get('monitor')
+        if monitor is None:
+            return False
+        if timeout is not None and time.monotonic() - start > timeout:
+            state['timed_out'] = True
+            return True
+        return _done(monitor, final_stamp, progress, total, last_report)
+
+    code = container.run(roles, ros_args, until=until, on_started=started)
+    monitor = state.get('monitor')
+    wall = time.monotonic() - getattr(monitor, 'loop_start', start)
+    if monitor is None:
+        return {'exit_codes': {'container': code}, 'wall_s': wall, 'arrays': None,
+                'diagnostics': {}, 'duplicates': 0}
+    plant = next((n for n in state['nodes'] if hasattr(n, 'diagnostics_values')), None)
+    diagnostics = plant.diagnostics_values() if plant is not None else {}
+    monitor.destroy()
+    return {'exit_codes': {'container': code}, 'wall_s': wall, 'arrays': monitor.arrays(),
+            'diagnostics': diagnostics, 'duplicates': monitor.duplicates,
+            'diverged': getattr(plant, 'diverged', None)}
+
+
+def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_dir, progress,
+               total) -> dict:
+    """Plant and controller (and a recorder) as processes; this process watches over DDS."""
     import rclpy
 
+    from timo_bringup.twin import LoopMonitor, executable, popen, start_node, stop_process
     from timo_msgs_py import runtime
-    runtime.init()
+
+    # the monitor of this command listens too: both nodes wait for it before t = 0
+    plant_params.setdefault('start_subscribers', 3 if args.record else 2)
+    ctrl_params.setdefault('start_subscribers', 3 if args.record else 2)
+    if args.record:
+        plant_params.setdefault('start_listeners', 1)
+        ctrl_params.setdefault('start_listeners', 1)
+    runtime.init(signals='flag')
     monitor = LoopMonitor(args.namespace)
     order = ['controller', 'plant'] if args.controller_first else ['plant', 'controller']
     procs = {}
+    last_report = [-1]
     start = time.monotonic()
-    progress = None if args.quiet else ProgressLine(f'timo twin ({mode})')
     try:
+        if args.record:
+            cmd = executable('recorder') + ['--ros-args', '-p',
+                                            f'output:={Path(args.record).resolve()}']
+            if args.namespace:
+                cmd += ['-r', f'__ns:={args.namespace}']
+            procs['recorder'] = popen(cmd, open(log_dir / 'recorder.log', 'w'),
+                                      dict(os.environ))
         for role in order:
             procs[role], _ = start_node(role, path, args.namespace,
                                         plant_params if role == 'plant' else ctrl_params,
                                         dict(os.environ), log_dir)
-        total = scenario.periods
-        last_report = -1
 
         def done() -> bool:
-            nonlocal last_report
-            if progress is not None:
-                k = round(monitor.latest_stamp() / (scenario.control_period * 1e9))
-                if k > last_report and (k - last_report >= total // 50 or k >= total):
-                    last_report = k
-                    progress(max(k, 0), total)
-            return ((final_stamp in monitor.commands and final_stamp in monitor.measurements)
-                    or any(p.poll() is not None for p in procs.values()))
+            if runtime.stop_requested.is_set() or any(
+                    p.poll() is not None for p in procs.values()):
+                return True
+            return _done(monitor, final_stamp, progress, total, last_report)
 
-        completed = monitor.spin_until(done, timeout) and final_stamp in monitor.commands
-        wall = time.monotonic() - start
+        monitor.spin_until(done, timeout if timeout is not None else float('inf'))
+        wall = time.monotonic() - getattr(monitor, 'loop_start', start)
     finally:
-        codes = {role: _stop(proc) for role, proc in procs.items()}
-        t, measurement, _ = monitor.arrays()
+        codes = {}
+        for role in ('controller', 'plant', 'recorder'):
+            if role in procs:
+                codes[role] = stop_process(procs[role], timeout=60.0 if role == 'recorder'
+                                           else 10.0)
+        arrays = monitor.arrays()
+        diagnostics = dict(monitor.plant_diagnostics)
         monitor.destroy()
         rclpy.try_shutdown()
-    result = outcome(t, measurement, scenario.gains.theta_desired)
-    result.update(completed=completed, mode=mode, wall_s=round(wall, 3),
-                  cycles_per_s=round(len(t) / wall, 1) if wall > 0 else 0.0,
-                  exit_codes=codes, logs=str(log_dir), duplicates=monitor.duplicates)
+    return {'exit_codes': codes, 'wall_s': wall, 'arrays': arrays, 'diagnostics': diagnostics,
+            'duplicates': monitor.duplicates}
+
+
+def _report(result: dict, args, scenario, mode: str, log_dir: Path) -> dict:
+    from timo_bringup.twin import outcome
+    from timo_msgs_py import runtime
+
+    arrays = result.pop('arrays')
+    t, measurement, _ = arrays if arrays is not None else ([], None, None)
+    summary = outcome(t, measurement, scenario.gains.theta_desired) if len(t) else {
+        'samples': 0}
+    final = round(scenario.duration * 1e9)
+    completed = bool(len(t)) and round(float(t[-1]) * 1e9) >= final
+    wall = result['wall_s']
+    diagnostics = result.pop('diagnostics') or {}
+    summary.update(completed=completed, layout=args.layout, mode=mode,
+                   wall_s=round(wall, 3),
+                   cycles_per_s=round(len(t) / wall, 1) if wall > 0 else 0.0,
+                   exit_codes=result['exit_codes'], logs=str(log_dir),
+                   duplicates=result['duplicates'],
+                   stopped_by_signal=runtime.stop_requested.is_set() and not completed
+                   and not any(result['exit_codes'].values()))
+    for key in ('answered', 'stale_commands', 'fallback_periods', 'refused_commands',
+                'lateness_p50_us', 'lateness_p99_us', 'lateness_max_us', 'stale_fraction',
+                'diverged'):
+        if diagnostics.get(key) not in (None, ''):
+            summary[key] = _number(diagnostics[key])
+    if result.get('diverged'):
+        summary['diverged'] = result['diverged']
+    if args.record:
+        summary['bag'] = str(Path(args.record))
     if args.outcome:
         Path(args.outcome).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.outcome).write_text(json.dumps(result, indent=2) + '\n')
+        Path(args.outcome).write_text(json.dumps(summary, indent=2) + '\n')
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(summary, indent=2))
     else:
-        state = 'completed' if completed else 'DID NOT complete'
-        print(f'timo twin: {state} {result.get("final_time_s", 0):g} s of simulation in '
-              f'{wall:.1f} s wall ({result["cycles_per_s"]} cycles/s, {mode}); final e = '
-              f'{result.get("final_angle_error_rad", float("nan")):+.3e} rad; tip RMS over '
-              f'the second half {result.get("tip_rms_second_half_m", float("nan")):.3e} m; '
-              f'exit codes {codes}; logs in {log_dir}')
-    return 0 if completed and all(c == 0 for c in codes.values()) else 1
+        if completed:
+            state = 'completed'
+        elif summary['stopped_by_signal']:
+            state = 'stopped (signal) after'
+        else:
+            state = 'DID NOT complete'
+        line = (f'timo twin: {state} {summary.get("final_time_s", 0):g} s of simulation in '
+                f'{wall:.1f} s wall ({summary["cycles_per_s"]} cycles/s, {args.layout}, '
+                f'{mode}); final e = {summary.get("final_angle_error_rad", float("nan")):+.3e}'
+                f' rad; tip RMS over the second half '
+                f'{summary.get("tip_rms_second_half_m", float("nan")):.3e} m')
+        if mode == 'realtime' and 'stale_commands' in summary:
+            line += (f'; {summary["stale_commands"]} stale commands ('
+                     f'{100 * float(summary.get("stale_fraction", 0)):.3f} %), period start '
+                     f'lateness p50 {summary.get("lateness_p50_us", 0):.0f} µs, p99 '
+                     f'{summary.get("lateness_p99_us", 0):.0f} µs, max '
+                     f'{summary.get("lateness_max_us", 0):.0f} µs')
+        where = '' if args.layout == 'composed' else f'; logs in {log_dir}'
+        print(line + f'; exit codes {result["exit_codes"]}{where}')
+        if summary.get('diverged'):
+            print(f'timo twin: {summary["diverged"]}')
+    return summary
 
 
-def _stop(proc) -> int:
-    from timo_bringup.twin import stop_process
-    return stop_process(proc)
+def _number(text):
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        return text
+    return int(value) if value.is_integer() and 'e' not in str(text) and '.' not in str(
+        text) else value

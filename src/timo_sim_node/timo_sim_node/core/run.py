@@ -16,15 +16,16 @@ INITIAL_SHAPES = ('paper', 'rest')
 #: Plant-node settings that do not change the numbers of a run (mode, pacing, time-outs).  The
 #: scenario loader accepts them in the plant section and the one-process runner ignores them.
 NODE_ONLY_KEYS = ('mode', 'real_time_factor', 'controller_timeout', 'resend_interval',
-                  'give_up_timeout', 'frame_id', 'start_subscribers', 'start_listeners',
-                  'cpu_affinity')
+                  'give_up_timeout', 'frame_id', 'divergence_bound', 'start_subscribers',
+                  'start_listeners', 'cpu_affinity')
 
 
 @dataclass(frozen=True)
 class RunSettings:
     """How a run goes, validated against the plant's time step.
 
-    :param duration: simulated time, s; a whole number of control periods.
+    :param duration: simulated time, s; a whole number of control periods; 0: the run goes
+        on until it is stopped (the nodes only: :attr:`periods` is then 0).
     :param control_period: Tc, s; an integer multiple (>= 1) of the plant step.
     :param initial_shape: ``'paper'`` (ω = φ = z/(2l)) or ``'rest'``.
     :param initial_hub_angle: θ(0), rad.
@@ -66,10 +67,11 @@ class RunSettings:
                              f'must be a whole multiple (>= 1) of time_step = {dt!r} s')
         periods = self.duration / self.control_period if isinstance(
             self.duration, float) else math.nan
-        if not (self.duration > 0 and math.isfinite(self.duration)) or abs(
+        if not (self.duration >= 0 and math.isfinite(self.duration)) or abs(
                 periods - round(periods)) > 1e-9 * max(periods, 1.0):
-            raise ValueError(f'duration = {self.duration!r} s is out of range: must be > 0 and '
-                             f'a whole number of control periods ({self.control_period!r} s)')
+            raise ValueError(f'duration = {self.duration!r} s is out of range: must be >= 0 (0: '
+                             'until stopped) and a whole number of control periods '
+                             f'({self.control_period!r} s)')
 
     @property
     def steps_per_period(self) -> int:
@@ -78,7 +80,7 @@ class RunSettings:
 
     @property
     def periods(self) -> int:
-        """Control periods in the run."""
+        """Control periods in the run (0: until stopped)."""
         return round(self.duration / self.control_period)
 
     def initial_state(self, params: PlantParameters) -> InitialState:

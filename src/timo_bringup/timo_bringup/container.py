@@ -1,0 +1,147 @@
+"""The one-process twin: any of the twin's nodes composed in one process on one executor.
+
+Usage (``ros2 run timo_bringup twin_container`` on a colcon install, ``twin_container`` from
+the venv)::
+
+    twin_container [plant] [controller] [recorder] [--ros-args --params-file paper_scenario.yaml
+                   -r __ns:=/arm2 -p output:=bags/run1 ...]
+
+Roles default to ``plant controller``.  Each node keeps its own name, parameters, services
+and topics, exactly as when it runs alone (``ros2 run timo_sim_node plant_node``): the ROS
+arguments of the process apply to every node in it, as in any ROS process, so a params file
+addresses each node by its section (``/**/timo_plant``, ``/**/timo_controller``,
+``/**/timo_recorder``), ``-r __ns:=`` moves the whole twin, and ``-p name:=value`` sets
+``name`` on every node that declares it (``-r timo_plant:__ns:=...`` style node-targeted
+remaps work as usual).
+
+Why one process: a lock-step period is a round trip plant → controller → plant; across two
+processes each hop is a shared-memory delivery and a thread wake-up on another CPU (about
+1,800-2,900 cycles/s here), in one process Fast DDS delivers between the nodes' own endpoints
+directly, and the whole period runs in one thread (bench/composed.py).  The recorder in the
+container takes what the composed nodes publish through the intra-process hand-off
+(:mod:`timo_msgs_py.intra`: no DDS delivery), everything else through raw DDS
+subscriptions, and writes on a thread of its own through a bounded buffer.
+
+Stop: SIGINT or SIGTERM ends the loop; the plant and controller are destroyed first (nothing
+more is published), then the recorder drains and closes its bag, then the context.  Exit
+status: 0, or the first non-zero ``exit_code`` of a node (3 the plant gave up on a silent
+controller, 4 the loop diverged, 5 a second plant or controller), 2 for refused parameters.
+"""
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+#: The roles the container can compose, in the order they are built.
+ROLES = ('controller', 'plant', 'recorder')
+DEFAULT_ROLES = ('plant', 'controller')
+
+
+def parse_roles(argv: Sequence[str]) -> tuple[str, ...]:
+    """The roles named before ``--ros-args`` (default :data:`DEFAULT_ROLES`).
+
+    :raises ValueError: an unknown role, naming the allowed ones.
+    """
+    argv = list(argv)
+    if '--ros-args' in argv:
+        argv = argv[:argv.index('--ros-args')]
+    names = [a for a in argv if not a.startswith('-')]
+    unknown = [n for n in names if n not in ROLES]
+    if unknown:
+        raise ValueError(f'unknown role(s) {unknown}: the container composes {list(ROLES)}')
+    chosen = set(names) or set(DEFAULT_ROLES)
+    return tuple(role for role in ROLES if role in chosen)
+
+
+def build_nodes(roles: Sequence[str], recorder_overrides=None) -> list:
+    """The nodes of ``roles`` (rclpy initialised), the recorder last so that it knows which
+    publishers run in this process."""
+    nodes = []
+    if 'controller' in roles:
+        from timo_controller_node.controller_node import ControllerNode
+        nodes.append(ControllerNode())
+    if 'plant' in roles:
+        from timo_sim_node.plant_node import PlantNode
+        nodes.append(PlantNode())
+    if 'recorder' in roles:
+        from timo_recorder.record_node import RecorderNode
+        nodes.append(RecorderNode(in_process_roles=[r for r in roles if r != 'recorder'],
+                                  parameter_overrides=recorder_overrides))
+    return nodes
+
+
+def run(roles: Sequence[str], args: list[str] | None = None, until=None,
+        recorder_overrides=None, on_started=None) -> int:
+    """Init, build the nodes of ``roles``, spin them until a signal, a node's stop or
+    ``until()``, then stop them in order; returns the exit status (module docstring).
+
+    :param on_started: called with (nodes, executor) once they are built (``timo twin`` hooks
+        its monitor in here).
+    """
+    import rclpy
+    from rclpy.exceptions import ParameterException
+
+    from timo_msgs_py import runtime
+
+    runtime.init(args, signals='flag')
+    nodes: list = []
+    executor = None
+    code = 0
+    logger = rclpy.logging.get_logger('twin_container')
+    try:
+        try:
+            nodes = build_nodes(roles, recorder_overrides)
+        except (ValueError, TypeError, FileExistsError, ParameterException) as error:
+            logger.error(f'invalid parameters: {error}')
+            code = 2
+            return code
+        logger.info(f'composed {", ".join(n.get_fully_qualified_name() for n in nodes)} in '
+                    'one process')
+        executor = runtime.make_executor()
+        for node in nodes:
+            executor.add_node(node)
+        if on_started is not None:
+            on_started(nodes, executor)
+        runtime.spin(nodes, until=until, executor=executor)
+    finally:
+        code = shutdown(nodes, executor) or code
+        if executor is not None:
+            executor.shutdown()
+        rclpy.try_shutdown()
+    return code
+
+
+def shutdown(nodes: list, executor=None) -> int:
+    """Destroy the loop's nodes first (nothing more is published), then let each recorder take
+    what DDS still holds and close its bag; returns the first non-zero exit code of a node."""
+    code = 0
+    for node in nodes:
+        code = code or int(getattr(node, 'exit_code', 0) or 0)
+    recorders = [node for node in nodes if hasattr(node, 'finish')]
+    for node in nodes:
+        if node not in recorders:
+            if executor is not None:
+                executor.remove_node(node)
+            node.destroy_node()
+    for node in recorders:
+        if executor is not None:
+            node.drain(executor)
+        report = node.finish()
+        code = code or (1 if report.get('error') else 0)
+        node.destroy_node()
+    return code
+
+
+def main(args: list[str] | None = None) -> int:
+    """``twin_container [roles] [--ros-args ...]``."""
+    argv = sys.argv[1:] if args is None else list(args)
+    try:
+        roles = parse_roles(argv)
+    except ValueError as error:
+        print(f'twin_container: {error}', file=sys.stderr)
+        return 2
+    return run(roles, [sys.argv[0], *argv] if args is None else ['twin_container', *argv])
+
+
+if __name__ == '__main__':
+    sys.exit(main())
