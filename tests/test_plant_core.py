@@ -308,3 +308,22 @@ def test_initial_state_must_respect_the_clamp() -> None:
                       shape.rotation_rate, shape.hub_angle)
     with pytest.raises(ValueError, match='clamp'):
         Plant(params, initial=bad)
+
+
+def test_stability_bound_of_a_large_grid_is_gershgorin_in_linear_time() -> None:
+    """Beyond the dense eigen-solve, ω_max is Gershgorin's bound on D^{-1/2} S D^{-1/2}: from
+    the sparse S it equals the bound from the dense S (N = 500, 1001 unknowns), it bounds the
+    exact ω_max from above, and N = 100000 (a dense S would need 320 GB) gives a value that
+    scales like the grid (ω_max ∝ N for the shear-dominated top of the spectrum)."""
+    from timo_sim_node.core import discretisation
+
+    p = PlantParameters(segments=500, time_step=1e-6)
+    s, d = discretisation.stiffness_and_mass(p)
+    scale = 1.0 / np.sqrt(d)
+    dense = np.sqrt(np.max(np.sum(np.abs(scale[:, None] * s * scale[None, :]), axis=1)))
+    assert discretisation.max_frequency(p) == pytest.approx(dense, rel=1e-12)
+    assert discretisation.max_frequency(p) >= discretisation.natural_frequencies(p)[-1]
+    big = PlantParameters(segments=100_000, time_step=1e-9)
+    ten = PlantParameters(segments=10_000, time_step=1e-8)
+    ratio = discretisation.max_frequency(big) / discretisation.max_frequency(ten)
+    assert ratio == pytest.approx(10.0, rel=1e-3)

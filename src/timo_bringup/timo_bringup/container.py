@@ -45,7 +45,9 @@ def parse_roles(argv: Sequence[str]) -> tuple[str, ...]:
     argv = list(argv)
     if '--ros-args' in argv:
         argv = argv[:argv.index('--ros-args')]
-    names = [a for a in argv if not a.startswith('-')]
+    # a launch substitution may pass them as one argument: 'plant controller' or 'plant,recorder'
+    names = [name for a in argv if not a.startswith('-')
+             for name in a.replace(',', ' ').split()]
     unknown = [n for n in names if n not in ROLES]
     if unknown:
         raise ValueError(f'unknown role(s) {unknown}: the container composes {list(ROLES)}')
@@ -104,28 +106,34 @@ def run(roles: Sequence[str], args: list[str] | None = None, until=None,
             on_started(nodes, executor)
         runtime.spin(nodes, until=until, executor=executor)
     finally:
-        code = shutdown(nodes, executor) or code
         if executor is not None:
-            executor.shutdown()
+            executor.shutdown()          # no callback of any node runs from here on
+        code = shutdown(nodes) or code
         rclpy.try_shutdown()
     return code
 
 
-def shutdown(nodes: list, executor=None) -> int:
+def shutdown(nodes: list) -> int:
     """Destroy the loop's nodes first (nothing more is published), then let each recorder take
-    what DDS still holds and close its bag; returns the first non-zero exit code of a node."""
+    what DDS still holds (on an executor of its own) and close its bag; returns the first
+    non-zero exit code of a node."""
+    from timo_msgs_py import runtime
+
     code = 0
     for node in nodes:
         code = code or int(getattr(node, 'exit_code', 0) or 0)
     recorders = [node for node in nodes if hasattr(node, 'finish')]
     for node in nodes:
         if node not in recorders:
-            if executor is not None:
-                executor.remove_node(node)
             node.destroy_node()
     for node in recorders:
-        if executor is not None:
-            node.drain(executor)
+        if node.subscriptions_dds and node.context.ok():
+            executor = runtime.make_executor(context=node.context)
+            executor.add_node(node)
+            try:
+                node.drain(executor)
+            finally:
+                executor.shutdown()
         report = node.finish()
         code = code or (1 if report.get('error') else 0)
         node.destroy_node()

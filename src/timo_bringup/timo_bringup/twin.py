@@ -108,10 +108,11 @@ def start_container(roles: list[str] | tuple[str, ...], scenario: str | Path,
                     env: dict[str, str] | None = None, log_dir: Path | None = None
                     ) -> tuple[subprocess.Popen, Path | None]:
     """Start the one-process twin; its output goes to ``log_dir/container.log`` if given."""
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
     cmd = container_command(roles, scenario, namespace, parameters, log_dir)
     log_path = None
     if log_dir is not None:
-        log_dir.mkdir(parents=True, exist_ok=True)
         log_path = log_dir / 'container.log'
         out = open(log_path, 'w')
     else:
@@ -226,6 +227,7 @@ class LoopMonitor:
         self._raw = {topics.BOUNDARY_STATE: collections.deque(),
                      topics.COMMAND: collections.deque()}
         self._handles = []
+        self._executor = None
         self.node = None
         if in_process:
             prefix = (namespace or '').rstrip('/')
@@ -298,16 +300,20 @@ class LoopMonitor:
         return topics.COMMAND
 
     def spin_until(self, condition, timeout: float, executor=None) -> bool:
-        """Spin until ``condition()`` is true or ``timeout`` wall seconds pass."""
-        import rclpy
+        """Spin until ``condition()`` is true or ``timeout`` wall seconds pass (on the twin's
+        executor, the EventsExecutor: the composed loop publishes 20,000 messages a second,
+        and a reader slower than that loses what the writers' histories no longer hold)."""
+        if executor is None:
+            if self._executor is None:
+                from timo_msgs_py import runtime
+                self._executor = runtime.make_executor(context=self.node.context)
+                self._executor.add_node(self.node)
+            executor = self._executor
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if condition():
                 return True
-            if executor is not None:
-                executor.spin_once(timeout_sec=0.05)
-            else:
-                rclpy.spin_once(self.node, timeout_sec=0.05)
+            executor.spin_once(timeout_sec=0.05)
         return condition()
 
     def arrays(self):
@@ -322,6 +328,8 @@ class LoopMonitor:
     def destroy(self) -> None:
         for handle in self._handles:
             handle.cancel()
+        if self._executor is not None:
+            self._executor.shutdown()
         if self.node is not None:
             self.node.destroy_node()
 

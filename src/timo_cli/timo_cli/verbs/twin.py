@@ -80,7 +80,7 @@ def _run(args: argparse.Namespace) -> int:
     run = _composed if args.layout == 'composed' else _processes
     result = run(args, path, plant_params, ctrl_params, final_stamp, timeout, log_dir,
                  progress, scenario.periods)
-    result = _report(result, args, scenario, mode, log_dir)
+    result = _report(result, args, scenario, mode, log_dir, final_stamp)
     ok = result['completed'] or result['stopped_by_signal']
     return 0 if ok and not any(result['exit_codes'].values()) else 1
 
@@ -198,7 +198,8 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
             'duplicates': monitor.duplicates}
 
 
-def _report(result: dict, args, scenario, mode: str, log_dir: Path) -> dict:
+def _report(result: dict, args, scenario, mode: str, log_dir: Path,
+            final_stamp: int | None) -> dict:
     from timo_bringup.twin import outcome
     from timo_msgs_py import runtime
 
@@ -206,8 +207,8 @@ def _report(result: dict, args, scenario, mode: str, log_dir: Path) -> dict:
     t, measurement, _ = arrays if arrays is not None else ([], None, None)
     summary = outcome(t, measurement, scenario.gains.theta_desired) if len(t) else {
         'samples': 0}
-    final = round(scenario.duration * 1e9)
-    completed = bool(len(t)) and round(float(t[-1]) * 1e9) >= final
+    completed = (final_stamp is not None and bool(len(t))
+                 and round(float(t[-1]) * 1e9) >= final_stamp)
     wall = result['wall_s']
     diagnostics = result.pop('diagnostics') or {}
     summary.update(completed=completed, layout=args.layout, mode=mode,

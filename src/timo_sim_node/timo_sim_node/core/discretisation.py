@@ -125,14 +125,43 @@ def natural_frequencies(p: PlantLike) -> NDArray[np.float64]:
     return np.sqrt(np.clip(lam, 0.0, None))
 
 
+def _sparse_stiffness(p: PlantLike):
+    """S of :func:`stiffness_and_mass` as a scipy.sparse matrix, in O(N) time and memory."""
+    from scipy import sparse
+
+    n, dz = p.segments, p.length / p.segments
+    size = 2 * n + (0 if p.hub_clamped else 1)
+    s = np.arange(n)
+    rows = [s, s, s[1:], s[1:]]
+    g_cols = [s, n + s, s[1:] - 1, n + s[1:] - 1]
+    g_vals = [np.full(n, 1.0 / dz), np.full(n, -0.5), np.full(n - 1, -1.0 / dz),
+              np.full(n - 1, -0.5)]
+    if not p.hub_clamped:
+        rows.append(s)
+        g_cols.append(np.full(n, 2 * n))
+        g_vals.append(np.full(n, -1.0))
+    gamma = sparse.csr_matrix((np.concatenate(g_vals), (np.concatenate(rows),
+                                                         np.concatenate(g_cols))), (n, size))
+    k_vals = np.concatenate([np.full(n, 1.0 / dz), np.full(n - 1, -1.0 / dz)])
+    k_rows = np.concatenate([s, s[1:]])
+    k_cols = np.concatenate([n + s, n + s[1:] - 1])
+    kappa = sparse.csr_matrix((k_vals, (k_rows, k_cols)), (n, size))
+    return dz * (p.shear_stiffness * (gamma.T @ gamma)
+                 + p.bending_stiffness * (kappa.T @ kappa))
+
+
 def max_frequency(p: PlantLike) -> float:
-    """ω_max of the semi-discrete system, rad/s (Gershgorin upper bound on large grids)."""
-    s, d = stiffness_and_mass(p)
-    if s.shape[0] <= _DENSE_EIGEN_LIMIT:
+    """ω_max of the semi-discrete system, rad/s: exact (dense eigenvalues) on small grids, else
+    Gershgorin's upper bound on D^{-1/2} S D^{-1/2} from a sparse S, so that checking a large
+    grid costs O(N) (a dense S of N = 100000 would need 320 GB)."""
+    size = 2 * p.segments + (0 if p.hub_clamped else 1)
+    if size <= _DENSE_EIGEN_LIMIT:
         return float(natural_frequencies(p)[-1])
+    m, j = lumped_masses(p)
+    d = np.concatenate([m[1:], j[1:]] + ([] if p.hub_clamped else [[p.hub_inertia]]))
     scale = 1.0 / np.sqrt(d)
-    a = scale[:, None] * s * scale[None, :]
-    return float(np.sqrt(np.max(np.sum(np.abs(a), axis=1))))
+    a = abs(_sparse_stiffness(p)).multiply(scale[:, None]).multiply(scale[None, :])
+    return float(np.sqrt(np.max(np.asarray(a.sum(axis=1)).ravel())))
 
 
 def stable_time_step(p: PlantLike) -> float:
