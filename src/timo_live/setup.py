@@ -1,0 +1,34 @@
+"""ament_python package timo_live; also pip-installable (see the top-level Makefile)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'timo_live'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        # The ament index marker: ament_index_python finds the package through it.
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Timoshenko twin maintainers',
+    maintainer_email='timo@example.com',
+    description=(
+        'Live view of the Timoshenko manipulator twin in Foxglove over a WebSocket '
+        '(foxglove-sdk): topics, parameters, services.'
+    ),
+    license='Apache-2.0',
+    extras_require={'test': ['pytest']},
+    entry_points={
+        'console_scripts': [
+            'live_bridge = timo_live.bridge:main',
+        ],
+    },
+)

@@ -1,0 +1,204 @@
+"""A small ``foxglove.sdk.v1`` client, as Foxglove or PlotJuggler would speak to the bridge:
+for the tests (tests/test_live.py) and the benchmark (bench/live.py), not for users.
+
+It needs the ``websockets`` package (requirements/dev.txt).  The connection runs in an asyncio
+loop in a thread of its own; the methods are synchronous and wait with deadlines.  Messages are
+kept per subscription as (log time ns, payload bytes), or only counted (``keep=False``).
+
+Protocol (the subset used): text frames are JSON with an ``op`` (serverInfo, advertise,
+advertiseServices, parameterValues, status, serviceCallFailure; the client sends subscribe,
+getParameters, setParameters, subscribeParameterUpdates); binary frames start with an opcode:
+server 0x01 message data (u32 subscription id, u64 log time, payload), 0x02 time (u64),
+0x03 service call response (u32 service id, u32 call id, u32 encoding length, encoding,
+payload); client 0x02 service call request (same layout as the response).
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+import threading
+import time
+from collections import defaultdict
+
+SUBPROTOCOL = 'foxglove.sdk.v1'
+
+
+class ProbeClient:
+    """Connect to ``url``; ``read=False`` connects and never reads (a stalled client)."""
+
+    def __init__(self, url: str, *, keep: bool = True, read: bool = True,
+                 timeout: float = 10.0) -> None:
+        self.url = url
+        self.keep = keep
+        self.read = read
+        self.server_info: dict | None = None
+        self.channels: dict[int, dict] = {}
+        self.services: dict[str, dict] = {}
+        self.statuses: list[dict] = []
+        self.parameter_replies: dict[str, list[dict]] = {}
+        self.parameter_updates: list[dict] = []
+        self.times: list[int] = []
+        self.messages: dict[int, list[tuple[int, bytes]]] = defaultdict(list)
+        self.counts: dict[int, int] = defaultdict(int)
+        self.last_log_time: dict[int, int] = {}
+        self.subscriptions: dict[int, int] = {}      # subscription id → channel id
+        self.service_replies: dict[int, tuple[str, bytes]] = {}
+        self.service_failures: dict[int, str] = {}
+        self.errors: list[str] = []
+        self._next_id = 1
+        self._ws = None
+        self._loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name='probe-client')
+        self._thread.start()
+        if not self._ready.wait(timeout) or self._ws is None:
+            raise TimeoutError(f'could not connect to {url}: {self.errors}')
+
+    # --- the loop ------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._loop.run_until_complete(self._main())
+
+    async def _main(self) -> None:
+        import websockets
+        try:
+            self._ws = await websockets.connect(self.url, subprotocols=[SUBPROTOCOL],
+                                                max_size=None, max_queue=None if self.read
+                                                else 1)
+        except Exception as error:  # noqa: BLE001 - reported by the constructor
+            self.errors.append(repr(error))
+            self._ready.set()
+            return
+        self._ready.set()
+        if not self.read:
+            await self._ws.wait_closed()
+            return
+        try:
+            async for frame in self._ws:
+                if isinstance(frame, str):
+                    self._on_text(json.loads(frame))
+                else:
+                    self._on_binary(frame)
+        except Exception as error:  # noqa: BLE001 - the connection ended
+            self.errors.append(repr(error))
+
+    def _on_text(self, msg: dict) -> None:
+        op = msg.get('op')
+        if op == 'serverInfo':
+            self.server_info = msg
+        elif op == 'advertise':
+            for channel in msg['channels']:
+                self.channels[channel['id']] = channel
+        elif op == 'unadvertise':
+            for channel_id in msg.get('channelIds', []):
+                self.channels.pop(channel_id, None)
+        elif op == 'advertiseServices':
+            for service in msg['services']:
+                self.services[service['name']] = service
+        elif op == 'parameterValues':
+            if msg.get('id') is not None:
+                self.parameter_replies.setdefault(msg['id'], []).append(msg)
+            else:
+                self.parameter_updates.append(msg)
+        elif op == 'status':
+            self.statuses.append(msg)
+        elif op == 'serviceCallFailure':
+            self.service_failures[msg['callId']] = msg.get('message', '')
+
+    def _on_binary(self, frame: bytes) -> None:
+        opcode = frame[0]
+        if opcode == 1:
+            sub_id, log_time = struct.unpack_from('<IQ', frame, 1)
+            self.counts[sub_id] += 1
+            self.last_log_time[sub_id] = log_time
+            if self.keep:
+                self.messages[sub_id].append((log_time, bytes(frame[13:])))
+        elif opcode == 2:
+            self.times.append(struct.unpack_from('<Q', frame, 1)[0])
+        elif opcode == 3:
+            _service_id, call_id, length = struct.unpack_from('<III', frame, 1)
+            encoding = bytes(frame[13:13 + length]).decode()
+            self.service_replies[call_id] = (encoding, bytes(frame[13 + length:]))
+
+    def _send(self, payload) -> None:
+        data = json.dumps(payload) if isinstance(payload, dict) else payload
+        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._loop).result(10.0)
+
+    # --- requests ------------------------------------------------------------------------------
+
+    def wait(self, condition, timeout: float = 10.0, interval: float = 0.02) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            time.sleep(interval)
+        return bool(condition())
+
+    def channel_by_topic(self, topic: str) -> dict | None:
+        return next((c for c in self.channels.values() if c['topic'] == topic), None)
+
+    def subscribe(self, topics: list[str] | None = None) -> dict[str, int]:
+        """Subscribe to these channel topics (None: every advertised channel); topic →
+        subscription id."""
+        chosen = [c for c in self.channels.values() if topics is None or c['topic'] in topics]
+        out = {}
+        subscriptions = []
+        for channel in chosen:
+            sub_id = self._next_id
+            self._next_id += 1
+            self.subscriptions[sub_id] = channel['id']
+            subscriptions.append({'id': sub_id, 'channelId': channel['id']})
+            out[channel['topic']] = sub_id
+        self._send({'op': 'subscribe', 'subscriptions': subscriptions})
+        return out
+
+    def get_parameters(self, names: list[str], timeout: float = 10.0) -> list[dict]:
+        request_id = f'get-{self._next_id}'
+        self._next_id += 1
+        self._send({'op': 'getParameters', 'parameterNames': names, 'id': request_id})
+        if not self.wait(lambda: request_id in self.parameter_replies, timeout):
+            raise TimeoutError(f'no parameterValues for {request_id}')
+        return self.parameter_replies[request_id][0]['parameters']
+
+    def set_parameters(self, parameters: list[dict], timeout: float = 10.0) -> list[dict]:
+        """Send setParameters ([{'name', 'value', 'type'?}]); the immediate reply."""
+        request_id = f'set-{self._next_id}'
+        self._next_id += 1
+        self._send({'op': 'setParameters', 'parameters': parameters, 'id': request_id})
+        if not self.wait(lambda: request_id in self.parameter_replies, timeout):
+            raise TimeoutError(f'no parameterValues for {request_id}')
+        return self.parameter_replies[request_id][0]['parameters']
+
+    def subscribe_parameters(self, names: list[str]) -> None:
+        self._send({'op': 'subscribeParameterUpdates', 'parameterNames': names})
+
+    def updated_value(self, name: str):
+        """The latest value of ``name`` in a parameter update (None if none came)."""
+        for msg in reversed(self.parameter_updates):
+            for parameter in msg['parameters']:
+                if parameter['name'] == name:
+                    return parameter.get('value')
+        return None
+
+    def call_service(self, name: str, payload: bytes, timeout: float = 15.0) -> bytes:
+        """Call a service with a CDR request; the CDR response (RuntimeError: failure)."""
+        service = self.services[name]
+        call_id = self._next_id
+        self._next_id += 1
+        self._send(struct.pack('<BIII', 2, service['id'], call_id, 3) + b'cdr' + payload)
+        if not self.wait(lambda: call_id in self.service_replies
+                         or call_id in self.service_failures, timeout):
+            raise TimeoutError(f'no answer from service {name}')
+        if call_id in self.service_failures:
+            raise RuntimeError(self.service_failures[call_id])
+        return self.service_replies[call_id][1]
+
+    def close(self) -> None:
+        if self._ws is not None:
+            try:
+                asyncio.run_coroutine_threadsafe(self._ws.close(), self._loop).result(5.0)
+            except Exception:  # noqa: BLE001 - already closed
+                pass
+        self._thread.join(timeout=5.0)

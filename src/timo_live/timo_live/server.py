@@ -1,0 +1,415 @@
+"""The live view's WebSocket server: twin topics as Foxglove channels (no rclpy node here).
+
+:class:`LiveServer` wraps one ``foxglove-sdk`` WebSocket server (subprotocol
+``foxglove.sdk.v1``, the one the Foxglove app, Lichtblick and PlotJuggler's Foxglove-bridge
+plugin speak) in a :class:`foxglove.Context` of its own, so that two bridges in one process
+(a twin and a player, or tests) never share channels.
+
+* **Channels**: one per topic (:meth:`LiveServer.add_topic`), named by its resolved ROS name
+  (``/boundary_state``, ``/arm2/command``) as ``foxglove_bridge`` names them, schema encoding
+  ``ros2msg`` with the text of :func:`timo_recorder.bag_writer.message_definition` (the text
+  the recorder writes into bags: one source), message encoding ``cdr``: the serialized bytes
+  are forwarded as they came, never decoded.
+* **Log times** are simulation time, as in the recorder's bags: the message's stamp
+  (:func:`timo_recorder.bag_writer.cdr_stamp_ns`, 8 bytes at a fixed offset); wall-stamped
+  ``diagnostics`` is logged at the latest simulation stamp seen.  The **Time capability** is
+  fed from the ``clock`` channel (``broadcast_time`` of each forwarded clock), so Foxglove's
+  timeline follows simulation time.
+* **Thinning**: a topic added with ``rate_hz > 0`` keeps one message per ``1/rate_hz`` of
+  *simulation* time, the first whose stamp reaches the next multiple of the period (so a
+  100 Hz view of a 2 kHz topic holds exactly the samples at t = 0, 10 ms, 20 ms, ... and lines
+  up with the 100 Hz profiles); a stamp that goes back (a ``reset``) restarts the grid.  In
+  real time at factor 1 that is also the wall rate; in lock-step the view runs as fast as the
+  loop (~3x real time here), and so does its message rate.
+* **Slow clients**: ``channel.log`` never waits: the SDK puts each message into a bounded
+  per-client queue (``message_backlog_size`` messages, default 1024) and drops that client's
+  oldest data message when it is full, so a stalled client costs neither time nor unbounded
+  memory.  foxglove-sdk 0.30.3 does not count those drops (it discards the result of its
+  lossy send and logs "outbox for client ADDR full" at most once per 30 s); the server counts
+  what it can see: messages sent towards each client's queue (per subscription, exact) and the
+  SDK's "outbox full" reports per client address (:meth:`LiveServer.stats`).
+
+:meth:`LiveServer.forward` (``relative topic, bytes``) is the one message input, whatever
+feeds it: raw DDS subscriptions, the intra-process hand-off of :mod:`timo_msgs_py.intra`, or
+a bag being replayed (:meth:`LiveServer.forward_at`, with the recorded log time).
+"""
+from __future__ import annotations
+
+import logging
+import tempfile
+import threading
+import urllib.parse
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from timo_recorder.bag_writer import cdr_stamp_ns, message_definition, stamp_is_first_field
+
+DEFAULT_HOST = '127.0.0.1'
+DEFAULT_PORT = 8765
+#: Default live rate (Hz of simulation time) of the control-rate topics.
+DEFAULT_MAX_RATE = 100.0
+SUBPROTOCOL = 'foxglove.sdk.v1'
+#: The SDK logger that reports a client whose queue is full (foxglove-sdk 0.30.3).
+SDK_LOSSY_LOGGER = 'foxglove.websocket.connected_client.send_lossy'
+
+Sink = Callable[[bytes], None]
+
+
+def websocket_url(host: str, port: int) -> str:
+    """``ws://host:port`` (an IPv6 host in brackets)."""
+    return f'ws://[{host}]:{port}' if ':' in host else f'ws://{host}:{port}'
+
+
+def foxglove_link(url: str) -> str:
+    """The link that opens ``url`` in the Foxglove desktop app."""
+    return 'foxglove://open?ds=foxglove-websocket&ds.url=' + urllib.parse.quote(url, safe='')
+
+
+def foxglove_web_link(url: str) -> str:
+    """The same for the Foxglove web app."""
+    return ('https://app.foxglove.dev/?ds=foxglove-websocket&ds.url='
+            + urllib.parse.quote(url, safe=''))
+
+
+def service_definitions(service_type: str) -> tuple[str, str]:
+    """The ``ros2msg`` texts of a service's request and response (``pkg/srv/Name``), as
+    ``foxglove_bridge`` advertises them: each half of the ``.srv`` file, then its dependencies
+    in the recorder's convention (:func:`timo_recorder.bag_writer.message_definition`, fed the
+    half through a temporary ``.msg`` file, so that the dependency walk is the recorder's)."""
+    from ament_index_python.packages import get_package_share_directory
+
+    package, _, name = service_type.split('/')
+    text = (Path(get_package_share_directory(package)) / 'srv' / f'{name}.srv').read_text()
+    lines = text.splitlines(keepends=True)
+    cut = next(k for k, line in enumerate(lines) if line.strip() == '---')
+    halves = (''.join(lines[:cut]), ''.join(lines[cut + 1:]))
+    out = []
+    with tempfile.TemporaryDirectory() as folder:
+        for suffix, half in zip(('_Request', '_Response'), halves, strict=True):
+            own = Path(folder) / f'{name}{suffix}.msg'
+            own.write_text(half)
+
+            def locate(pkg: str, type_name: str, own=own, own_name=f'{name}{suffix}') -> Path:
+                if pkg == package and type_name == own_name:
+                    return own
+                return Path(get_package_share_directory(pkg)) / 'msg' / f'{type_name}.msg'
+            out.append(message_definition(f'{package}/{name}{suffix}', locate))
+    return out[0], out[1]
+
+
+@dataclass
+class TopicCounts:
+    """Per topic: messages forwarded to the channel, messages thinned out."""
+
+    forwarded: int = 0
+    thinned: int = 0
+
+
+@dataclass
+class ClientCounts:
+    """Per client: its subscriptions (channel id → forwarded count when it subscribed) and the
+    messages sent towards its queue on channels it no longer subscribes to."""
+
+    subscriptions: dict[int, int] = field(default_factory=dict)
+    sent_before: int = 0
+
+
+class _LossyReports(logging.Handler):
+    """Counts the SDK's "outbox for client ADDR full" reports, by client address."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.by_client: dict[str, int] = {}
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = record.getMessage()
+        if 'full' in text:
+            address = text.split('client', 1)[-1].split()[0] if 'client' in text else '?'
+            self.by_client[address] = self.by_client.get(address, 0) + 1
+
+
+_lossy_reports = _LossyReports()
+
+
+def _watch_lossy_reports() -> None:
+    sdk_logger = logging.getLogger(SDK_LOSSY_LOGGER)
+    if _lossy_reports not in sdk_logger.handlers:
+        sdk_logger.addHandler(_lossy_reports)
+        sdk_logger.setLevel(logging.INFO)
+        sdk_logger.propagate = False
+
+
+@dataclass
+class ServiceSpec:
+    """A service to offer: its resolved name, type (``pkg/srv/Name``) and handler
+    (``request CDR bytes → response CDR bytes``; an exception becomes the client's
+    serviceCallFailure with its text)."""
+
+    name: str
+    type_name: str
+    handler: Callable[[bytes], bytes]
+
+
+class ParameterBackend:
+    """What the server asks about parameters (the bridge implements it); every method is
+    called in an SDK thread and must return at once."""
+
+    def get(self, names: list[str]) -> list:
+        return []
+
+    def set(self, parameters: list) -> list:
+        return []
+
+    def subscribe(self, names: list[str]) -> None:
+        pass
+
+    def unsubscribe(self, names: list[str]) -> None:
+        pass
+
+
+class LiveServer:
+    """One Foxglove WebSocket server and its channels.
+
+    :param host: address to bind (``127.0.0.1``: this machine only; ``0.0.0.0`` exposes it).
+    :param port: TCP port (0: any free one; :attr:`port` tells which).
+    :param name: server name shown by clients.
+    :param parameters: a :class:`ParameterBackend` (adds the Parameters capability), or None.
+    :param services: services to offer (adds the Services capability).
+    :param message_backlog_size: messages queued per client before its oldest is dropped.
+    :param time_from_any: broadcast the time from every forwarded stamp (a bag without a clock
+        topic) instead of from the ``clock`` channel only.
+    """
+
+    def __init__(self, *, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 name: str = 'timo_live', parameters: ParameterBackend | None = None,
+                 services: Iterable[ServiceSpec] = (), message_backlog_size: int = 1024,
+                 time_from_any: bool = False) -> None:
+        import foxglove
+        from foxglove import MessageSchema, Schema, Service, ServiceSchema
+        from foxglove.websocket import Capability
+
+        self._foxglove = foxglove
+        self._schema = Schema
+        self.context = foxglove.Context()
+        self.counts: dict[str, TopicCounts] = {}
+        self.clients: dict[int, ClientCounts] = {}
+        self.sinks: dict[str, Sink] = {}
+        self.channels: dict[str, object] = {}
+        self._channel_topic: dict[int, str] = {}
+        self._lock = threading.Lock()
+        #: [latest simulation stamp forwarded] (the log time of wall-stamped topics).
+        self._now = [0]
+        self.time_from_any = time_from_any
+        self.message_backlog_size = int(message_backlog_size)
+        capabilities = [Capability.Time]
+        if parameters is not None:
+            capabilities.append(Capability.Parameters)
+        sdk_services = []
+        for spec in services:
+            request, response = service_definitions(spec.type_name)
+            sdk_services.append(Service(spec.name, schema=ServiceSchema(
+                spec.type_name,
+                request=MessageSchema(encoding='cdr', schema=Schema(
+                    name=spec.type_name + '_Request', encoding='ros2msg',
+                    data=request.encode())),
+                response=MessageSchema(encoding='cdr', schema=Schema(
+                    name=spec.type_name + '_Response', encoding='ros2msg',
+                    data=response.encode()))),
+                handler=_service_handler(spec.handler)))
+        if sdk_services:
+            capabilities.append(Capability.Services)
+        self.parameters = parameters
+        _watch_lossy_reports()
+        self.server = foxglove.start_server(
+            name=name, host=host, port=port, capabilities=capabilities,
+            server_listener=_Listener(self), supported_encodings=['cdr'],
+            services=sdk_services or None, context=self.context,
+            message_backlog_size=self.message_backlog_size)
+        self.host = host
+        self.port: int = self.server.port
+        self.url = websocket_url(host, self.port)
+
+    # --- channels --------------------------------------------------------------------------
+
+    def add_topic(self, relative: str, resolved: str, type_name: str,
+                  rate_hz: float = 0.0, wall_stamped: bool = False,
+                  is_clock: bool = False) -> Sink:
+        """Advertise ``resolved`` (type ``pkg/msg/Type``) and return its sink
+        ``sink(data: bytes)``, also reachable as ``forward(relative, data)``.
+
+        :param rate_hz: thin to this rate of simulation time (0: forward everything).
+        :param wall_stamped: log at the latest simulation stamp instead of the message's own.
+        :param is_clock: broadcast each forwarded stamp as the server time.
+        """
+        definition = message_definition(type_name)
+        channel = self._foxglove.Channel(
+            resolved, message_encoding='cdr', context=self.context,
+            schema=self._schema(name=type_name, encoding='ros2msg', data=definition.encode()))
+        stamped = stamp_is_first_field(definition, type_name) and not wall_stamped
+        counts = self.counts.setdefault(relative, TopicCounts())
+        self.channels[relative] = channel
+        self._channel_topic[channel.id()] = relative
+        sink = self._sink(channel.base.log, counts, stamped,
+                          round(1e9 / rate_hz) if rate_hz > 0 else 0,
+                          is_clock or (self.time_from_any and stamped))
+        self.sinks[relative] = sink
+        return sink
+
+    def _sink(self, log, counts: TopicCounts, stamped: bool, period: int,
+              broadcasts_time: bool) -> Sink:
+        now = self._now
+        stamp_of = cdr_stamp_ns
+        broadcast = self.server.broadcast_time
+        grid = [0, -1]                  # [next stamp due, last stamp kept]
+
+        def sink(data: bytes) -> None:
+            if stamped:
+                stamp = stamp_of(data)
+                if stamp is None:
+                    stamp = now[0]
+                elif period:
+                    if stamp >= grid[0] or stamp < grid[1]:   # due, or time went back (reset)
+                        grid[0] = (stamp // period + 1) * period
+                        grid[1] = stamp
+                    else:
+                        counts.thinned += 1
+                        return
+                if stamp > now[0]:
+                    now[0] = stamp
+            else:
+                stamp = now[0]
+            log(data, stamp)
+            counts.forwarded += 1
+            if broadcasts_time:
+                broadcast(stamp)
+        return sink
+
+    def forward(self, relative: str, data: bytes) -> None:
+        """Forward the CDR bytes of one message of ``relative`` (a twin topic name)."""
+        sink = self.sinks.get(relative)
+        if sink is not None:
+            sink(data)
+
+    def forward_at(self, relative: str, data: bytes, log_time: int) -> None:
+        """Forward a message logged at ``log_time`` (ns, a bag's log time) instead of its
+        stamp: what a replayed wall-stamped message needs; others carry the same stamp."""
+        if log_time > self._now[0]:
+            self._now[0] = log_time
+        self.forward(relative, data)
+
+    # --- clients -------------------------------------------------------------------------------
+
+    def _on_subscribe(self, client_id: int, channel_id: int) -> None:
+        topic = self._channel_topic.get(channel_id)
+        if topic is None:
+            return
+        with self._lock:
+            client = self.clients.setdefault(client_id, ClientCounts())
+            client.subscriptions[channel_id] = self.counts[topic].forwarded
+
+    def _on_unsubscribe(self, client_id: int, channel_id: int) -> None:
+        with self._lock:
+            client = self.clients.get(client_id)
+            topic = self._channel_topic.get(channel_id)
+            if client is None or channel_id not in client.subscriptions or topic is None:
+                return
+            client.sent_before += self.counts[topic].forwarded - client.subscriptions.pop(
+                channel_id)
+
+    def sent_to(self, client: ClientCounts) -> int:
+        """Messages sent towards the client's queue (what it receives unless it is dropped)."""
+        return client.sent_before + sum(
+            self.counts[self._channel_topic[channel_id]].forwarded - at
+            for channel_id, at in client.subscriptions.items())
+
+    def stats(self) -> dict:
+        """Counts for diagnostics and logs: per topic, per client, the SDK's slow-client
+        reports, and the bound of each client's queue."""
+        with self._lock:
+            clients = {client_id: {'subscriptions': len(c.subscriptions),
+                                   'sent': self.sent_to(c)}
+                       for client_id, c in self.clients.items()}
+        return {
+            'url': self.url,
+            'forwarded': sum(c.forwarded for c in self.counts.values()),
+            'thinned': sum(c.thinned for c in self.counts.values()),
+            'topics': {t: {'forwarded': c.forwarded, 'thinned': c.thinned}
+                       for t, c in self.counts.items()},
+            'clients': clients,
+            'subscribed_clients': sum(1 for c in clients.values() if c['subscriptions']),
+            'outbox_full_reports': dict(_lossy_reports.by_client),
+            'message_backlog_size': self.message_backlog_size,
+            'sim_time_ns': self._now[0],
+        }
+
+    # --- parameters and status ---------------------------------------------------------------
+
+    def publish_parameters(self, parameters: list) -> None:
+        """Send parameter values to the clients subscribed to them."""
+        if parameters:
+            self.server.publish_parameter_values(parameters)
+
+    def publish_status(self, message: str, level: str = 'warning', status_id: str | None = None
+                       ) -> None:
+        """A status message to every client ('info', 'warning' or 'error')."""
+        from foxglove import StatusLevel
+        self.server.publish_status(message, {'info': StatusLevel.Info,
+                                             'warning': StatusLevel.Warning,
+                                             'error': StatusLevel.Error}[level], status_id)
+
+    def remove_status(self, ids: list[str]) -> None:
+        self.server.remove_status(ids)
+
+    def close(self) -> None:
+        """Stop the server (clients are disconnected); safe to call twice."""
+        server, self.server = self.server, None
+        if server is not None:
+            server.stop()
+        self.sinks = {}
+
+
+def _service_handler(handler: Callable[[bytes], bytes]):
+    def call(request) -> bytes:
+        return handler(bytes(request.payload))
+    return call
+
+
+class _Listener:
+    """The SDK's server listener: subscriptions for the counts, parameters for the backend.
+    Called in SDK threads; every method returns at once (a blocking parameter callback was
+    seen here to hold other clients' requests for as long)."""
+
+    def __init__(self, server: LiveServer) -> None:
+        self._server = server
+
+    def on_subscribe(self, client, channel) -> None:
+        self._server._on_subscribe(client.id, channel.id)
+
+    def on_unsubscribe(self, client, channel) -> None:
+        self._server._on_unsubscribe(client.id, channel.id)
+
+    def on_client_advertise(self, client, channel) -> None:
+        pass
+
+    def on_client_unadvertise(self, client, client_channel_id) -> None:
+        pass
+
+    def on_message_data(self, client, client_channel_id, data) -> None:
+        pass
+
+    def on_get_parameters(self, client, param_names, request_id=None) -> list:
+        backend = self._server.parameters
+        return backend.get(list(param_names)) if backend is not None else []
+
+    def on_set_parameters(self, client, parameters, request_id=None) -> list:
+        backend = self._server.parameters
+        return backend.set(list(parameters)) if backend is not None else []
+
+    def on_parameters_subscribe(self, param_names) -> None:
+        if self._server.parameters is not None:
+            self._server.parameters.subscribe(list(param_names))
+
+    def on_parameters_unsubscribe(self, param_names) -> None:
+        if self._server.parameters is not None:
+            self._server.parameters.unsubscribe(list(param_names))
