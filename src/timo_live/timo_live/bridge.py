@@ -57,14 +57,14 @@ from timo_live.server import (
     LiveServer,
     ParameterBackend,
     ServiceSpec,
+    address_text,
     foxglove_link,
-    foxglove_web_link,
 )
 
 NODE_NAME = 'timo_live'
-#: The twin topics published every control period (2 kHz sim): thinned for the live view.
-#: Profiles, energy and the marker (every profile_decimation periods) pass as they are.
-def _control_rate_topics() -> tuple[str, ...]:
+def control_rate_topics() -> tuple[str, ...]:
+    """The twin topics published every control period (2 kHz sim): thinned for the live view.
+    Profiles, energy and the marker (every profile_decimation periods) pass as they are."""
     from timo_msgs_py import topics
     return (topics.BOUNDARY_STATE, topics.COMMAND, topics.DISTURBANCE,
             topics.CONTROLLER_STATE, topics.CLOCK)
@@ -404,7 +404,7 @@ class LiveBridge:
         rates = {topic: float(declare(f'topic_rates.{topic}', max_rate,
                                       f'Hz of simulation time: live rate of {topic} '
                                       '(default max_rate; 0: every message)'))
-                 for topic in _control_rate_topics()}
+                 for topic in control_rate_topics()}
         backlog = int(declare('message_backlog_size', 1024, 'messages queued per client '
                               'before its oldest is dropped (bounds its memory)'))
         roles = in_process_roles if in_process_roles is not None else declare(
@@ -491,9 +491,7 @@ class LiveBridge:
 
     def address_text(self) -> str:
         """What to print for a user: the address and the links that open it."""
-        return (f'Foxglove live view: {self.url}\n'
-                f'  open in Foxglove: {self.link}\n'
-                f'  or in the browser: {foxglove_web_link(self.url)}')
+        return address_text(self.url)
 
     # --- input ---------------------------------------------------------------------------------
 

@@ -47,6 +47,7 @@ class ProbeClient:
         self.service_failures: dict[int, str] = {}
         self.errors: list[str] = []
         self._next_id = 1
+        self._stalled = False
         self._ws = None
         self._loop = asyncio.new_event_loop()
         self._ready = threading.Event()
@@ -65,7 +66,7 @@ class ProbeClient:
         import websockets
         try:
             self._ws = await websockets.connect(self.url, subprotocols=[SUBPROTOCOL],
-                                                max_size=None, max_queue=None if self.read
+                                                max_size=None, max_queue=16 if self.read
                                                 else 1)
         except Exception as error:  # noqa: BLE001 - reported by the constructor
             self.errors.append(repr(error))
@@ -81,6 +82,11 @@ class ProbeClient:
                     self._on_text(json.loads(frame))
                 else:
                     self._on_binary(frame)
+                if self._stalled:
+                    # Stop reading: websockets buffers a few frames, then stops reading the
+                    # socket, and TCP pushes back on the server (a stalled browser tab).
+                    await self._ws.wait_closed()
+                    return
         except Exception as error:  # noqa: BLE001 - the connection ended
             self.errors.append(repr(error))
 
@@ -195,10 +201,13 @@ class ProbeClient:
             raise RuntimeError(self.service_failures[call_id])
         return self.service_replies[call_id][1]
 
+    def stall(self) -> None:
+        """Stop reading from now on (the connection stays open)."""
+        self._stalled = True
+
     def close(self) -> None:
-        if self._ws is not None:
-            try:
-                asyncio.run_coroutine_threadsafe(self._ws.close(), self._loop).result(5.0)
-            except Exception:  # noqa: BLE001 - already closed
-                pass
+        """Drop the connection (TCP close without the WebSocket closing handshake, which a
+        server with a full queue for this client answers only after a long time-out)."""
+        if self._ws is not None and self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._ws.transport.abort)
         self._thread.join(timeout=5.0)

@@ -72,6 +72,13 @@ def foxglove_web_link(url: str) -> str:
             + urllib.parse.quote(url, safe=''))
 
 
+def address_text(url: str) -> str:
+    """What to print for a user: the address and the links that open it."""
+    return (f'Foxglove live view: {url}\n'
+            f'  open in Foxglove: {foxglove_link(url)}\n'
+            f'  or in the browser: {foxglove_web_link(url)}')
+
+
 def service_definitions(service_type: str) -> tuple[str, str]:
     """The ``ros2msg`` texts of a service's request and response (``pkg/srv/Name``), as
     ``foxglove_bridge`` advertises them: each half of the ``.srv`` file, then its dependencies
@@ -361,12 +368,16 @@ class LiveServer:
     def remove_status(self, ids: list[str]) -> None:
         self.server.remove_status(ids)
 
-    def close(self) -> None:
-        """Stop the server (clients are disconnected); safe to call twice."""
+    def close(self, timeout: float = 2.0) -> None:
+        """Stop the server (clients are disconnected); safe to call twice.  The SDK's stop
+        waits for each client's closing handshake, which took 45 s for a client that stopped
+        reading: it is given ``timeout`` s in a thread of its own, then left to finish."""
         server, self.server = self.server, None
-        if server is not None:
-            server.stop()
         self.sinks = {}
+        if server is not None:
+            stopper = threading.Thread(target=server.stop, name='timo_live-stop', daemon=True)
+            stopper.start()
+            stopper.join(timeout)
 
 
 def _service_handler(handler: Callable[[bytes], bytes]):

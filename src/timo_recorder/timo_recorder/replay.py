@@ -276,7 +276,8 @@ class Player:
                  start_offset_s: float = 0.0,
                  wait_for_subscribers: int = 0, wait_topics: Iterable[str] | None = None,
                  progress: Callable[[PlayStats, int, str], None] | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None,
+                 tap: Callable[[str, int, bytes], None] | None = None) -> None:
         from timo_msgs_py import topics as twin_topics
 
         if rate <= 0:
@@ -330,6 +331,9 @@ class Player:
         self._last_clock_ns: int | None = None
         self._last_clock_wall = 0
         self.match_settle_s = 0.25
+        #: Called with (bag topic, log time ns, CDR bytes) after each message is published
+        #: (``timo play --live`` forwards the bag to Foxglove through it).
+        self.tap = tap
 
     # pause / resume (SIGUSR1, or Enter on a terminal, toggles)
     def toggle_pause(self) -> None:
@@ -432,6 +436,8 @@ class Player:
                 time.sleep(min(max(wake - time.monotonic_ns(), 0) * 1e-9, 0.05))
             self._publish_clock(log_time, stats)
             self.publishers[name].publish(data)
+            if self.tap is not None:
+                self.tap(name, log_time, data)
             stats.messages += 1
             stats.bag_time_ns = log_time
             wall = time.monotonic()

@@ -46,6 +46,13 @@ def add_play_parser(subparsers: argparse._SubParsersAction) -> None:
                         help='topic (as in the bag) that --wait-for-subscribers waits on '
                         '(repeatable)')
     parser.add_argument('--quiet', action='store_true', help='no progress line')
+    parser.add_argument('--live', action='store_true',
+                        help='also serve the bag to Foxglove over a WebSocket (timo_live), '
+                        'with its simulation time; prints the address to open')
+    parser.add_argument('--live-port', type=int, default=8765, metavar='N',
+                        help='port of --live (default 8765; 0: any free port)')
+    parser.add_argument('--live-host', default='127.0.0.1', metavar='ADDR',
+                        help='address --live binds (default 127.0.0.1: this machine only)')
     parser.set_defaults(func=_run)
 
 
@@ -92,6 +99,7 @@ def _run(args: argparse.Namespace) -> int:
     runtime.init()
     node = rclpy.create_node(f'timo_player_{os.getpid()}', start_parameter_services=False)
     clock = 'off' if args.no_clock else ('on' if args.clock is not None else 'auto')
+    live = None
     try:
         try:
             player = Player(node, bag, rate=args.rate, loop=args.loop, topics=args.topics,
@@ -103,6 +111,12 @@ def _run(args: argparse.Namespace) -> int:
         except ValueError as error:
             print(f'timo play: {error}', file=sys.stderr)
             return 2
+        if args.live:
+            from timo_live.replay_live import bag_server
+            from timo_live.server import address_text
+            live, player.tap = bag_server(bag, host=args.live_host, port=args.live_port,
+                                          topics=player.selected)
+            print(address_text(live.url), flush=True)
         print(f'timo play: {bag.path}: {bag.message_count} messages on {len(bag.topics)} '
               f'topics, {bag.duration_ns * 1e-9:.6f} s; playing {len(player.selected)} topics '
               f'at rate {args.rate:g}'
@@ -123,5 +137,7 @@ def _run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         return 0
     finally:
+        if live is not None:
+            live.close()
         node.destroy_node()
         rclpy.try_shutdown()
