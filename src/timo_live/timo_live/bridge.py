@@ -36,7 +36,8 @@ pool) for the plant's answer, ``service_timeout`` s at most.
 
 Diagnostics: a ``timo_live`` status on ``diagnostics`` every ``diagnostics_period`` wall s
 (clients, messages forwarded and thinned, sent per client, the SDK's slow-client reports) and
-the same counts in the log at the end.
+the same counts in the log at the end (``live_bridge`` also prints them as one JSON line
+``LIVE_REPORT {...}``).
 
 CPU priority (parameter ``cpu_priority``, default ``idle`` when run alone, as the recorder):
 the bridge process only uses CPU time the plant and the controller leave over.
@@ -44,6 +45,7 @@ the bridge process only uses CPU time the plant and the controller leave over.
 from __future__ import annotations
 
 import importlib
+import json
 import queue
 import sys
 import threading
@@ -695,7 +697,9 @@ def main(args=None) -> int:
         pass
     finally:
         if bridge is not None:
-            print('timo_live: ' + summary(bridge.close()), flush=True)
+            stats = bridge.close()
+            print('timo_live: ' + summary(stats), flush=True)
+            print('LIVE_REPORT ' + json.dumps(stats, sort_keys=True, default=str), flush=True)
         rclpy.try_shutdown()
     return 0
 
