@@ -438,3 +438,33 @@ def _wait_text(path: Path, pattern: re.Pattern, timeout: float, proc) -> bool:
         time.sleep(0.05)
     return False
 
+
+
+def test_live_layout_shows_the_twin_the_parameters_and_the_services() -> None:
+    """foxglove/timo_live_layout.json: the bag layout's plots (θ, e, ω(l), φ(l), u, γ1, γ2, the
+    estimates, energy), the 3-D link, diagnostics, plus a Parameters panel and Call Service
+    panels for the plant's pause and reset; every topic it names is a twin topic, every
+    service a plant service, every panel placed once."""
+    import json
+
+    repo = Path(__file__).resolve().parents[1]
+    layout = json.loads((repo / 'foxglove' / 'timo_live_layout.json').read_text())
+    config = layout['configById']
+    kinds = {key.split('!')[0] for key in config}
+    assert {'Plot', '3D', 'RawMessages', 'DiagnosticSummary', 'Parameters',
+            'CallService'} <= kinds
+    paths = {p['value'] for panel in config.values() for p in panel.get('paths', [])}
+    assert {'/boundary_state.position[0]', '/controller_state.position[8]',
+            '/boundary_state.position[1]', '/boundary_state.position[3]', '/command.effort[0]',
+            '/command.effort[1]', '/command.effort[2]', '/controller_state.position[0]',
+            '/energy.position[0]'} <= paths
+    named = {re.split(r'[.\[]', p, maxsplit=1)[0].lstrip('/') for p in paths}
+    assert named <= set(topics.TOPICS)
+    assert {panel['serviceName'] for panel in config.values() if 'serviceName' in panel} == {
+        '/' + topics.PAUSE_SERVICE, '/' + topics.RESET_SERVICE}
+    assert any('/link_marker' in panel.get('topics', {}) for panel in config.values())
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node['first']) + leaves(
+            node['second'])
+    assert sorted(leaves(layout['layout'])) == sorted(config)
