@@ -72,6 +72,8 @@ def control_rate_topics() -> tuple[str, ...]:
             topics.CONTROLLER_STATE, topics.CLOCK)
 
 
+#: ROS's topic of parameter changes (every node publishes there, whatever its namespace).
+PARAMETER_EVENTS = '/parameter_events'
 #: Reader depth of the raw DDS subscriptions: a live view needs the newest, not a backlog.
 READER_DEPTH = 100
 #: Period (s) of the timer that starts queued ROS calls and completes their futures.
@@ -226,7 +228,7 @@ class NodeParameters(ParameterBackend):
         self.subscribed: set[str] = set()
         self.refused = 0
         self.accepted = 0
-        node.create_subscription(ParameterEvent, '/parameter_events', self._on_event,
+        node.create_subscription(ParameterEvent, PARAMETER_EVENTS, self._on_event,
                                  qos_profile_parameter_events)
 
     # called in the executor's thread ------------------------------------------------------
