@@ -223,8 +223,10 @@ def test_a_client_sees_the_running_twin(domain) -> None:
     assert probe.spin_until(lambda: final in probe.commands and final in probe.measurements,
                             120.0), f'loop reached t = {probe.latest_stamp() * 1e-9} s'
     got = client.messages
+    # The marker is the last message of a period: once its final one is in, all are.
     assert client.wait(lambda: any(t == final for t, _ in got[subs['/command']])
-                       and any(t == final for t, _ in got[subs['/boundary_state']]), 20.0)
+                       and any(t == final for t, _ in got[subs['/boundary_state']])
+                       and any(t == final for t, _ in got[subs['/link_marker']]), 20.0)
     for topic, rate, oracle, decode in (
             ('/boundary_state', 100.0, probe.measurements, convert.measurement_from_msg),
             ('/command', 50.0, probe.commands, convert.command_from_msg)):
@@ -346,9 +348,11 @@ def test_in_process_handoff_feeds_the_bridge_without_a_dds_reader(domain) -> Non
 def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
     """The loop's rate (simulation seconds per wall second, from the DDS probe) while a client
     subscribed to every channel (everything forwarded, max_rate 0) has stopped reading is
-    within the allowance of the rate before it connected (1.3: two cores shared with other
-    work; bench/live.py measures the real figure), the bridge reports the slow client, and its
-    memory (RSS) stays bounded while it keeps forwarding."""
+    within the allowance of the rate before it connected, the bridge reports the slow client,
+    and its memory (RSS) stays bounded while it keeps forwarding.  The allowance is 2: on two
+    cores shared with other twins the rate of one 2-3 s window moved by 1.5x from the next
+    with nothing changed here; a client able to hold the loop would stop it (rate ~0), and
+    bench/live.py measures the real cost."""
     env, procs, tmp_path = domain
     bridge, _, url = start_bridge(env, tmp_path, procs, max_rate=0.0, message_backlog_size=64,
                                   diagnostics_period=0.5)
@@ -381,7 +385,7 @@ def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
     rss_growth = rss_mb() - rss_start
     status = live_status()
     sent = sum(int(v) for k, v in status.items() if k.endswith(' sent')) - sent_start
-    assert during >= before / 1.3, (before, during)
+    assert during >= before / 2.0, (before, during)
     assert sent > 3000, status
     assert rss_growth < 20.0, (rss_growth, sent)
     assert int(status['slow-client reports (outbox full)']) >= 1, status
