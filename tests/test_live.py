@@ -205,7 +205,10 @@ def test_a_client_sees_the_running_twin(domain) -> None:
     log time = stamp, and decode to what the DDS probe heard at that stamp; the profiles pass
     whole; the server time follows the clock to t = 1 s."""
     env, procs, tmp_path = domain
-    _, log, url = start_bridge(env, tmp_path, procs, **{'topic_rates.command': 50.0})
+    # Normal priority: the test is about content; under SCHED_IDLE on a loaded machine the
+    # bridge may be starved past its readers' depth (a live view then skips samples).
+    _, log, url = start_bridge(env, tmp_path, procs, cpu_priority='normal',
+                               **{'topic_rates.command': 50.0})
     probe = Probe()
     client = connect(url)
     assert {'parameters', 'parametersSubscribe', 'services', 'time'} <= set(
@@ -420,7 +423,7 @@ def test_play_live_serves_a_bag_with_its_simulation_time(domain) -> None:
     assert _wait_text(log, URL, 30.0, proc), log.read_text()
     client = connect(URL.search(log.read_text()).group(1), channels=2)
     subs = client.subscribe()
-    time.sleep(0.3)
+    time.sleep(1.0)                                  # the server takes the subscription
     proc.send_signal(signal.SIGUSR1)                 # resume
     got = client.messages[subs['/boundary_state']]
     assert client.wait(lambda: len(got) == 101, 20.0), len(got)

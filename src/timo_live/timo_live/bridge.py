@@ -74,8 +74,10 @@ def control_rate_topics() -> tuple[str, ...]:
 
 #: ROS's topic of parameter changes (every node publishes there, whatever its namespace).
 PARAMETER_EVENTS = '/parameter_events'
-#: Reader depth of the raw DDS subscriptions: a live view needs the newest, not a backlog.
-READER_DEPTH = 100
+#: Reader depth of the raw DDS subscriptions: 0.5 s at the control rate, as the writers keep,
+#: so that a bridge starved of CPU (SCHED_IDLE on a loaded machine) for less than that loses
+#: nothing (with 100 a loaded test run lost 25 consecutive samples).
+READER_DEPTH = 1000
 #: Period (s) of the timer that starts queued ROS calls and completes their futures.
 WORK_PERIOD = 0.02
 #: Period (s) of the retry of a node whose parameters are not loaded yet.
