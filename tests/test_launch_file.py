@@ -45,11 +45,12 @@ def test_launch_file_starts_the_same_nodes_as_timo_twin() -> None:
     for node in nodes:
         by_layout.setdefault(node['condition'], []).append(node)
     # processes: the three executables under their node names, as timo twin starts them
-    processes = by_layout['processes'] + by_layout['processes_record']
+    processes = (by_layout['processes'] + by_layout['processes_record']
+                 + by_layout['processes_live'])
     assert {(n['package'], n['executable']) for n in processes} == (
-        set(EXECUTABLES.values()) | {TOOLS['recorder']})
+        set(EXECUTABLES.values()) | {TOOLS['recorder'], TOOLS['live']})
     assert {n['name'] for n in processes} == {topics.PLANT_NODE, topics.CONTROLLER_NODE,
-                                              'timo_recorder'}
+                                              'timo_recorder', 'timo_live'}
     # composed: the container, and no name= (it would rename every node of the process)
     (container,) = by_layout['composed']
     assert (container['package'], container['executable']) == TOOLS['container']
@@ -64,6 +65,9 @@ def test_the_roles_the_launch_file_passes_are_understood_by_the_container() -> N
     """The composed Node passes its roles as one substituted argument ('plant controller' or
     'plant controller recorder'): the container splits it."""
     assert "'plant controller' + (' recorder'" in LAUNCH.read_text()
+    assert "(' live' if" in LAUNCH.read_text()
+    assert parse_roles(['plant controller recorder live']) == (
+        'controller', 'plant', 'recorder', 'live')
     assert parse_roles(['plant controller']) == ('controller', 'plant')
     assert parse_roles(['plant controller recorder', '--ros-args', '-r', '__ns:=/a']) == (
         'controller', 'plant', 'recorder')

@@ -11,7 +11,9 @@ Mirrors ``timo twin`` (the pip-only bringup), both reading the scenario file as
 
 Arguments: ``scenario:=<file>`` (default: the paper's scenario in this package's share/config),
 ``mode:=lockstep|realtime``, ``namespace:=<ns>``, ``layout:=composed|processes``,
-``record:=true|false``, ``bag:=<directory>`` (default: bags/rosbag2_<date-time>).
+``record:=true|false``, ``bag:=<directory>`` (default: bags/rosbag2_<date-time>),
+``live:=true|false`` (the live bridge: Foxglove on ``ws://127.0.0.1:<port>``),
+``port:=<n>`` (default 8765).
 Ctrl-C ends every node cleanly (the recorder finishes its bag).
 """
 import os
@@ -37,11 +39,18 @@ def generate_launch_description() -> LaunchDescription:
     processes = IfCondition(PythonExpression(["'", layout, "' == 'processes'"]))
     processes_record = IfCondition(PythonExpression(
         ["'", layout, "' == 'processes' and '", record, "'.lower() == 'true'"]))
-    # processes layout with a recorder: plant and controller wait for it (t = 0 recorded)
-    waits = PythonExpression(["2 if '", record, "'.lower() == 'true' else 1"])
-    listens = PythonExpression(["1 if '", record, "'.lower() == 'true' else 0"])
+    live = LaunchConfiguration('live')
+    port = LaunchConfiguration('port')
+    processes_live = IfCondition(PythonExpression(
+        ["'", layout, "' == 'processes' and '", live, "'.lower() == 'true'"]))
+    # processes layout: plant and controller wait for the recorder and the live bridge (so
+    # the bag starts at t = 0 whichever reader is matched first)
+    readers = ["('", record, "'.lower() == 'true') + ('", live, "'.lower() == 'true')"]
+    waits = PythonExpression(['1 + ', *readers])
+    listens = PythonExpression(readers)
     roles = PythonExpression(
-        ["'plant controller' + (' recorder' if '", record, "'.lower() == 'true' else '')"])
+        ["'plant controller' + (' recorder' if '", record, "'.lower() == 'true' else '')"
+         " + (' live' if '", live, "'.lower() == 'true' else '')"])
     return LaunchDescription([
         DeclareLaunchArgument('scenario', default_value=default_scenario,
                               description='scenario YAML in the ros__parameters layout'),
@@ -55,11 +64,15 @@ def generate_launch_description() -> LaunchDescription:
                               description='record every twin topic into bag'),
         DeclareLaunchArgument('bag', default_value='',
                               description='bag directory (default bags/rosbag2_<date-time>)'),
+        DeclareLaunchArgument('live', default_value='false',
+                              description='serve the twin to Foxglove (live bridge)'),
+        DeclareLaunchArgument('port', default_value='8765',
+                              description='TCP port of the live bridge'),
         # composed: one process; every node reads its own section of the scenario file (no
         # name= here: it would rename every node of the process)
         Node(package='timo_bringup', executable='twin_container', namespace=namespace,
              output='screen', arguments=[roles], condition=composed,
-             parameters=[scenario, {'mode': mode, 'output': bag}]),
+             parameters=[scenario, {'mode': mode, 'output': bag, 'port': port}]),
         # processes: as `ros2 run` starts each node
         Node(package='timo_sim_node', executable='plant_node', name='timo_plant',
              namespace=namespace, output='screen', condition=processes,
@@ -72,4 +85,7 @@ def generate_launch_description() -> LaunchDescription:
         Node(package='timo_recorder', executable='recorder', name='timo_recorder',
              namespace=namespace, output='screen', condition=processes_record,
              parameters=[{'output': bag}]),
+        Node(package='timo_live', executable='live_bridge', name='timo_live',
+             namespace=namespace, output='screen', condition=processes_live,
+             parameters=[{'port': port}]),
     ])

@@ -3,8 +3,8 @@
 Usage (``ros2 run timo_bringup twin_container`` on a colcon install, ``twin_container`` from
 the venv)::
 
-    twin_container [plant] [controller] [recorder] [--ros-args --params-file paper_scenario.yaml
-                   -r __ns:=/arm2 -p output:=bags/run1 ...]
+    twin_container [plant] [controller] [recorder] [live] [--ros-args --params-file
+                   paper_scenario.yaml -r __ns:=/arm2 -p output:=bags/run1 -p port:=8765 ...]
 
 Roles default to ``plant controller``.  Each node keeps its own name, parameters, services
 and topics, exactly as when it runs alone (``ros2 run timo_sim_node plant_node``): the ROS
@@ -20,7 +20,8 @@ processes each hop is a shared-memory delivery and a thread wake-up on another C
 directly, and the whole period runs in one thread (bench/composed.py).  The recorder in the
 container takes what the composed nodes publish through the intra-process hand-off
 (:mod:`timo_msgs_py.intra`: no DDS delivery), everything else through raw DDS
-subscriptions, and writes on a thread of its own through a bounded buffer.
+subscriptions, and writes on a thread of its own through a bounded buffer; the live bridge
+(``live``, :mod:`timo_live.bridge`: Foxglove over a WebSocket) takes them the same way.
 
 Stop: SIGINT or SIGTERM ends the loop; the plant and controller are destroyed first (nothing
 more is published), then the recorder drains and closes its bag, then the context.  Exit
@@ -33,7 +34,7 @@ import sys
 from collections.abc import Sequence
 
 #: The roles the container can compose, in the order they are built.
-ROLES = ('controller', 'plant', 'recorder')
+ROLES = ('controller', 'plant', 'recorder', 'live')
 DEFAULT_ROLES = ('plant', 'controller')
 
 
@@ -65,10 +66,18 @@ def build_nodes(roles: Sequence[str], recorder_overrides=None) -> list:
     if 'plant' in roles:
         from timo_sim_node.plant_node import PlantNode
         nodes.append(PlantNode())
+    loop_roles = [r for r in roles if r in ('plant', 'controller')]
     if 'recorder' in roles:
         from timo_recorder.record_node import RecorderNode
-        nodes.append(RecorderNode(in_process_roles=[r for r in roles if r != 'recorder'],
+        nodes.append(RecorderNode(in_process_roles=loop_roles,
                                   parameter_overrides=recorder_overrides))
+    if 'live' in roles:
+        from timo_live.bridge import LiveBridge
+        bridge = LiveBridge(in_process_roles=loop_roles)
+        bridge.node.timo_close = bridge.close          # shutdown() closes the server with it
+        bridge.node.timo_bridge = bridge
+        print(bridge.address_text(), flush=True)
+        nodes.append(bridge.node)
     return nodes
 
 
@@ -123,9 +132,12 @@ def shutdown(nodes: list) -> int:
     for node in nodes:
         code = code or int(getattr(node, 'exit_code', 0) or 0)
     recorders = [node for node in nodes if hasattr(node, 'finish')]
+    bridges = [node for node in nodes if hasattr(node, 'timo_close')]
     for node in nodes:
-        if node not in recorders:
+        if node not in recorders and node not in bridges:
             node.destroy_node()
+    for node in bridges:
+        node.timo_close()
     for node in recorders:
         if node.subscriptions_dds and node.context.ok():
             executor = runtime.make_executor(context=node.context)

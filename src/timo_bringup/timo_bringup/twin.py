@@ -35,11 +35,12 @@ EXECUTABLES = {'plant': ('timo_sim_node', 'plant_node'),
                'controller': ('timo_controller_node', 'controller_node')}
 #: Tools started beside the nodes (not by ``start_twin``).
 TOOLS = {'recorder': ('timo_recorder', 'recorder'),
-         'container': ('timo_bringup', 'twin_container')}
+         'container': ('timo_bringup', 'twin_container'),
+         'live': ('timo_live', 'live_bridge')}
 LAYOUTS = ('composed', 'processes')
 #: Node name of each role: the params-file section of its overrides.
 NODE_NAMES = {'plant': 'timo_plant', 'controller': 'timo_controller',
-              'recorder': 'timo_recorder'}
+              'recorder': 'timo_recorder', 'live': 'timo_live'}
 
 
 def executable(role: str) -> list[str]:

@@ -45,6 +45,11 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--layout', choices=('composed', 'processes'), default='composed',
                         help='composed (default): plant, controller and recorder in one '
                         'process; processes: three processes')
+    parser.add_argument('--live', action='store_true',
+                        help='serve each run to Foxglove over a WebSocket while it runs (the '
+                        'live bridge); lock-step runs as fast as the loop goes')
+    parser.add_argument('--port', type=int, default=8765, metavar='N',
+                        help='--live: TCP port of the WebSocket server (default 8765)')
     parser.add_argument('--overwrite', action='store_true',
                         help="replace the bags and report of an earlier demo in --out")
     parser.set_defaults(func=_run)
@@ -56,7 +61,8 @@ def bag_of(out: Path, label: str) -> Path:
 
 def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
                overrides: dict[str, dict[str, object]], label: str,
-               periods: int, layout: str = 'composed') -> dict[str, int]:
+               periods: int, layout: str = 'composed', live_port: int | None = None
+               ) -> dict[str, int]:
     """Run one scenario over the graph with the recorder into ``bag`` (which must not exist);
     return the exit codes.  Raises RuntimeError with the nodes' own reasons if one stops."""
     from timo_bringup.twin import executable, start_container, start_node, stop_process
@@ -66,27 +72,37 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
     plant_params = dict(overrides.get('timo_plant', {}))
     ctrl_params = {'open_loop': open_loop, **overrides.get('timo_controller', {})}
     procs: dict = {}
+    live = live_port is not None
     if layout == 'composed':
         procs['container'], watched = start_container(
-            ['plant', 'controller', 'recorder'], path, None,
+            ['plant', 'controller', 'recorder'] + (['live'] if live else []), path, None,
             {'timo_plant': plant_params, 'timo_controller': ctrl_params,
-             'timo_recorder': {'output': str(bag)}}, env, log_dir)
+             'timo_recorder': {'output': str(bag)},
+             'timo_live': {'port': live_port} if live else {}}, env, log_dir)
     else:
-        recorder_log = open(log_dir / 'recorder.log', 'w')
         from timo_bringup.twin import popen
         procs['recorder'] = popen(executable('recorder') + ['--ros-args', '-p',
-                                                           f'output:={bag}'], recorder_log, env)
-        wait = {'start_subscribers': 2, 'start_listeners': 1}
+                                                           f'output:={bag}'],
+                                  open(log_dir / 'recorder.log', 'w'), env)
+        if live:
+            procs['live'] = popen(executable('live') + ['--ros-args', '-p',
+                                                       f'port:={live_port}'],
+                                  open(log_dir / 'live.log', 'w'), env)
+        # wait for every reader started here, so the bag starts at t = 0
+        wait = {'start_subscribers': 2 + live, 'start_listeners': 1 + live}
         procs['controller'], _ = start_node('controller', path, None,
                                             {**wait, **ctrl_params}, env, log_dir)
         procs['plant'], watched = start_node('plant', path, None, {**wait, **plant_params},
                                              env, log_dir)
     start = time.monotonic()
     codes: dict[str, int] = {}
+    announced = not live
     try:
         last = -1
         while True:
             text = watched.read_text() if watched.exists() else ''
+            if not announced:
+                announced = _announce(log_dir, label)
             if FINISHED.search(text):
                 break
             for name, proc in procs.items():
@@ -103,11 +119,23 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
         print(f'{label}: 100% ({periods} periods over ROS in {time.monotonic() - start:.1f} s; '
               'recorder finishing the bag)', file=sys.stderr, flush=True)
     finally:
-        for name in ('plant', 'controller', 'container', 'recorder'):
+        for name in ('plant', 'controller', 'container', 'recorder', 'live'):
             if name in procs:
                 codes[name] = stop_process(procs[name], timeout=60.0 if name in (
                     'recorder', 'container') else 10.0)
     return codes
+
+
+def _announce(log_dir: Path, label: str) -> bool:
+    """Print the live view's address once a log holds it; True when printed."""
+    for log in sorted(log_dir.glob('*.log')):
+        text = log.read_text(errors='replace')
+        if 'ws://' in text and 'foxglove://' in text:
+            lines = [line.strip() for line in text.splitlines()
+                     if line.startswith(('Foxglove live view', '  open in', '  or in the'))]
+            print(f'{label}: ' + '\n  '.join(lines), file=sys.stderr, flush=True)
+            return True
+    return False
 
 
 def _why(name: str, code: int, log_dir: Path) -> str:
@@ -160,7 +188,8 @@ def _run(args: argparse.Namespace) -> int:
                 if stale.exists():
                     shutil.rmtree(stale)           # an incomplete run of ours, never a bag
             codes = record_run(path, partial[label], open_loop, env, overrides, label,
-                               scenario.periods, args.layout)
+                               scenario.periods, args.layout,
+                               args.port if args.live else None)
             if any(codes.values()):
                 print(f'timo demo: {label}: exit codes {codes}', file=sys.stderr)
                 return 1

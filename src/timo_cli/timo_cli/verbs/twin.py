@@ -31,6 +31,14 @@ def add_twin_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--record', metavar='BAG',
                         help='also record every twin topic into this bag (composed: the '
                         'recorder in the same process)')
+    parser.add_argument('--live', action='store_true',
+                        help='serve the running twin to Foxglove over a WebSocket (the live '
+                        'bridge; composed: in the same process)')
+    parser.add_argument('--port', type=int, default=8765, metavar='N',
+                        help='--live: TCP port of the WebSocket server (default 8765; 0: any)')
+    parser.add_argument('--host', default='127.0.0.1', metavar='ADDRESS',
+                        help="--live: address to bind (default 127.0.0.1; '0.0.0.0' exposes "
+                        'it to the network)')
     parser.add_argument('--controller-first', action='store_true',
                         help='processes layout: start the controller before the plant')
     parser.add_argument('--timeout', type=float, default=None, metavar='S',
@@ -104,10 +112,13 @@ def _composed(args, path, plant_params, ctrl_params, final_stamp, timeout, log_d
     from timo_bringup import container
     from timo_bringup.twin import LoopMonitor, overrides_file
 
-    roles = ['plant', 'controller'] + (['recorder'] if args.record else [])
+    roles = (['plant', 'controller'] + (['recorder'] if args.record else [])
+             + (['live'] if args.live else []))
     parameters = {'timo_plant': plant_params, 'timo_controller': ctrl_params}
     if args.record:
         parameters['timo_recorder'] = {'output': str(Path(args.record).resolve())}
+    if args.live:
+        parameters['timo_live'] = {'port': args.port, 'host': args.host}
     ros_args = ['timo_twin', '--ros-args', '--params-file', str(path), '--params-file',
                 str(overrides_file(parameters, log_dir))]
     if args.namespace:
@@ -151,12 +162,16 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
     from timo_bringup.twin import LoopMonitor, executable, popen, start_node, stop_process
     from timo_msgs_py import runtime
 
-    # the monitor of this command listens too: both nodes wait for it before t = 0
-    plant_params.setdefault('start_subscribers', 3 if args.record else 2)
-    ctrl_params.setdefault('start_subscribers', 3 if args.record else 2)
-    if args.record:
-        plant_params.setdefault('start_listeners', 1)
-        ctrl_params.setdefault('start_listeners', 1)
+    # the monitor of this command listens too, and the recorder and the live bridge if asked
+    # for: both nodes wait for all of them before t = 0 (so the bag starts at t = 0 whichever
+    # reader is matched first)
+    readers = 2 + bool(args.record) + bool(args.live)
+    plant_params.setdefault('start_subscribers', readers)
+    ctrl_params.setdefault('start_subscribers', readers)
+    listeners = int(bool(args.record)) + int(bool(args.live))
+    if listeners:
+        plant_params.setdefault('start_listeners', listeners)
+        ctrl_params.setdefault('start_listeners', listeners)
     runtime.init(signals='flag')
     monitor = LoopMonitor(args.namespace)
     order = ['controller', 'plant'] if args.controller_first else ['plant', 'controller']
@@ -171,6 +186,13 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
                 cmd += ['-r', f'__ns:={args.namespace}']
             procs['recorder'] = popen(cmd, open(log_dir / 'recorder.log', 'w'),
                                       dict(os.environ))
+        if args.live:
+            cmd = executable('live') + ['--ros-args', '-p', f'port:={args.port}', '-p',
+                                        f'host:={args.host}']
+            if args.namespace:
+                cmd += ['-r', f'__ns:={args.namespace}']
+            procs['live'] = popen(cmd, open(log_dir / 'live.log', 'w'), dict(os.environ))
+            _announce_live(log_dir / 'live.log', procs['live'])
         for role in order:
             procs[role], _ = start_node(role, path, args.namespace,
                                         plant_params if role == 'plant' else ctrl_params,
@@ -186,7 +208,7 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
         wall = time.monotonic() - getattr(monitor, 'loop_start', start)
     finally:
         codes = {}
-        for role in ('controller', 'plant', 'recorder'):
+        for role in ('controller', 'plant', 'recorder', 'live'):
             if role in procs:
                 codes[role] = stop_process(procs[role], timeout=60.0 if role == 'recorder'
                                            else 10.0)
@@ -196,6 +218,19 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
         rclpy.try_shutdown()
     return {'exit_codes': codes, 'wall_s': wall, 'arrays': arrays, 'diagnostics': diagnostics,
             'duplicates': monitor.duplicates}
+
+
+def _announce_live(log: Path, proc) -> None:
+    """Print the live bridge's address lines once it serves (or its error)."""
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline and proc.poll() is None:
+        text = log.read_text(errors='replace') if log.exists() else ''
+        if 'ws://' in text and 'foxglove://' in text:
+            print('\n'.join(line for line in text.splitlines()
+                            if 'ws://' in line or 'foxglove' in line.lower()), flush=True)
+            return
+        time.sleep(0.05)
+    print(f'timo twin: the live bridge did not start; see {log}', file=sys.stderr)
 
 
 def _report(result: dict, args, scenario, mode: str, log_dir: Path,
