@@ -271,3 +271,47 @@ def test_a_diverging_composed_loop_ends_the_container_with_its_reason(domain) ->
     arrays = load_bag(bag).arrays()
     assert len(arrays['t']) > 2 and np.all(np.isfinite(arrays['measurement']))
     assert math.isfinite(float(arrays['t'][-1]))
+
+
+def test_a_second_twin_in_the_same_namespace_stops_both_with_a_clear_error(domain) -> None:
+    """Two twins on the same topics would mix two loops (both used to report completed, with
+    the controllers resetting their estimates hundreds of times): a plant or controller that
+    sees a second publisher on boundary_state / command exits with status 5, naming the
+    publishing nodes.  Which twin sees the other first depends on discovery; one that is
+    alone again (the other stopped) goes on."""
+    env, procs, tmp_path = domain
+    run = {'timo_plant': {'duration': 0.0}}
+    first, first_log = start_container(['plant', 'controller'], PAPER_SCENARIO, None, run, env,
+                                       tmp_path / 'first')
+    procs.append(first)
+    assert wait_for(lambda: 'progress: t = 1 s' in first_log.read_text(), 60.0)
+    second, second_log = start_container(['plant', 'controller'], PAPER_SCENARIO, None, run,
+                                         env, tmp_path / 'second')
+    procs.append(second)
+    assert wait_for(lambda: first.poll() is not None or second.poll() is not None, 60.0)
+    stopped = [(proc, log) for proc, log in ((first, first_log), (second, second_log))
+               if proc.poll() is not None]
+    for proc, log in stopped:
+        assert proc.returncode == 5, log.read_text()[-3000:]
+        text = log.read_text()
+        assert '2 publishers on /boundary_state' in text or '2 publishers on /command' in text
+        assert 'Traceback' not in text
+
+
+def test_timo_play_into_a_live_twin_is_refused_by_the_twin(domain) -> None:
+    """A bag replayed onto the topics of a running twin: the twin stops (status 5) instead of
+    taking the bag's measurements as its plant's."""
+    env, procs, tmp_path = domain
+    from timo_analysis.analysis import write_run_bag
+    bag = write_run_bag(tmp_path / 'old', run_scenario(load_scenario(
+        overrides=('timo_plant.duration=0.5',))))
+    proc, log = start_container(['plant', 'controller'], PAPER_SCENARIO, None,
+                                {'timo_plant': {'duration': 0.0}}, env, tmp_path / 'twin')
+    procs.append(proc)
+    assert wait_for(lambda: 'progress: t = 1 s' in log.read_text(), 60.0)
+    player = subprocess.Popen([sys.executable, '-m', 'timo_cli.cli', 'play', str(bag),
+                               '--loop'], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    procs.append(player)
+    assert proc.wait(timeout=60) == 5, log.read_text()[-3000:]
+    assert 'publishers on /boundary_state' in log.read_text()

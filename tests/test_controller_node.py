@@ -329,3 +329,24 @@ def test_time_backwards_resets_estimates(twin):
     assert state == states[0] + errors[0] == list(initial_state(gains)) + errors[0]
     values = twin.diagnostic_values(lambda v: v['resets'] == '1')
     assert values['last_stamp_s'] == '0.0'
+
+
+def test_stray_stamps_are_refused_and_leave_the_estimates(twin):
+    """Only the plant's own sequence is answered (issue: a single boundary_state with a future
+    stamp used to wipe the estimates): a stamp far ahead (> max_stamp_jump, 1 s) and an older
+    stamp other than 0 are refused and counted, not answered; the plant's next measurement is
+    then answered exactly as if the strays had never come (the core's run without them)."""
+    gains = ControllerGains()
+    m = [synthetic_measurement(k) for k in range(4)]
+    commands, states, errors, _ = core_answers(m, gains)
+    for k in range(3):
+        assert twin.ask(m[k], k * TC_NS)[0] == commands[k]
+    n_cmd = len(twin.commands)
+    twin.send(synthetic_measurement(7), 5_000_000_000)            # 5 s ahead: a stray
+    twin.send(synthetic_measurement(8), TC_NS)                    # back, but not to t = 0
+    twin.spin_for(0.5)
+    assert len(twin.commands) == n_cmd                             # neither answered
+    command, state = twin.ask(m[3], 3 * TC_NS)
+    assert command == commands[3] and state == states[3] + errors[3]
+    values = twin.diagnostic_values(lambda v: v['out_of_order_measurements'] == '2')
+    assert values['resets'] == '0' and values['answered'] == '4'

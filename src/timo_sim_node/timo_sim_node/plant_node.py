@@ -35,6 +35,11 @@ The run stops integrating after ``duration`` (the last measurement, at t = durat
 published and answered); ``duration`` 0 runs until the node is stopped.  The node keeps
 serving until it is stopped, and ``reset`` starts the run again.
 
+One plant, one controller: a second publisher on ``boundary_state`` or ``command`` (a second
+twin started in the same namespace, a bag played into the twin) would mix two loops; the
+node checks the graph every 20 ms, refuses to start or stops with an error naming the
+publishing nodes, and exits with status 5.
+
 Divergence: the run ends when a boundary measurement stops being finite or the sum of the
 magnitudes of its ten values exceeds ``divergence_bound`` (SI units; default 1e6): the node
 logs that the closed loop diverged, when and with which plant parameters, reports it in
@@ -80,6 +85,8 @@ MODES = ('lockstep', 'realtime')
 GIVE_UP_EXIT_CODE = 3
 #: Exit status of a plant whose closed loop diverged (state not finite or beyond the bound).
 DIVERGED_EXIT_CODE = 4
+#: Exit status when a second plant or controller publishes on the loop's topics.
+CONFLICT_EXIT_CODE = 5
 #: Largest grid the node accepts: every check before a reset is O(N), a reset builds O(N)
 #: arrays, and the profiles carry N + 1 entries every profile_decimation periods.
 MAX_SEGMENTS = 10_000
@@ -443,11 +450,31 @@ class PlantNode(Node):
         return (self._pub_disturbance, self._pub_clock, self._pub_deflection,
                 self._pub_rotation, self._pub_energy, self._pub_marker)
 
+    def _second_publisher(self) -> str | None:
+        """The error text if another node publishes on boundary_state or command."""
+        for topic in (self._pub_state.topic, self._sub_command.topic_name):
+            if self.count_publishers(topic) > 1:
+                nodes = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
+                               for i in self.get_publishers_info_by_topic(topic))
+                return (f'{len(nodes)} publishers on {topic} ({", ".join(nodes)}): a second '
+                        'plant or controller (another twin in this namespace, or a bag played '
+                        'into it) would mix two loops; stopping')
+        return None
+
     def _watchdog(self) -> None:
-        """Every 20 ms: start the run once a controller is matched; lock-step: re-send an
-        unanswered measurement, report a silent controller, give up; real time: warn when the
-        input falls back to zero."""
+        """Every 20 ms: refuse a second plant or controller; start the run once a controller
+        is matched; lock-step: re-send an unanswered measurement, report a silent controller,
+        give up; real time: warn when the input falls back to zero."""
         now = time.monotonic()
+        if not self.exit_code:
+            conflict = self._second_publisher()
+            if conflict is not None:
+                self.exit_code = CONFLICT_EXIT_CODE
+                self._finished = True
+                self._schedule.stop()
+                self.get_logger().error(conflict)
+                runtime.stop_requested.set()
+                return
         if not self._started:
             if self._controller_present(self.settings.start_subscribers,
                                         self.settings.start_listeners):
