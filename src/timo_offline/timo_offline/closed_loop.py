@@ -14,6 +14,7 @@ control instant k = 0..K (K = duration/Tc), the last row's command never being a
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from numpy.typing import NDArray
 
 from timo_controller_node.core import initial_state, update
 from timo_msgs_py import layout
-from timo_offline.scenario import Scenario
+from timo_offline.scenario import ROS_PARAMETERS, Scenario
 from timo_sim_node.core import Plant
 
 #: Every array of a run record, with its shape and units (K+1 rows, P profile rows).
@@ -60,60 +61,173 @@ ARRAY_DOCS: dict[str, str] = {
 
 ProgressCallback = Callable[[int, int], None]
 
+#: A run has diverged when a checked quantity (:data:`CHECKED_QUANTITIES`) of a row is not
+#: finite or exceeds this bound in magnitude (SI units: m, rad, rad/s, N, N m, kg, J).  The
+#: paper's run stays below 1e3 in every one of them; 1e6 is far from any physical state of this
+#: arm and far from float overflow, so a blow-up is caught within a few periods of leaving the
+#: physical range, long before an OverflowError.
+DIVERGENCE_BOUND = 1e6
+
+#: What is checked on every row k, in this order (the first one out of bounds is reported):
+#: the measurement y_k, the energy E(t_k), the estimates used in the command, the command c_k.
+CHECKED_QUANTITIES: tuple[str, ...] = (
+    *layout.MEASUREMENT_FIELDS, 'energy', 'K_hat', 'M_hat', 'EI_hat', 'J_hat', 'Ih_hat',
+    'D1_hat', 'D2_hat', 'D3_hat', 'u', 'gamma1', 'gamma2')
+
+
+class Diverged(RuntimeError):
+    """A run whose state left the bound :data:`DIVERGENCE_BOUND` (or stopped being finite).
+
+    :ivar time: t_k of the first row out of bounds, s.
+    :ivar period: its index k (of ``periods``).
+    :ivar quantity: the first quantity of :data:`CHECKED_QUANTITIES` out of bounds.
+    :ivar value: its value there.
+    :ivar record: the arrays of :data:`ARRAY_DOCS` up to and including row k.
+    :ivar reason: one line: when, what, and how the scenario differs from the paper's.
+    """
+
+    def __init__(self, scenario: Scenario, period: int, periods: int, quantity: str,
+                 value: float, bound: float, record: dict[str, NDArray]) -> None:
+        self.time = period * scenario.control_period
+        self.period = period
+        self.quantity = quantity
+        self.value = value
+        self.bound = bound
+        self.record = record
+        what = 'is not finite' if not math.isfinite(value) else f'exceeds {bound:g}'
+        self.reason = (f'diverged at t = {self.time:.6g} s (period {period} of {periods}): '
+                       f'|{quantity}| = {abs(value):.3g} {what}; {scenario_changes(scenario)}')
+        super().__init__(self.reason)
+
+
+def scenario_changes(scenario: Scenario) -> str:
+    """How ``scenario`` differs from the paper's, as ``--set`` overrides, in one phrase."""
+    mine = scenario.to_yaml_dict()
+    paper = Scenario().to_yaml_dict()
+    changes = []
+    for section_key, section in mine.items():
+        section_name = section_key.rsplit('/', 1)[-1]
+        base = paper[section_key][ROS_PARAMETERS]
+        for name, value in section[ROS_PARAMETERS].items():
+            if base.get(name) != value:
+                changes.append(f'{section_name}.{name}={value!r}')
+    if not changes:
+        return "the scenario is the paper's"
+    return "the scenario differs from the paper's in " + ', '.join(changes)
+
+
+def first_out_of_bounds(values: list[float], bound: float) -> int:
+    """Index of the first value that is not finite or exceeds ``bound`` in magnitude, or -1."""
+    if sum(map(abs, values)) <= bound:     # fast path: all finite and each below the bound
+        return -1
+    for index, value in enumerate(values):
+        if not abs(value) <= bound:
+            return index
+    return -1
+
+
+def _energy(plant: Plant) -> tuple[float, float]:
+    """(E, V_e) of the plant; (inf, inf) where computing them overflows."""
+    try:
+        parts = plant.energy()
+        return parts.total, parts.beam
+    except (OverflowError, FloatingPointError):
+        return math.inf, math.inf
+
 
 def run_scenario(scenario: Scenario, open_loop: bool = False,
-                 progress: ProgressCallback | None = None) -> dict[str, NDArray]:
+                 progress: ProgressCallback | None = None,
+                 divergence_bound: float = DIVERGENCE_BOUND) -> dict[str, NDArray]:
     """Run ``scenario`` in one process and return the arrays of :data:`ARRAY_DOCS`.
 
-    :param progress: called as ``progress(k, K)`` about a hundred times during the run.
-    """
-    import yaml
+    This Python loop is the reference: the ROS graph and the compiled batch loop
+    (:mod:`timo_offline.batch_loop`) are tested against it.
 
+    :param progress: called as ``progress(k, K)`` about a hundred times during the run.
+    :param divergence_bound: see :data:`DIVERGENCE_BOUND`.
+    :raises Diverged: when a row's checked quantities leave the bound.
+    """
     plant = Plant(scenario.plant, initial=scenario.initial_state(),
-                  disturbance=scenario.disturbance)
+                  disturbance=scenario.run.disturbance_function())
     gains = scenario.gains
     period = scenario.control_period
     steps = scenario.steps_per_period
     count = scenario.periods + 1
     every = scenario.profile_decimation
-    n_profiles = (count - 1) // every + 1
-
-    measurement = np.empty((count, layout.MEASUREMENT_SIZE))
-    command = np.zeros((count, layout.COMMAND_SIZE))
-    estimates = np.empty((count, 8))
-    diagnostics = np.full((count, 4), np.nan)
-    disturbance = np.empty((count, 3))
-    energy = np.empty(count)
-    beam_energy = np.empty(count)
-    w_profile = np.empty((n_profiles, plant.z.size))
-    phi_profile = np.empty((n_profiles, plant.z.size))
+    raw = empty_arrays(count, every, plant.z.size)
+    measurement, command, estimates = raw['measurement'], raw['command'], raw['estimates']
+    diagnostics, disturbance = raw['diagnostics'], raw['disturbance']
+    energy, beam_energy = raw['energy'], raw['beam_energy']
+    w_profile, phi_profile = raw['w_profile'], raw['phi_profile']
 
     state = initial_state(gains)
     zero = np.zeros(3)
     report_every = max(1, count // 100)
     for k in range(count):
-        y = plant.measurement()
+        try:
+            y = plant.measurement()
+        except FloatingPointError:      # numpy scalars under np.errstate(over='raise')
+            y = np.full(layout.MEASUREMENT_SIZE, math.inf)
         measurement[k] = y
         estimates[k] = state
         disturbance[k] = plant.last_disturbance
-        parts = plant.energy()
-        energy[k] = parts.total
-        beam_energy[k] = parts.beam
+        energy[k], beam_energy[k] = _energy(plant)
         if k % every == 0:
             w_profile[k // every] = plant.w
             phi_profile[k // every] = plant.phi
         if open_loop:
             c = zero
         else:
-            c, state, diag = update(state, y, gains, period)
+            c, new_state, diag = update(state, y, gains, period)
             command[k] = c
             diagnostics[k] = diag
+        checked = [*y.tolist(), float(energy[k]), *state, *c]
+        bad = first_out_of_bounds(checked, divergence_bound)
+        if bad >= 0:
+            raise Diverged(scenario, k, count - 1, CHECKED_QUANTITIES[bad], float(checked[bad]),
+                           divergence_bound,
+                           assemble_record(raw, scenario, plant.z, open_loop, rows=k + 1))
+        if not open_loop:
+            state = new_state
         if k + 1 < count:
             plant.advance(steps, c)
         if progress is not None and (k % report_every == 0 or k + 1 == count):
             progress(k, count - 1)
+    return assemble_record(raw, scenario, plant.z, open_loop)
 
-    t = np.arange(count) * period
+
+def empty_arrays(count: int, every: int, nodes: int) -> dict[str, NDArray]:
+    """The raw per-row arrays a loop fills (command 0 and diagnostics NaN where not run)."""
+    n_profiles = (count - 1) // every + 1
+    return {
+        'measurement': np.empty((count, layout.MEASUREMENT_SIZE)),
+        'command': np.zeros((count, layout.COMMAND_SIZE)),
+        'estimates': np.empty((count, 8)),
+        'diagnostics': np.full((count, 4), np.nan),
+        'disturbance': np.empty((count, 3)),
+        'energy': np.empty(count),
+        'beam_energy': np.empty(count),
+        'w_profile': np.empty((n_profiles, nodes)),
+        'phi_profile': np.empty((n_profiles, nodes)),
+    }
+
+
+def assemble_record(raw: dict[str, NDArray], scenario: Scenario, z: NDArray,
+                    open_loop: bool, rows: int | None = None) -> dict[str, NDArray]:
+    """The record of :data:`ARRAY_DOCS` from the raw arrays of :func:`empty_arrays`.
+
+    :param rows: keep only the first ``rows`` rows (a diverged run); None keeps all.
+    """
+    import yaml
+
+    count = raw['energy'].shape[0] if rows is None else rows
+    every = scenario.profile_decimation
+    n_profiles = (count - 1) // every + 1
+    measurement = raw['measurement'][:count]
+    command = raw['command'][:count]
+    estimates = raw['estimates'][:count]
+    diagnostics = raw['diagnostics'][:count]
+    t = np.arange(count) * scenario.control_period
     return {
         't': t,
         'theta': measurement[:, layout.HUB_ANGLE].copy(),
@@ -133,13 +247,13 @@ def run_scenario(scenario: Scenario, open_loop: bool = False,
         'D_hat': estimates[:, 5:8].copy(),
         'e': diagnostics[:, 0].copy(),
         'zeta': diagnostics[:, 1:4].copy(),
-        'disturbance': disturbance,
-        'energy': energy,
-        'beam_energy': beam_energy,
-        'z': plant.z.copy(),
+        'disturbance': raw['disturbance'][:count],
+        'energy': raw['energy'][:count],
+        'beam_energy': raw['beam_energy'][:count],
+        'z': np.array(z, dtype=np.float64),
         't_profile': t[::every].copy(),
-        'w_profile': w_profile,
-        'phi_profile': phi_profile,
+        'w_profile': raw['w_profile'][:n_profiles],
+        'phi_profile': raw['phi_profile'][:n_profiles],
         'open_loop': np.array(open_loop),
         'scenario_yaml': np.array(yaml.safe_dump(scenario.to_yaml_dict(), sort_keys=False)),
     }

@@ -59,6 +59,7 @@ class Scenario:
     :param initial_hub_angle: θ(0), rad.
     :param disturbance: ``'paper'`` (eqs. 61-62) or ``'zero'``.
     :param profile_decimation: profiles and energy recorded every this many control periods.
+    :param disturbance_scale: factor on d1, d2, d3 (>= 0; 1.0: the named disturbance as is).
     """
 
     plant: PlantParameters = PlantParameters()
@@ -70,6 +71,7 @@ class Scenario:
     initial_hub_angle: float = RunSettings.initial_hub_angle
     disturbance: str = RunSettings.disturbance
     profile_decimation: int = RunSettings.profile_decimation
+    disturbance_scale: float = RunSettings.disturbance_scale
 
     def __post_init__(self) -> None:
         _ = self.run  # validates (the rules live in timo_sim_node.core.run)
@@ -166,7 +168,7 @@ def scenario_from_dict(document: dict[str, Any], source: str = 'scenario') -> Sc
     for key in CONTROLLER_NODE_ONLY_KEYS:
         gain_values.pop(key, None)
     run = {key: plant_values.pop(key) for key in RUN_KEYS if key in plant_values}
-    for key in ('duration', 'control_period', 'initial_hub_angle'):
+    for key in ('duration', 'control_period', 'initial_hub_angle', 'disturbance_scale'):
         if key in run and isinstance(run[key], int) and not isinstance(run[key], bool):
             run[key] = float(run[key])
     plant = PlantParameters(**{k: float(v) if isinstance(v, int) and not isinstance(v, bool)

@@ -93,6 +93,8 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     'initial_shape': ('paper', "'paper' (ω = φ = z/(2l)) or 'rest'", None),
     'initial_hub_angle': (math.pi / 3 + 0.1, 'θ(0), rad', _float_range(-1e3, 1e3)),
     'disturbance': ('paper', "'paper' (eqs. 61-62) or 'zero'", None),
+    'disturbance_scale': (1.0, 'factor on d1-d3 of the disturbance (>= 0; 1: as named)',
+                          _float_range(0.0, 1e6)),
     'profile_decimation': (20, 'profiles, energy and marker every this many control periods',
                            [IntegerRange(from_value=1, to_value=1000000, step=1)]),
     'mode': ('lockstep', "'lockstep' (deterministic, waits for each command) or 'realtime'",

@@ -49,6 +49,17 @@ NAMED_DISTURBANCES: dict[str, Disturbance] = {
 }
 
 
+def scaled(disturbance: Disturbance, scale: float) -> Disturbance:
+    """``disturbance`` with d1, d2, d3 multiplied by ``scale`` (the same callable for 1.0, so
+    an unscaled run keeps its bits)."""
+    if scale == 1.0:
+        return disturbance
+
+    def scaled_disturbance(t: NDArray[np.float64]) -> NDArray[np.float64]:
+        return scale * disturbance(t)
+    return scaled_disturbance
+
+
 def resolve(disturbance: str | Disturbance) -> Disturbance:
     """A disturbance from its name in :data:`NAMED_DISTURBANCES` or a callable."""
     if isinstance(disturbance, str):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from timo_sim_node.core.disturbances import NAMED_DISTURBANCES
+from timo_sim_node.core.disturbances import NAMED_DISTURBANCES, Disturbance, resolve, scaled
 from timo_sim_node.core.parameters import PlantParameters
 from timo_sim_node.core.plant import InitialState, paper_initial_state, rest_state
 
@@ -30,6 +30,8 @@ class RunSettings:
     :param initial_hub_angle: θ(0), rad.
     :param disturbance: a name of :data:`~.disturbances.NAMED_DISTURBANCES`.
     :param profile_decimation: profiles and energy every this many control periods (>= 1).
+    :param disturbance_scale: factor on d1, d2, d3 of the named disturbance (finite, >= 0;
+        1.0: as named), e.g. for sweeps of the disturbance's size.
     """
 
     time_step: float = 0.5e-3
@@ -39,6 +41,7 @@ class RunSettings:
     initial_hub_angle: float = math.pi / 3 + 0.1
     disturbance: str = 'paper'
     profile_decimation: int = 20
+    disturbance_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.initial_shape not in INITIAL_SHAPES:
@@ -55,6 +58,11 @@ class RunSettings:
                 self.profile_decimation, int) or self.profile_decimation < 1:
             raise ValueError(f'profile_decimation = {self.profile_decimation!r} is out of '
                              'range: must be an integer >= 1')
+        if isinstance(self.disturbance_scale, bool) or not isinstance(
+                self.disturbance_scale, float) or not (
+                math.isfinite(self.disturbance_scale) and self.disturbance_scale >= 0.0):
+            raise ValueError(f'disturbance_scale = {self.disturbance_scale!r} is out of range: '
+                             'must be a finite float >= 0')
         dt = self.time_step
         if not (isinstance(self.control_period, float) and self.control_period > 0
                 and math.isfinite(self.control_period)):
@@ -80,6 +88,10 @@ class RunSettings:
     def periods(self) -> int:
         """Control periods in the run."""
         return round(self.duration / self.control_period)
+
+    def disturbance_function(self) -> Disturbance:
+        """The named disturbance times :attr:`disturbance_scale`, as a function of time."""
+        return scaled(resolve(self.disturbance), self.disturbance_scale)
 
     def initial_state(self, params: PlantParameters) -> InitialState:
         if self.initial_shape == 'rest':
