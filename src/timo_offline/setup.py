@@ -1,5 +1,7 @@
 """ament_python package timo_offline; also pip-installable (see the top-level Makefile)."""
 
+from glob import glob
+
 from setuptools import find_packages, setup
 
 package_name = 'timo_offline'
@@ -12,6 +14,8 @@ setup(
         # The ament index marker: ament_index_python finds the package through it.
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
+        # example sweep files (timo sweep)
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
