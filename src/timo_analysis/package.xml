@@ -8,7 +8,6 @@
   <license>Apache-2.0</license>
 
   <exec_depend>timo_recorder</exec_depend>
-  <exec_depend>timo_offline</exec_depend>
   <exec_depend>timo_msgs_py</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

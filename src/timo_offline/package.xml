@@ -11,8 +11,13 @@
   <exec_depend>timo_controller_node</exec_depend>
   <exec_depend>timo_msgs_py</exec_depend>
   <exec_depend>timo_bringup</exec_depend>
+  <!-- sweeps: metrics of each run (timo_analysis.report) and plots -->
+  <exec_depend>timo_analysis</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- dask, distributed, pyarrow, threadpoolctl (timo sweep): pip install them from
+       requirements/runtime.txt, as mcap for the recorder -->
 
   <test_depend>python3-pytest</test_depend>
 

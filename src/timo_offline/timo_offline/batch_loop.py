@@ -25,6 +25,7 @@ row; integrate Tc/Δt plant steps with c_k held.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -134,6 +135,49 @@ def closed_loop_compiled(
             advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
                     clamped, dt, c, dist[k * steps:(k + 1) * steps + 1], acc)
     return count, -1, 0.0
+
+
+def _dependency_digest() -> str:
+    """SHA-256 of the sources compiled into :func:`closed_loop_compiled` from other files."""
+    import hashlib
+    import inspect
+
+    from timo_controller_node.core import compiled as controller_compiled
+    from timo_sim_node.core import kernel, observers
+
+    digest = hashlib.sha256()
+    for module in (kernel, observers, controller_compiled, layout):
+        digest.update(Path(inspect.getfile(module)).read_bytes())
+    return digest.hexdigest()
+
+
+def _drop_stale_cache() -> None:
+    """Flush the on-disk cache of the loop when a function it calls from another file changed.
+
+    numba's cache of a function is invalidated by a change of *its own* file only; the loop
+    carries compiled copies of the kernel, the observers and the controller's laws, which
+    would stay stale after an edit of those files.  A stamp beside the cache holds their
+    digest.
+    """
+    cache = getattr(closed_loop_compiled, '_cache', None)
+    path = getattr(cache, 'cache_path', None)
+    if cache is None or path is None:
+        return
+    stamp = Path(path) / 'batch_loop.closed_loop_compiled.deps'
+    digest = _dependency_digest()
+    try:
+        if stamp.read_text() == digest:
+            return
+    except OSError:
+        pass
+    cache.flush()
+    try:
+        stamp.write_text(digest)
+    except OSError:
+        pass                            # an unwritable cache: numba will not save either
+
+
+_drop_stale_cache()
 
 
 def run_compiled(scenario: Scenario, open_loop: bool = False,
