@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -104,6 +105,12 @@ def _pyplot():
     return plt
 
 
+def _label(value: Any) -> str:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return f'{value:g}'
+    return json.dumps(value) if not isinstance(value, str) else value
+
+
 def _grid_axis(spec: SweepSpec, i: int) -> tuple[str, list[Any]]:
     key, values = spec.grid[i]
     return key, list(values)
@@ -113,7 +120,10 @@ def plot_lines(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) -> li
     """Lines of the main metrics against the one grid key."""
     plt = _pyplot()
     key, values = _grid_axis(spec, 0)
-    x = np.array([float(row[key]) for row in rows])
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    # non-numeric values (initial_shape, a list of gains) are categories at 0, 1, 2, ...
+    x = np.array([float(row[key]) if numeric else float(values.index(row[key]))
+                  for row in rows])
     metrics = [m for m in MAIN_METRICS if any(row.get(m[0]) is not None for row in rows)]
     fig, axes = plt.subplots(len(metrics), 1, figsize=(6.4, 2.2 * len(metrics) + 0.6),
                              sharex=True, squeeze=False)
@@ -129,6 +139,8 @@ def plot_lines(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) -> li
         ax.set_ylabel(label, fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(key)
+    if not numeric:
+        axes[-1, 0].set_xticks(range(len(values)), [_label(v) for v in values])
     fig.suptitle(f'{Path(spec.source).name}: metrics against {key}'
                  + (' (red: diverged)' if diverged.any() else ''), fontsize=10)
     fig.tight_layout()
@@ -180,10 +192,8 @@ def plot_heatmaps(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) ->
                     text += '\n(44)-(53) hold'
                 ax.text(ix, iy, text, ha='center', va='center', fontsize=7,
                         color='white' if state == 'ok' else 'black')
-        ax.set_xticks(range(len(vx)), [f'{v:g}' if isinstance(v, (int, float)) else str(v)
-                                       for v in vx])
-        ax.set_yticks(range(len(vy)), [f'{v:g}' if isinstance(v, (int, float)) else str(v)
-                                       for v in vy])
+        ax.set_xticks(range(len(vx)), [_label(v) for v in vx])
+        ax.set_yticks(range(len(vy)), [_label(v) for v in vy])
         ax.set_xlabel(kx)
         ax.set_ylabel(ky)
         ax.set_title(f'{label}', fontsize=9)
@@ -203,8 +213,8 @@ def plot_heatmaps(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) ->
         fig, ax = plt.subplots(figsize=(1.1 * len(vx) + 3.6, 0.8 * len(vy) + 1.6))
         ax.imshow(codes, origin='lower', aspect='auto', vmin=-0.5, vmax=3.5,
                   cmap=ListedColormap([CASE_COLOURS[c] for c in CASES]))
-        ax.set_xticks(range(len(vx)), [f'{v:g}' for v in vx])
-        ax.set_yticks(range(len(vy)), [f'{v:g}' for v in vy])
+        ax.set_xticks(range(len(vx)), [_label(v) for v in vx])
+        ax.set_yticks(range(len(vy)), [_label(v) for v in vy])
         ax.set_xlabel(kx)
         ax.set_ylabel(ky)
         from matplotlib.patches import Patch
@@ -237,11 +247,9 @@ def plot_distributions(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Pat
         hist.hist(data, bins=min(30, max(5, y.size // 5)), color='#1f77b4')
         hist.set_xlabel(('log10 ' if use_log else '') + label, fontsize=8)
         hist.set_ylabel('runs', fontsize=8)
-        ordered = np.sort(y)
+        ordered = np.sort(data)
         ecdf.step(ordered, np.arange(1, ordered.size + 1) / max(ordered.size, 1), where='post')
-        if use_log:
-            ecdf.set_xscale('log')
-        ecdf.set_xlabel(label, fontsize=8)
+        ecdf.set_xlabel(('log10 ' if use_log else '') + label, fontsize=8)
         ecdf.set_ylabel('fraction of runs', fontsize=8)
         ecdf.grid(alpha=0.3)
     diverged = sum(row['status'] == 'diverged' for row in rows)
@@ -276,13 +284,19 @@ def plot_case_counts(rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
 def make_plots(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
     """The plots that fit the sweep's shape (see the module docstring)."""
     paths: list[Path] = []
+    plots = [lambda: plot_case_counts(rows, out)]
     if spec.kind == 'grid1':
-        paths += plot_lines(spec, rows, out)
+        plots.insert(0, lambda: plot_lines(spec, rows, out))
     elif spec.kind == 'grid2':
-        paths += plot_heatmaps(spec, rows, out)
+        plots.insert(0, lambda: plot_heatmaps(spec, rows, out))
     if spec.random:
-        paths += plot_distributions(spec, rows, out)
-    paths += plot_case_counts(rows, out)
+        plots.insert(-1, lambda: plot_distributions(spec, rows, out))
+    for plot in plots:
+        try:
+            paths += plot()
+        except Exception as error:  # noqa: BLE001 - a plot that cannot be drawn is skipped
+            print(f'timo sweep: a plot was skipped: {type(error).__name__}: {error}',
+                  file=sys.stderr)
     return paths
 
 

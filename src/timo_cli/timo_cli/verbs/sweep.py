@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 
@@ -34,6 +35,10 @@ def add_sweep_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_run)
 
 
+def _stop(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -56,6 +61,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f'timo sweep: {error}', file=sys.stderr)
         return 2
     out = Path(args.out)
+    # SIGTERM (a batch system's stop, kill) stops like Ctrl-C: rows done stay, workers end.
+    signal.signal(signal.SIGTERM, _stop)
     try:
         result = run_sweep(spec, out, scheduler=args.scheduler, workers=args.workers,
                            serial=args.serial, batch_size=args.batch_size, quiet=args.quiet)
@@ -65,13 +72,13 @@ def _run(args: argparse.Namespace) -> int:
               if args.scheduler else f'timo sweep: {error}', file=sys.stderr)
         return 2
     written = write_outputs(spec, result, out, plots=not args.no_plots)
-    done = len(result.rows)
-    total = done if not result.interrupted else f'{done} done so far'
     counts = {s: sum(r['status'] == s for r in result.rows)
               for s in ('ok', 'diverged', 'invalid', 'failed')}
-    print(f'timo sweep: {total} runs in {out} ({", ".join(f"{n} {s}" for s, n in counts.items())};'
-          f' ran {result.ran}, skipped {result.skipped}, {result.seconds:.1f} s on '
-          f'{result.where}); summary {written["summary"]}')
+    what = 'runs done so far' if result.interrupted else 'runs'
+    print(f'timo sweep: {len(result.rows)} {what} in {out} '
+          f'({", ".join(f"{n} {s}" for s, n in counts.items())}; ran {result.ran}, skipped '
+          f'{result.skipped}, {result.seconds:.1f} s on {result.where}); summary '
+          f'{written["summary"]}')
     if result.interrupted:
         print('timo sweep: stopped; run the same command again to resume', file=sys.stderr)
         return 130
