@@ -675,7 +675,12 @@ def _run_on_dask(todo: list[Point], spec: SweepSpec, args: tuple, scheduler: str
     try:
         n_workers = len(client.scheduler_info(n_workers=-1)['workers']) or workers
         result.workers = n_workers
-        result.warm_seconds = {str(k): float(v) for k, v in client.run(warm_worker).items()}
+        try:
+            result.warm_seconds = {str(k): float(v)
+                                   for k, v in client.run(warm_worker).items()}
+        except Exception as error:  # noqa: BLE001 - each batch warms again and reports
+            print(f'timo sweep: warming the workers failed ({type(error).__name__}: {error}); '
+                  'their batches will say why', file=sys.stderr)
         batches = make_batches(todo, n_workers, spec, batch_size)
         result.batches = len(batches)
         for batch in batches:

@@ -68,7 +68,7 @@ def _run(args: argparse.Namespace) -> int:
                            serial=args.serial, batch_size=args.batch_size, quiet=args.quiet)
     except OSError as error:
         # e.g. a scheduler address nobody listens on
-        print(f'timo sweep: cannot reach the Dask scheduler {args.scheduler}: {error}'
+        print(f'timo sweep: Dask scheduler {args.scheduler}: {error}'
               if args.scheduler else f'timo sweep: {error}', file=sys.stderr)
         return 2
     written = write_outputs(spec, result, out, plots=not args.no_plots)
