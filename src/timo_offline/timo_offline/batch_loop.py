@@ -184,6 +184,9 @@ def run_compiled(scenario: Scenario, open_loop: bool = False,
                  divergence_bound: float = DIVERGENCE_BOUND) -> dict[str, NDArray]:
     """Run ``scenario`` through the compiled loop; the record of ``run_scenario``.
 
+    Memory beyond the record: the disturbance of every plant step, 24 bytes a step (0.9 MB for
+    the paper's 38000 steps).
+
     :raises Diverged: as ``run_scenario`` does, at the same row with the same reason.
     """
     plant = Plant(scenario.plant, initial=scenario.initial_state(),
@@ -196,6 +199,7 @@ def run_compiled(scenario: Scenario, open_loop: bool = False,
     # The times Plant.advance samples: (step_index + arange(n + 1)) * dt, i.e. k Δt.
     times = np.arange((count - 1) * steps + 1) * p.time_step
     dist = np.ascontiguousarray(plant.disturbance(times), dtype=np.float64)
+    # the Plant's own constants (what Plant._kernel passes), so the kernel sees the same bits
     dz = plant._dz
     beam_m = np.full(plant.z.size, p.mass_per_length * dz)
     beam_m[0] = beam_m[-1] = 0.5 * p.mass_per_length * dz

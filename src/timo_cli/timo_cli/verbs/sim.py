@@ -23,7 +23,7 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--loop', choices=('compiled', 'python'), default='compiled',
                         help='compiled (default): the numba batch loop, the same arrays bit '
                         'for bit in ~1/30 of the time; python: the reference loop the ROS graph '
-                        'is tested against (shows progress)')
+                        'is tested against')
     parser.add_argument('--out', metavar='FILE.npz', help='where to write the run')
     parser.add_argument('--quiet', action='store_true', help='no progress line')
     parser.add_argument('--list-arrays', action='store_true',
@@ -54,12 +54,14 @@ def _run(args: argparse.Namespace) -> int:
         print(f'timo sim: {error}', file=sys.stderr)
         return 2
     label = 'open loop' if args.open_loop else 'closed loop'
+    progress = None if args.quiet else ProgressLine(f'timo sim ({label})')
     try:
         if args.loop == 'compiled':
             from timo_offline.batch_loop import run_compiled
             record = run_compiled(scenario, open_loop=args.open_loop)
+            if progress is not None:        # done in a blink: one line, as the Python loop's last
+                progress(scenario.periods, scenario.periods)
         else:
-            progress = None if args.quiet else ProgressLine(f'timo sim ({label})')
             record = run_scenario(scenario, open_loop=args.open_loop, progress=progress)
     except Diverged as diverged:
         path = save_run(args.out, diverged.record)
