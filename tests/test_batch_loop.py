@@ -223,3 +223,11 @@ def test_paper_disturbance_sampled_alone_or_in_an_array_is_the_same() -> None:
     whole = paper_disturbance(t)
     pieces = np.concatenate([paper_disturbance(t[i:i + 2])[:1] for i in range(0, 38000, 97)])
     assert np.array_equal(whole[0:38000:97], pieces)
+
+
+@pytest.mark.parametrize('value', ['-1.0', '.nan', 'true'])
+def test_bad_disturbance_scale_is_named(value: str) -> None:
+    """disturbance_scale must be a finite float >= 0: the error names it and the range."""
+    with pytest.raises(ValueError, match=r'disturbance_scale = .* is out of range: must be a '
+                                         r'finite float >= 0'):
+        load_scenario(overrides=(f'timo_plant.disturbance_scale={value}',))
