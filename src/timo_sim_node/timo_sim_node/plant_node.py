@@ -232,7 +232,7 @@ class PlantNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.plant = Plant(self.params, self.run.initial_state(self.params),
-                           self.run.disturbance)
+                           self.run.disturbance_function())
         # Load the compiled kernel before t = 0: otherwise the first period pays for it.
         self.plant.warm_up()
         #: Exit status for runtime.run_nodes: 3 gave up on a silent controller, 4 diverged.
@@ -554,7 +554,7 @@ class PlantNode(Node):
         try:
             self.params, self.run, self.settings = build_configuration(self._pending_values)
             plant = Plant(self.params, self.run.initial_state(self.params),
-                          self.run.disturbance)
+                          self.run.disturbance_function())
         except Exception as error:  # noqa: BLE001 - validated on set; kept for safety
             response.success, response.message = False, str(error)
             return response
