@@ -334,7 +334,7 @@ def test_in_process_handoff_feeds_the_bridge_without_a_dds_reader(domain) -> Non
             stamp = k * PERIOD_NS
             sent[stamp] = serialize_message(_state(stamp))
             state.publish_bytes(sent[stamp])
-            clock.publish(_clock(stamp))
+            clock.publish_bytes(convert.clock_to_cdr(stamp))
         got = client.messages[subs['/boundary_state']]
         assert client.wait(lambda: len(got) == 101 and client.times
                            and client.times[-1] == 1_000_000_000, 10.0), len(got)

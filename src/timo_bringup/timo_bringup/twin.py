@@ -222,8 +222,8 @@ class LoopMonitor:
         self._convert = convert
         self._measurements: dict[int, list[float]] = {}
         self._commands: dict[int, list[float]] = {}
-        self.duplicates = 0
-        self.malformed = 0
+        self._duplicates = 0
+        self._malformed = 0
         self.plant_diagnostics: dict[str, str] = {}
         self._raw = {topics.BOUNDARY_STATE: collections.deque(),
                      topics.COMMAND: collections.deque()}
@@ -268,12 +268,23 @@ class LoopMonitor:
                 try:
                     values, stamp = decode(items.popleft())
                 except convert.MalformedMessage:
-                    self.malformed += 1
+                    self._malformed += 1
                     continue
                 if stamp in into:
-                    self.duplicates += 1
+                    self._duplicates += 1
                 else:
                     into[stamp] = values
+
+    @property
+    def duplicates(self) -> int:
+        """Messages whose stamp was already seen (re-sends, a reset plant's repeats)."""
+        self._decode()
+        return self._duplicates
+
+    @property
+    def malformed(self) -> int:
+        self._decode()
+        return self._malformed
 
     @property
     def measurements(self) -> dict[int, list[float]]:

@@ -53,8 +53,12 @@ Idempotence and order (a lock-step plant re-sends a measurement whose answer did
 
 One plant, one controller: a second publisher on ``boundary_state`` or ``command`` (a second
 twin in the same namespace, ``timo play`` into a live twin) would mix two loops.  The node
-checks the graph every 20 ms: with more than one publisher on either topic it stops answering,
-logs an error naming the publishing nodes and exits with status 5 (:data:`CONFLICT_EXIT_CODE`).
+checks the graph every 20 ms; when a topic has more than one publisher *and* stray
+measurements keep coming (:data:`CONFLICT_EVIDENCE` refused since the second publisher
+appeared), it stops answering, logs an error naming the publishing nodes and exits with
+status 5 (:data:`CONFLICT_EXIT_CODE`).  A silent second endpoint (what a killed process
+leaves in the graph until its lease runs out) is not a conflict, so a restarted controller
+or plant resumes the loop.
 
 A command that comes out non-finite (the estimates overflowed) is not published: the error
 says the closed loop diverged and the node exits with status 4.
@@ -94,6 +98,8 @@ from timo_msgs_py import convert, intra, runtime, topics
 DIVERGED_EXIT_CODE = 4
 #: Exit status when a second plant or controller publishes on the loop's topics.
 CONFLICT_EXIT_CODE = 5
+#: Stray messages, after a second publisher appeared, that make it a conflict.
+CONFLICT_EVIDENCE = 5
 
 #: Strictly positive parameters: the ROS range is inclusive, so it starts at 0 and the on-set
 #: callback refuses 0 itself (ControllerGains validation).
@@ -226,6 +232,7 @@ class ControllerNode(Node):
         #: Exit status for runtime.run_nodes (4 diverged, 5 a second plant or controller).
         self.exit_code = 0
         self._stopped = False
+        self._conflict_mark: int | None = None
         # The last answer's bytes: what a re-send gets again.
         self._command_cdr = b''
         self._state_cdr = b''
@@ -329,19 +336,28 @@ class ControllerNode(Node):
             'to their initial values')
 
     def _check_graph(self) -> None:
-        """A second plant or controller on the loop's topics ends this node (status 5)."""
+        """A second plant or controller on the loop's topics, seen in the graph and in stray
+        messages (module docstring), ends this node (status 5)."""
         if self._stopped:
             return
         for topic in (topics.BOUNDARY_STATE, topics.COMMAND):
             name = self.resolve_topic_name(topic)
             if self.count_publishers(name) > 1:
-                nodes = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
-                               for i in self.get_publishers_info_by_topic(name))
-                self._stop(CONFLICT_EXIT_CODE,
-                           f'{len(nodes)} publishers on {name} ({", ".join(nodes)}): a second '
-                           'plant or controller (another twin in this namespace, or a bag '
-                           'played into it) would mix two loops; stopping')
-                return
+                break
+        else:
+            self._conflict_mark = None
+            return
+        if self._conflict_mark is None:
+            self._conflict_mark = self._out_of_order
+            return
+        if self._out_of_order - self._conflict_mark >= CONFLICT_EVIDENCE:
+            nodes = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
+                           for i in self.get_publishers_info_by_topic(name))
+            self._stop(CONFLICT_EXIT_CODE,
+                       f'{len(nodes)} publishers on {name} ({", ".join(nodes)}) and '
+                       f'{self._out_of_order - self._conflict_mark} stray measurements: a '
+                       'second plant or controller (another twin in this namespace, or a bag '
+                       'played into it) would mix two loops; stopping')
 
     def _stop(self, code: int, reason: str) -> None:
         self._stopped = True

@@ -36,9 +36,14 @@ published and answered); ``duration`` 0 runs until the node is stopped.  The nod
 serving until it is stopped, and ``reset`` starts the run again.
 
 One plant, one controller: a second publisher on ``boundary_state`` or ``command`` (a second
-twin started in the same namespace, a bag played into the twin) would mix two loops; the
-node checks the graph every 20 ms, refuses to start or stops with an error naming the
-publishing nodes, and exits with status 5.
+twin started in the same namespace, a bag played into the twin) would mix two loops.  The
+node checks the graph every 20 ms; when a topic has more than one publisher *and* stray
+commands keep coming (commands for stamps it is not waiting for, or a second answer to the
+same measurement beyond the answers to its re-sends: :data:`CONFLICT_EVIDENCE` since the
+second publisher appeared), it stops with an error naming the publishing nodes and exits with
+status 5.  A silent second endpoint
+(a killed controller's, until its lease runs out) is not a conflict: a restarted controller
+resumes the loop.
 
 Divergence: the run ends when a boundary measurement stops being finite or the sum of the
 magnitudes of its ten values exceeds ``divergence_bound`` (SI units; default 1e6): the node
@@ -87,6 +92,8 @@ GIVE_UP_EXIT_CODE = 3
 DIVERGED_EXIT_CODE = 4
 #: Exit status when a second plant or controller publishes on the loop's topics.
 CONFLICT_EXIT_CODE = 5
+#: Stray commands, after a second publisher appeared, that make it a conflict.
+CONFLICT_EVIDENCE = 5
 #: Largest grid the node accepts: every check before a reset is O(N), a reset builds O(N)
 #: arrays, and the profiles carry N + 1 entries every profile_decimation periods.
 MAX_SEGMENTS = 10_000
@@ -245,7 +252,11 @@ class PlantNode(Node):
         self._finished = False
         self._paused = False
         self._counts = dict(answered=0, refused_commands=0, late_commands=0, stale_commands=0,
-                            resends=0, fallback_periods=0, controller_silences=0)
+                            duplicate_commands=0, stray_commands=0, resends=0,
+                            fallback_periods=0, controller_silences=0)
+        self._conflict_mark: int | None = None
+        #: stamp → answers still expected to re-sends of it (lock-step)
+        self._resent: dict[int, int] = {}
         self._last_command_wall = time.monotonic()
         self._silent_reported = False
         self._fallback_warned = False
@@ -427,11 +438,22 @@ class PlantNode(Node):
             self._silent_reported = False
             self.get_logger().info('controller answering again: loop resumed')
         if self.settings.mode == 'realtime':
+            latest = self._latest_command
+            if latest is not None and latest[1] == stamp:
+                self._counts['duplicate_commands'] += 1      # no re-sends in real time
+                self._counts['stray_commands'] += 1
             self._latest_command = (command, stamp)
             return
         if stamp != self._pending_stamp or self._finished or not self._started:
             if stamp != self._pending_stamp:
                 self._counts['late_commands'] += 1
+                # an answer to a re-send of a measurement already integrated is expected;
+                # any other is stray (a second controller's)
+                left = self._resent.get(stamp, 0)
+                if left:
+                    self._resent[stamp] = left - 1
+                else:
+                    self._counts['stray_commands'] += 1
             return
         self._counts['answered'] += 1
         if self._paused:
@@ -453,15 +475,26 @@ class PlantNode(Node):
                 self._pub_rotation, self._pub_energy, self._pub_marker)
 
     def _second_publisher(self) -> str | None:
-        """The error text if another node publishes on boundary_state or command."""
+        """The error text if another node publishes on boundary_state or command and stray
+        commands show it is live (module docstring), else None."""
         for topic in (self._pub_state.topic, self._sub_command.topic_name):
             if self.count_publishers(topic) > 1:
-                nodes = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
-                               for i in self.get_publishers_info_by_topic(topic))
-                return (f'{len(nodes)} publishers on {topic} ({", ".join(nodes)}): a second '
-                        'plant or controller (another twin in this namespace, or a bag played '
-                        'into it) would mix two loops; stopping')
-        return None
+                break
+        else:
+            self._conflict_mark = None
+            return None
+        stray = self._counts['stray_commands']
+        if self._conflict_mark is None:
+            self._conflict_mark = stray
+            return None
+        if stray - self._conflict_mark < CONFLICT_EVIDENCE:
+            return None
+        nodes = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
+                       for i in self.get_publishers_info_by_topic(topic))
+        return (f'{len(nodes)} publishers on {topic} ({", ".join(nodes)}) and '
+                f'{stray - self._conflict_mark} stray commands: a second plant or controller '
+                '(another twin in this namespace, or a bag played into it) would mix two '
+                'loops; stopping')
 
     def _watchdog(self) -> None:
         """Every 20 ms: refuse a second plant or controller; start the run once a controller
@@ -491,6 +524,9 @@ class PlantNode(Node):
         if silent > self.settings.resend_interval and self._controller_present():
             # re-send (same stamp): the controller answers a re-send with its cached command
             self._counts['resends'] += 1
+            self._resent[self._pending_stamp] = self._resent.get(self._pending_stamp, 0) + 1
+            if len(self._resent) > 64:                     # only the recent ones matter
+                self._resent.pop(next(iter(self._resent)))
             self._pub_state.publish_bytes(self._last_state_cdr)
         if silent > self.settings.controller_timeout and not self._silent_reported:
             self._silent_reported = True
