@@ -188,14 +188,14 @@ def test_bad_gains_diverge_with_a_reason_not_an_overflow() -> None:
 
 @pytest.mark.parametrize('loop', ['compiled', 'python'])
 def test_timo_sim_reports_divergence_in_one_line(tmp_path, loop: str) -> None:
-    """timo sim on a diverging scenario: exit status 3, one line naming the time and the
-    parameter, no traceback; the rows up to the divergence are written."""
+    """timo sim on a diverging scenario: exit status 4 (as the nodes), one line naming the time
+    and the parameter, no traceback; the rows up to the divergence are written."""
     out = tmp_path / 'run.npz'
     done = subprocess.run(
         [sys.executable, '-m', 'timo_cli.cli', 'sim', '--loop', loop, '--quiet',
          '--set', 'timo_plant.tip_mass=0.0', '--out', str(out)],
         capture_output=True, text=True, timeout=120)
-    assert done.returncode == 3
+    assert done.returncode == 4
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and 'Traceback' not in done.stderr
     assert lines[0].startswith('timo sim: diverged at t = ') and 'tip_mass=0.0' in lines[0]

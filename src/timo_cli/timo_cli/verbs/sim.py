@@ -12,7 +12,8 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> None:
         description='Couple the plant core and the controller core with sampled control and '
         'write the run to a .npz (array names: timo_offline.closed_loop.ARRAY_DOCS, or '
         '--list-arrays). A run whose state leaves |x| <= 1e6 (DIVERGENCE_BOUND) stops with '
-        'exit status 3 and one line saying when and why; the rows up to it are written.')
+        'exit status 4 (as the nodes) and one line saying when and why; the rows up to it '
+        'are written.')
     parser.add_argument('--scenario', metavar='FILE',
                         help='scenario YAML (params-file layout); default: the paper scenario')
     parser.add_argument('--set', dest='overrides', action='append', default=[],
@@ -67,7 +68,7 @@ def _run(args: argparse.Namespace) -> int:
         path = save_run(args.out, diverged.record)
         print(f'timo sim: {diverged.reason} (the rows up to it are in {path})',
               file=sys.stderr)
-        return 3
+        return 4
     path = save_run(args.out, record)
     t, w = record['t'], record['w_tip']
     window = t >= 0.5 * t[-1]
