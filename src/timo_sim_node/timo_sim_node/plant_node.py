@@ -45,8 +45,9 @@ status 5.  A silent second endpoint
 (a killed controller's, until its lease runs out) is not a conflict: a restarted controller
 resumes the loop.
 
-Divergence: the run ends when a boundary measurement stops being finite or the sum of the
-magnitudes of its ten values exceeds ``divergence_bound`` (SI units; default 1e6): the node
+Divergence: the run ends when a value of the boundary measurement stops being finite or
+exceeds ``divergence_bound`` in magnitude (SI units; default 1e6, the bound of the offline
+loops, :data:`timo_offline.closed_loop.DIVERGENCE_BOUND`): the node
 logs that the closed loop diverged, when and with which plant parameters, reports it in
 ``diagnostics`` (ERROR) and exits with status 4 (:data:`DIVERGED_EXIT_CODE`); what it
 published before stays published (and recorded).
@@ -147,8 +148,8 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     'give_up_timeout': (0.0, 'lockstep: wall s of silence after which the node exits with '
                         'status 3 (0: wait for ever)', _float_range(0.0, 1e7)),
     'frame_id': ('hub', 'frame of the link marker (the hub, rotating with θ = 0 along x)', None),
-    'divergence_bound': (1e6, 'the run ends as diverged when the sum of the magnitudes of the '
-                         'boundary measurement exceeds this (SI units) or is not finite',
+    'divergence_bound': (1e6, 'the run ends as diverged when a value of the boundary '
+                         'measurement exceeds this in magnitude (SI units) or is not finite',
                          _float_range(1.0, 1e300)),
     'start_subscribers': (1, 'matched boundary_state subscribers (the controller, plus '
                           'recorders or monitors) to wait for before t = 0',
@@ -342,7 +343,7 @@ class PlantNode(Node):
         plant = self.plant
         stamp = self._stamp()
         measurement = plant.measurement().tolist()
-        magnitude = sum(map(abs, measurement))
+        magnitude = max(map(abs, measurement))
         if not magnitude <= self.settings.divergence_bound:       # NaN compares false
             self._diverge(magnitude)
             return
