@@ -33,6 +33,12 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
+#: The interpreter's switch interval in a real-time container, s (Python's default is 5 ms).
+REALTIME_SWITCH_INTERVAL_S = 1e-4
+#: The recorder in a real-time container encodes at most 64 messages (~70 µs) every 2 ms, so
+#: that its timer never holds a due period long (the loop produces ~10 messages a period).
+REALTIME_WRITER_PERIOD_S = 0.002
+REALTIME_WRITER_SLICE = 64
 #: The roles the container can compose, in the order they are built.
 ROLES = ('controller', 'plant', 'recorder', 'live')
 DEFAULT_ROLES = ('plant', 'controller')
@@ -68,9 +74,15 @@ def build_nodes(roles: Sequence[str], recorder_overrides=None) -> list:
         nodes.append(PlantNode())
     loop_roles = [r for r in roles if r in ('plant', 'controller')]
     if 'recorder' in roles:
+        from rclpy.parameter import Parameter
+
         from timo_recorder.record_node import RecorderNode
-        nodes.append(RecorderNode(in_process_roles=loop_roles,
-                                  parameter_overrides=recorder_overrides))
+        overrides = list(recorder_overrides or [])
+        if _realtime(nodes):
+            # small, frequent batches: encoding must not hold a due period long
+            overrides += [Parameter('writer_period', value=REALTIME_WRITER_PERIOD_S),
+                          Parameter('writer_slice', value=REALTIME_WRITER_SLICE)]
+        nodes.append(RecorderNode(in_process_roles=loop_roles, parameter_overrides=overrides))
     if 'live' in roles:
         from timo_live.bridge import LiveBridge
         bridge = LiveBridge(in_process_roles=loop_roles)
@@ -79,6 +91,11 @@ def build_nodes(roles: Sequence[str], recorder_overrides=None) -> list:
         print(bridge.address_text(), flush=True)
         nodes.append(bridge.node)
     return nodes
+
+
+def _realtime(nodes: list) -> bool:
+    """A composed plant runs in real time."""
+    return any(getattr(getattr(n, 'settings', None), 'mode', '') == 'realtime' for n in nodes)
 
 
 def run(roles: Sequence[str], args: list[str] | None = None, until=None,
@@ -108,6 +125,11 @@ def run(roles: Sequence[str], args: list[str] | None = None, until=None,
             return code
         logger.info(f'composed {", ".join(n.get_fully_qualified_name() for n in nodes)} in '
                     'one process')
+        if _realtime(nodes):
+            # Another thread of the process (the recorder's writer, the live server's) holds
+            # the GIL until it blocks or the switch interval (5 ms by default) forces it to
+            # let go: a real-time period must not wait that long.
+            sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
         executor = runtime.make_executor()
         for node in nodes:
             executor.add_node(node)

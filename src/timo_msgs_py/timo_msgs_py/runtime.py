@@ -14,7 +14,8 @@ their threads changes the loop's rate by ±20 % from one start to the next on tw
 included) to the CPUs of a list in ``taskset -c`` form ('1', '0,2', '0-3').
 
 Every twin process starts ROS through :func:`init`: the Fast DDS shared-memory sizing of
-:mod:`timo_msgs_py.fastdds` first (how long a reader may stall without losses), a timer slack
+:mod:`timo_msgs_py.fastdds` first (how long a reader may stall without losses), one BLAS
+thread (:func:`single_threaded_blas`), a timer slack
 of 1 ns (Linux: a thread's short sleeps and waits otherwise overshoot by the default 50 µs
 slack; measured here, an idle ``spin_once(0)`` costs 90 µs with it and 35 µs without), then
 ``rclpy.init`` without rclpy's signal handlers: :func:`spin` ends on SIGINT or SIGTERM by
@@ -162,6 +163,20 @@ def set_timer_slack(nanoseconds: int = 1) -> bool:
         return False
 
 
+def single_threaded_blas() -> None:
+    """One BLAS thread in a twin process: the nodes' BLAS calls are on vectors of ~20 entries,
+    and OpenBLAS's idle worker threads spin after each call on the CPU the loop's other
+    threads need (``blas_thread_server`` in the profile of a composed run).  For libraries
+    loaded now (threadpoolctl) and later (the environment variables they read at load)."""
+    for name in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+        os.environ.setdefault(name, '1')
+    try:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(1)
+    except Exception:  # noqa: BLE001 - optional: without threadpoolctl the env vars still act
+        pass
+
+
 def _on_signal(signum, frame) -> None:
     global signals_received
     signals_received += 1
@@ -195,6 +210,7 @@ def init(args: list[str] | None = None, signals: str = 'rclpy', **kwargs) -> str
         raise ValueError(f"signals = {signals!r} is not known: 'flag' or 'rclpy'")
     middleware_setup = fastdds.configure()
     set_timer_slack()
+    single_threaded_blas()
     _signal_mode = signals
     if signals == 'flag':
         kwargs.setdefault('signal_handler_options', SignalHandlerOptions.NO)
@@ -221,7 +237,8 @@ def make_executor(kind: str | None = None, context=None) -> Executor:
 
 @runtime_checkable
 class Paced(Protocol):
-    """A node with periods of its own on the wall clock (the real-time plant)."""
+    """A node with periods of its own on the wall clock (the real-time plant).  An attribute
+    ``busy_wait = True`` makes :func:`spin` poll for its periods instead of sleeping."""
 
     def next_deadline(self) -> float | None:
         """Monotonic time (s) of the next period, or None while there is none."""
@@ -232,6 +249,9 @@ class Paced(Protocol):
 
 #: Longest wait of :func:`spin` between two looks at the stop flag and the deadlines, s.
 MAX_WAIT_S = 0.1
+#: A paced node with ``busy_wait`` is polled (``spin_once(0)``) when its next period is this
+#: close, s, instead of the executor sleeping until it.
+BUSY_WAIT_WINDOW_S = 0.01
 
 
 def spin(nodes: Node | Iterable[Node], kind: str | None = None,
@@ -252,11 +272,13 @@ def spin(nodes: Node | Iterable[Node], kind: str | None = None,
         for node in nodes:
             executor.add_node(node)
     paced = [node for node in nodes if isinstance(node, Paced)]
+    busy = [node for node in paced if getattr(node, 'busy_wait', False)]
     context = nodes[0].context if nodes else rclpy.get_default_context()
     monotonic = time.monotonic
     try:
         while context.ok() and not stop_requested.is_set() and not (until and until()):
             wait = MAX_WAIT_S
+            polling = False
             for node in paced:
                 deadline = node.next_deadline()
                 if deadline is None:
@@ -267,7 +289,8 @@ def spin(nodes: Node | Iterable[Node], kind: str | None = None,
                     wait = 0.0
                 else:
                     wait = min(wait, deadline - now)
-            executor.spin_once(timeout_sec=wait)
+                    polling = polling or (node in busy and deadline - now < BUSY_WAIT_WINDOW_S)
+            executor.spin_once(timeout_sec=0.0 if polling else wait)
     finally:
         if own:
             executor.shutdown()

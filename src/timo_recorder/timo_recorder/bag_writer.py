@@ -351,6 +351,98 @@ def bag_paths(bag: str | Path) -> tuple[Path, Path]:
     return directory, directory / f'{directory.name}_0.mcap'
 
 
+class BackgroundFile:
+    """A file-like object for foxglove-sdk's writer whose bytes reach the disk in a thread of
+    its own: ``write`` only queues them, so a slow or stalled disk never blocks the caller.
+
+    The queue is bounded by the caller: :attr:`pending_bytes` says how much is not on disk
+    yet (the recorder stops encoding above its limit and lets its message caches fill, where
+    losses are counted per topic).  A write error (a full disk) is kept in :attr:`error`;
+    what was written before stays in the file.  ``write`` runs in the encoding thread and
+    ``_drain`` in the I/O thread: each counts only its own bytes.
+    """
+
+    def __init__(self, path: Path, overwrite: bool = False) -> None:
+        import collections
+        import threading
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+        self._fd = os.open(path, flags, 0o644)
+        self._queue: collections.deque = collections.deque()
+        self._queued = 0                 # bytes queued (encoding thread)
+        self._written = 0                # bytes on disk (I/O thread)
+        self._position = 0
+        self.error: OSError | None = None
+        self._wake = threading.Event()
+        self._closing = False
+        self._thread = threading.Thread(target=self._drain, name='timo_bag_io', daemon=True)
+        self._thread.start()
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes handed over and not yet written."""
+        return self._queued - self._written
+
+    def write(self, data) -> int:
+        size = len(data)
+        self._queue.append(bytes(data))
+        self._queued += size
+        self._position += size
+        self._wake.set()
+        return size
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        # foxglove-sdk with disable_seeking asks only where it is, or to stay there
+        if (whence == os.SEEK_CUR and offset == 0) or (
+                whence == os.SEEK_SET and offset == self._position):
+            return self._position
+        raise OSError(f'BackgroundFile cannot seek to {offset} ({whence})')
+
+    def tell(self) -> int:
+        return self._position
+
+    def flush(self) -> None:
+        pass
+
+    def _drain(self) -> None:
+        while True:
+            self._wake.wait(0.1)
+            self._wake.clear()
+            while self._queue:
+                data = self._queue.popleft()
+                if self.error is None:
+                    try:
+                        self._write_all(data)
+                    except OSError as error:
+                        self.error = error
+                self._written += len(data)
+            if self._closing and not self._queue:
+                return
+
+    def _write_all(self, data: bytes) -> None:
+        """Put ``data`` on the disk (the I/O thread; ``os.write`` lets go of the GIL)."""
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view):]
+
+    def close(self) -> None:
+        """Write what is queued, fsync, close; raise the write error if there was one."""
+        if self._fd < 0:
+            return
+        self._closing = True
+        self._wake.set()
+        self._thread.join()
+        try:
+            if self.error is None:
+                os.fsync(self._fd)
+        except OSError as error:
+            self.error = error
+        finally:
+            os.close(self._fd)
+            self._fd = -1
+        if self.error is not None:
+            raise self.error
+
+
 class BagWriter:
     """Write one bag directory: ``<dir>/<dir-name>_0.mcap`` and ``<dir>/metadata.yaml``.
 
@@ -371,12 +463,15 @@ class BagWriter:
         and by :meth:`tick`), so a killed recorder loses at most that much.
     :param compression: ``'zstd'`` or ``'none'``.
     :param custom_data: strings for ``metadata.yaml``'s ``custom_data``.
+    :param background_io: the file's bytes go to the disk in a thread of its own
+        (:class:`BackgroundFile`, :attr:`pending_bytes`), so a slow disk never blocks
+        :meth:`write`; encoding (chunks, indexes, compression) stays in the caller's thread.
     """
 
     def __init__(self, bag: str | Path, chunk_size: int = 1 << 18, chunk_interval: float = 1.0,
                  compression: str = 'zstd', custom_data: Mapping[str, str] | None = None,
                  msg_locator: Callable[[str, str], Path] | None = None,
-                 overwrite: bool = False) -> None:
+                 overwrite: bool = False, background_io: bool = False) -> None:
         import foxglove
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
@@ -391,11 +486,14 @@ class BagWriter:
         self._context = foxglove.Context()
         # compression_threads=0: zstd in the writing thread; with worker threads a chunk's
         # close waited up to 2.7 ms here, in the thread itself at most ~0.1 ms for 256 KiB.
+        self._file = BackgroundFile(self.path, overwrite) if background_io else None
         self._writer = foxglove.open_mcap(
-            str(self.path), allow_overwrite=overwrite, context=self._context,
+            self._file if background_io else str(self.path), allow_overwrite=overwrite,
+            context=self._context,
             writer_options=MCAPWriteOptions(
                 compression=MCAPCompression.Zstd if compression == 'zstd' else None,
-                profile='ros2', chunk_size=chunk_size, compression_threads=0))
+                profile='ros2', chunk_size=chunk_size, compression_threads=0,
+                disable_seeking=background_io))
         self._chunk_interval = chunk_interval
         self._chunk_opened = time.monotonic()
         self._schemas: dict[str, Any] = {}
@@ -479,6 +577,16 @@ class BagWriter:
             if self.end_ns is None or last_ns > self.end_ns:
                 self.end_ns = last_ns
 
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes written and not on the disk yet (background I/O; else 0)."""
+        return self._file.pending_bytes if self._file is not None else 0
+
+    @property
+    def io_error(self) -> OSError | None:
+        """The background I/O's write error (a full disk), if any."""
+        return self._file.error if self._file is not None else None
+
     def tick(self) -> None:
         """Close the open chunk if it has been open for ``chunk_interval`` (call it often)."""
         if self._chunk_interval and time.monotonic() - self._chunk_opened > self._chunk_interval:
@@ -504,6 +612,18 @@ class BagWriter:
         self.closed = True
         self._writer.write_metadata('rosbag2', {'ROS_DISTRO': ROS_DISTRO})
         self._writer.close()
+        if self._file is not None:
+            self._file.close()                # raises the write error, if one happened
+        self.metadata = write_metadata(self.directory, self.path, [
+            (c.topic, c.type_name, c.qos_profiles, c.type_hash, c.count)
+            for c in self._channels], self.start_ns, self.end_ns, self.custom_data)
+        return self.metadata
+
+    def write_metadata_only(self) -> dict:
+        """metadata.yaml for what was written, when the MCAP file could not be finished (a
+        full disk): the file then needs ``timo bag repair``; returns the document."""
+        self.custom_data['timo_recorder.incomplete'] = 'the MCAP file was not finished: run ' \
+            'timo bag repair'
         self.metadata = write_metadata(self.directory, self.path, [
             (c.topic, c.type_name, c.qos_profiles, c.type_hash, c.count)
             for c in self._channels], self.start_ns, self.end_ns, self.custom_data)

@@ -15,11 +15,14 @@ Python is busy), or, in the one-process twin, through the intra-process hand-off
 (``in_process_roles``): the same bytes, without a DDS delivery (which costs the publishing
 loop about 8 µs a message, a third of the composed loop's rate for five messages a period).
 
-Cache and writer thread.  Every message goes into a bounded cache (``cache_depth`` messages
-per topic, the counterpart of ``ros2 bag record --max-cache-size``) and a thread of its own
-writes the cache to the bag, so a slow disk never stalls the callbacks or, in the container,
-the loop.  A full cache drops its oldest messages, counted per topic, as rosbag2 counts
-what its full cache lost.
+Cache, encoding and the disk.  Every message goes into a bounded cache (``cache_depth``
+messages per topic, the counterpart of ``ros2 bag record --max-cache-size``).  A timer of the
+node (``writer_period``) encodes the caches into MCAP chunks (foxglove-sdk's writer, ~1 µs a
+message, in the executor's thread: no second Python thread trades the GIL with the loop), and
+the file's bytes go to the disk in a thread of its own (:class:`~.bag_writer.BackgroundFile`),
+so a slow disk never stalls the callbacks or, in the container, the loop: while more than
+``max_pending_bytes`` wait for the disk, encoding pauses and the caches fill.  A full cache
+drops its oldest messages, counted per topic, as rosbag2 counts what its full cache lost.
 
 Time stamps: ``log_time`` = the message's simulation-time stamp (``header.stamp``, or
 ``clock`` for rosgraph_msgs/Clock), so a bag's start is t = 0 of the run and its duration the
@@ -57,7 +60,6 @@ import collections
 import importlib
 import json
 import sys
-import threading
 import time
 
 from rclpy.node import Node
@@ -72,8 +74,16 @@ READER_DEPTH = 100_000
 CACHE_DEPTH = 100_000
 #: Topics stamped by the publishing node's clock rather than the simulation's: no gap count.
 WALL_STAMPED_TOPICS = ('diagnostics',)
-#: How often the writer thread looks at the cache when it is empty, s.
-WRITER_POLL_S = 0.005
+#: How often the recorder writes its caches into the bag, s (parameter ``writer_period``): a
+#: timer of the node, so encoding runs in the executor's thread between callbacks (a writer
+#: thread of its own traded the GIL with the composed loop's thread: +60 µs a period where
+#: the encoding itself costs ~6 µs).
+WRITER_PERIOD_S = 0.02
+#: Messages written per timer call (parameter ``writer_slice``; 0: all that are cached).
+WRITER_SLICE = 0
+#: Bytes of encoded chunks not yet on the disk above which encoding pauses (the caches then
+#: fill, and what they drop is counted): a stalled disk costs memory up to this, no time.
+MAX_PENDING_BYTES = 64 * 1024 * 1024
 
 
 def _message_class(type_name: str):
@@ -125,6 +135,11 @@ class RecorderNode(Node):
         chunk_interval = float(self.declare_parameter('chunk_interval', 1.0).value)
         compression = str(self.declare_parameter('compression', 'zstd').value)
         cache_depth = int(self.declare_parameter('cache_depth', CACHE_DEPTH).value)
+        self.writer_period = float(self.declare_parameter('writer_period', WRITER_PERIOD_S).value)
+        self.writer_slice = int(self.declare_parameter('writer_slice', WRITER_SLICE).value)
+        if not 0.0 < self.writer_period <= 1.0 or self.writer_slice < 0:
+            raise ValueError(f'writer_period = {self.writer_period} s and writer_slice = '
+                             f'{self.writer_slice} are out of range: (0, 1] s and >= 0')
         self.drain_idle = float(self.declare_parameter('drain_idle', 0.3).value)
         self.drain_timeout = float(self.declare_parameter('drain_timeout', 5.0).value)
         depth = int(self.declare_parameter('depth', READER_DEPTH).value)
@@ -144,8 +159,10 @@ class RecorderNode(Node):
         watch_lost = bool(self.declare_parameter(
             'message_lost_events', os.environ.get('TIMO_EXECUTOR', 'events') == 'single').value)
         self.in_process_roles = tuple(in_process_roles)
+        self.max_pending = int(self.declare_parameter('max_pending_bytes',
+                                                      MAX_PENDING_BYTES).value)
         self.bag = BagWriter(output, chunk_size=chunk_size, chunk_interval=chunk_interval,
-                             compression=compression, custom_data={
+                             compression=compression, background_io=True, custom_data={
                                  'timo_recorder.log_time': 'simulation time (message stamp)'})
         self.output = self.bag.directory
         self.lost_events = 0
@@ -198,10 +215,8 @@ class RecorderNode(Node):
             self._wall_stamped.append(wall)
             self._gaps.append(gap)
         self.error: str | None = None
-        self._stop_writer = threading.Event()
-        self._writer = threading.Thread(target=self._write_loop, name='timo_recorder_writer',
-                                        daemon=True)
-        self._writer.start()
+        self._channels = self._encoders()
+        self._timer = self.create_timer(self.writer_period, self._write_cached)
         self._finished_report: dict | None = None
         self.get_logger().info(
             f'recording {len(selected_topics)} topics to {self.output} ('
@@ -238,67 +253,73 @@ class RecorderNode(Node):
 
     # --- the writer thread -----------------------------------------------------------------
 
-    def _write_loop(self) -> None:
-        """Empty the caches into the bag until :meth:`finish`, topic by topic (so a chunk holds
-        runs of one topic, each in time order; readers order by log time through the
-        indexes); a write error (a full disk) ends the recording: what was written is kept
-        and the error reported."""
+    def _encoders(self) -> list:
+        """Per channel: what :meth:`_write_cached` needs, bound once."""
+        bag = self.bag
+        return [(k, cache.items, cache, bag.raw_log(k),
+                 bag.stamped(k) and not self._wall_stamped[k], self._gaps[k])
+                for k, cache in enumerate(self._caches)]
+
+    def _write_cached(self, everything: bool = False) -> None:
+        """Write the cached messages into the bag (at most ``writer_slice`` a call unless
+        ``everything``), in the executor's thread; the file's bytes go to the disk in the bag's
+        I/O thread.  While more than ``max_pending_bytes`` wait for the disk, nothing is
+        written (the caches fill and count what they drop); a write error (a full disk) ends
+        the recording, what was written kept."""
         import struct
 
         bag = self.bag
-        stamp_le = struct.Struct('<iI').unpack_from
-        stamp_be = struct.Struct('>iI').unpack_from
-        channels = [(k, cache.items, cache, bag.raw_log(k),
-                     bag.stamped(k) and not self._wall_stamped[k], self._gaps[k])
-                    for k, cache in enumerate(self._caches)]
-        sleep = time.sleep
-        try:
-            while True:
-                busy = False
-                for k, items, cache, log, stamped, gap in channels:
-                    if not items:
-                        continue
-                    busy = True
-                    pop = items.popleft
-                    written = 0
-                    first = last = self._sim_now
-                    if stamped:
-                        add = gap.add if gap is not None else None
-                        first = None
-                        last = self._sim_now
-                        while items:
-                            data = pop()
-                            try:                   # little-endian CDR (encapsulation 00 01)
-                                sec, nanosec = (stamp_le if data[1] & 1 else stamp_be)(data, 4)
-                            except (struct.error, IndexError):
-                                sec, nanosec = -1, 0
-                            if sec >= 0:
-                                last = sec * 1_000_000_000 + nanosec
-                            log(data, last, None)
-                            written += 1
-                            if first is None:
-                                first = last
-                            if add is not None:
-                                add(last)
-                        if last > self._sim_now:
-                            self._sim_now = last
-                    else:
-                        while items:
-                            log(pop(), last, None)
-                            written += 1
-                    cache.written += written
-                    bag.account(k, written, min(first, last), last)
-                if not busy:
-                    if self._stop_writer.is_set():
-                        break
-                    bag.tick()
-                    sleep(WRITER_POLL_S)
-        except (OSError, RuntimeError) as error:
-            self.error = f'writing {bag.path} failed: {error}'
-            self.get_logger().error(f'{self.error}; the recording stops, what was written is '
-                                    'kept')
+        if self.error is not None:
             for cache in self._caches:
                 cache.items.clear()
+            return
+        if bag.io_error is not None:
+            self._fail(bag.io_error)
+            return
+        if not everything and bag.pending_bytes > self.max_pending:
+            return
+        stamp_le = struct.Struct('<iI').unpack_from
+        stamp_be = struct.Struct('>iI').unpack_from
+        budget = self.writer_slice if not everything else 0
+        try:
+            for k, items, cache, log, stamped, gap in self._channels:
+                if not items:
+                    continue
+                count = len(items) if not budget else min(len(items), budget)
+                pop = items.popleft
+                first = last = self._sim_now
+                if stamped:
+                    add = gap.add if gap is not None else None
+                    first = None
+                    for _ in range(count):
+                        data = pop()
+                        try:                       # little-endian CDR (encapsulation 00 01)
+                            sec, nanosec = (stamp_le if data[1] & 1 else stamp_be)(data, 4)
+                        except (struct.error, IndexError):
+                            sec, nanosec = -1, 0
+                        if sec >= 0:
+                            last = sec * 1_000_000_000 + nanosec
+                        log(data, last, None)
+                        if first is None:
+                            first = last
+                        if add is not None:
+                            add(last)
+                    if last > self._sim_now:
+                        self._sim_now = last
+                else:
+                    for _ in range(count):
+                        log(pop(), last, None)
+                cache.written += count
+                bag.account(k, count, min(first, last), last)
+            bag.tick()
+        except (OSError, RuntimeError) as error:
+            self._fail(error)
+
+    def _fail(self, error: Exception) -> None:
+        self.error = f'writing {self.bag.path} failed: {error}'
+        self.get_logger().error(f'{self.error}; the recording stops, what was written is kept')
+        for cache in self._caches:
+            cache.items.clear()
 
     # --- the end -----------------------------------------------------------------------------
 
@@ -323,8 +344,8 @@ class RecorderNode(Node):
             return self._finished_report
         for handle in self._intra:
             handle.cancel()
-        self._stop_writer.set()
-        self._writer.join()
+        self._timer.cancel()
+        self._write_cached(everything=True)
         from timo_msgs_py import intra
         # keyed by relative name (the twin's topic names), as the counts are by full name
         relative = [topic.rsplit('/', 1)[-1] for topic in self._topics]
@@ -352,7 +373,11 @@ class RecorderNode(Node):
         try:
             self.bag.close()
         except OSError as error:
-            report['error'] = self.error = f'closing {self.bag.path} failed: {error}'
+            report['error'] = self.error = f'writing {self.bag.path} failed: {error}'
+            try:
+                self.bag.write_metadata_only()  # the counts of what was encoded; repairable
+            except OSError:
+                pass                            # the disk is full: the log says what is lost
         self._finished_report = report
         log = self.get_logger()
         log.info(f"wrote {report['message_count']} messages to {report['output']}: "

@@ -136,6 +136,9 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
              None),
     'real_time_factor': (1.0, 'realtime mode: simulated seconds per wall second',
                          _float_range(0.001, 1000.0)),
+    'busy_wait': (True, 'realtime mode: poll for the next period instead of sleeping (one '
+                  'core busy; a sleeping thread here woke 50-100 µs late and ran its period '
+                  'about twice as slowly from cold caches)', None),
     'answer_grace': (0.25, 'realtime mode: a period due while the answer to the previous '
                      'measurement has been on its way for less than this fraction of a control '
                      'period waits for it (the plant\'s own lateness is not charged to the '
@@ -159,7 +162,7 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
                         'a recorder', [IntegerRange(from_value=0, to_value=1000, step=1)]),
     runtime.CPU_AFFINITY: ('', runtime.CPU_AFFINITY_DESCRIPTION, None),
 }
-READ_ONLY = ('mode', runtime.CPU_AFFINITY)
+READ_ONLY = ('mode', 'busy_wait', runtime.CPU_AFFINITY)
 PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
 RUN_FIELDS = tuple(f.name for f in fields(RunSettings) if f.name != 'time_step')
 
@@ -170,6 +173,7 @@ class NodeSettings:
 
     mode: str = 'lockstep'
     real_time_factor: float = 1.0
+    busy_wait: bool = True
     answer_grace: float = 0.25
     controller_timeout: float = 2.0
     resend_interval: float = 0.5
@@ -266,6 +270,9 @@ class PlantNode(Node):
         self._measured_rtf = 0.0
         self._schedule = Schedule()
         self._published_at = 0.0
+        self._grace_from: float | None = None
+        #: runtime.spin polls for this node's periods instead of sleeping (see busy_wait)
+        self.busy_wait = self.settings.busy_wait
         self.lateness = LatenessHistogram()
         self._last_state_cdr = b''
 
@@ -557,7 +564,14 @@ class PlantNode(Node):
             return None
         latest = self._latest_command
         if latest is None or latest[1] != self._pending_stamp:
-            grace_end = self._published_at + self.settings.answer_grace * self._interval()
+            # the answer may already be queued behind the events of a stall (the process was
+            # preempted, the machine stalled): give the executor answer_grace of a period from
+            # when the period was found due, or from the measurement's publication
+            now = time.monotonic()
+            if due <= now and self._grace_from is None:
+                self._grace_from = now
+            start = max(self._published_at, self._grace_from or 0.0)
+            grace_end = start + self.settings.answer_grace * self._interval()
             return due if due >= grace_end else grace_end
         return due
 
@@ -565,6 +579,7 @@ class PlantNode(Node):
         """Run the real-time period that is due: the latest command held (stale if it does not
         answer the latest measurement; zero after ``controller_timeout`` of silence)."""
         self.lateness.add(self._schedule.advance(now, self._interval()))
+        self._grace_from = None
         latest = self._latest_command
         silent = now - self._last_command_wall
         if latest is None or silent > self.settings.controller_timeout:

@@ -98,6 +98,7 @@ class Plant:
         self.v = np.zeros(n + 1)
         self.phid = np.zeros(n + 1)
         self.hub = np.zeros(2)
+        self._steps: dict[int, NDArray] = {}
         self.step_index = 0
         self.last_disturbance = np.zeros(3)
         self.reset(initial if initial is not None else paper_initial_state(params))
@@ -137,10 +138,14 @@ class Plant:
         if n_steps < 1:
             raise ValueError(f'n_steps = {n_steps} is out of range: must be >= 1')
         command = np.asarray(command, dtype=np.float64)
-        if command.shape != (3,) or not np.all(np.isfinite(command)):
+        if command.shape != (3,) or not (math.isfinite(command[0]) and math.isfinite(command[1])
+                                         and math.isfinite(command[2])):
             raise ValueError(f'command = {command!r} must be three finite numbers (u, γ1, γ2)')
         dt = self.params.time_step
-        times = (self.step_index + np.arange(n_steps + 1)) * dt
+        steps = self._steps.get(n_steps)
+        if steps is None:                      # 0..n, made once per period length
+            steps = self._steps[n_steps] = np.arange(n_steps + 1)
+        times = (self.step_index + steps) * dt
         dist = np.ascontiguousarray(self.disturbance(times), dtype=np.float64)
         self._kernel(self.w, self.phi, self.v, self.phid, self.hub, command, dist, self._acc)
         self.step_index += n_steps
