@@ -368,10 +368,12 @@ def test_a_stopped_recorder_loses_no_clock_with_the_twins_fast_dds_sizing(tmp_pa
     loses clock messages (its 512-descriptor port queue, 512 KiB segment)."""
     report, pause = _stopped_recorder_run(tmp_path / 'twin')
     assert pause > 0.3, f'the recorder was not stopped (longest pause {pause:.3f} s)'
-    counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
     assert report['drops'] == 0, report
-    for name in ('boundary_state', 'command', 'disturbance', 'controller_state', 'clock'):
-        assert counts[name] == 6001, (name, counts[name])
+    with open_bag(tmp_path / 'twin' / 'stopped') as reader:   # every period once (a slow
+        for name in ('boundary_state', 'command', 'disturbance', 'controller_state',  # start
+                     'clock'):                                 # may add re-sends)
+            stamps = {m.log_time_ns for m in reader.messages(topics=[f'{NS}/{name}'])}
+            assert len(stamps) == 6001, (name, len(stamps))
 
     # (this test process names the twin's profile for its children: not for these)
     report, pause = _stopped_recorder_run(tmp_path / 'builtin',
