@@ -11,11 +11,10 @@ Same layout, same run, ``--repeats`` times interleaved (medians):
   bridge as three nodes of one process on one EventsExecutor driven by ``spin_once``
   (shared/FINDINGS: ``spin()`` busy-loops and ignores signals); the bridge's readers are
   in-process DDS readers.
-* ``composed_intra``: the same process, the nodes' publishers wrapped so that each
-  publication's CDR bytes also go to :mod:`timo_msgs_py.intra`'s sinks (what the container's
-  nodes do with :class:`timo_msgs_py.intra.Publisher`), and the bridge fed by the hand-off
-  (``in_process_roles`` plant and controller: no DDS reader at all).  The baseline runs the
-  same wrapped publishers without a bridge.  This is the composed layout of the target.
+* ``composed_intra``: the same process, the bridge fed by the intra-process hand-off of the
+  nodes' publications (:class:`timo_msgs_py.intra.Publisher`; ``in_process_roles`` plant and
+  controller: no DDS reader on the handed-off topics), as in ``twin_container plant
+  controller live``.  This is the composed layout of the target.
 
 The loop's rate: the plant log's "starting the run" → "run finished" (processes), or the wall
 time from the plant's start to its last period (composed).  The client's drops: messages the
@@ -166,36 +165,6 @@ def processes_run(tmp: Path, domain: int, duration: float, live: bool) -> dict:
 
 # --- one process --------------------------------------------------------------------------------
 
-class _IntraTap:
-    """An rclpy publisher whose publications' CDR bytes also go to the intra-process sinks of
-    its topic: what :class:`timo_msgs_py.intra.Publisher` does, around the publisher a node
-    already made (the nodes of this branch publish with plain rclpy publishers)."""
-
-    def __init__(self, publisher, context) -> None:
-        from rclpy.serialization import serialize_message
-
-        from timo_msgs_py import intra
-        self._publisher = publisher
-        self._serialize = serialize_message
-        self._sinks = intra._sink_list(context, publisher.topic_name)
-
-    def publish(self, msg) -> None:
-        data = msg if isinstance(msg, bytes) else self._serialize(msg)
-        self._publisher.publish(data)
-        for sink in self._sinks:
-            sink(data)
-
-    def __getattr__(self, name):
-        return getattr(self._publisher, name)
-
-
-def _tap_publishers(node) -> None:
-    from rclpy.publisher import Publisher
-    for name, value in list(vars(node).items()):
-        if isinstance(value, Publisher) and not value.topic_name.endswith('parameter_events'):
-            setattr(node, name, _IntraTap(value, node.context))
-
-
 def composed_main(duration: float, live: bool, intra: bool, tmp: Path) -> int:
     """One run in this process; prints ``COMPOSED {json}``."""
     import rclpy
@@ -225,9 +194,6 @@ def composed_main(duration: float, live: bool, intra: bool, tmp: Path) -> int:
             executor.spin_once(timeout_sec=0.02)
         client, client_out = box['c']
     plant, controller = PlantNode(), ControllerNode()
-    if intra:
-        _tap_publishers(plant)
-        _tap_publishers(controller)
     executor.add_node(controller)
     executor.add_node(plant)
     deadline = time.monotonic() + 60 + 30 * duration
