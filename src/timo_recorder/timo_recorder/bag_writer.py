@@ -20,7 +20,8 @@ The MCAP file follows what rosbag2_storage_mcap (Jazzy) writes:
 
 Robustness: the file is written unbuffered and a chunk is closed when it holds ``chunk_size``
 bytes or has been open for ``chunk_interval`` seconds of wall time, so a SIGKILL loses at most
-the open chunk; :func:`repair` rewrites a complete file from the readable chunks.
+the open chunk; :func:`timo_recorder.repair.repair` rewrites a complete file from the
+readable chunks.
 
 Time stamps: ``log_time`` is the message's own stamp where it has one (a first field
 ``std_msgs/Header`` or ``builtin_interfaces/Time``: simulation time in the twin), decoded
@@ -45,7 +46,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 __all__ = [
     'BagWriter', 'GapCounter', 'MessageDefinitionError', 'cdr_stamp_ns', 'message_definition',
-    'metadata_document', 'qos_dict', 'qos_yaml', 'repair', 'stamp_is_first_field',
+    'metadata_document', 'qos_dict', 'qos_yaml', 'stamp_is_first_field',
     'ROSBAG2_METADATA_VERSION', 'ROS_DISTRO',
 ]
 
@@ -528,98 +529,3 @@ def write_metadata(directory: Path, mcap_path: Path, topics, start_ns, end_ns,
     temp.write_text(yaml.safe_dump(document, sort_keys=False, default_flow_style=False))
     os.replace(temp, target)
     return document
-
-
-# --- repair --------------------------------------------------------------------------------------
-
-def _readable_records(path: Path):
-    """Schemas, channels and messages of every complete record of a possibly truncated file,
-    in file order; stops at the first incomplete or corrupt record."""
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
-
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    messages: list[Message] = []
-    error = None
-    with open(path, 'rb') as stream:
-        try:
-            for record in StreamReader(stream, skip_magic=False, emit_chunks=False).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Message):
-                    messages.append(record)
-        except Exception as exc:  # noqa: BLE001 - truncated or torn: keep what was complete
-            error = f'{type(exc).__name__}: {exc}'
-    return schemas, channels, messages, error
-
-
-def repair(bag: str | Path, keep_backup: bool = True) -> dict:
-    """Rewrite a bag's MCAP file from its readable chunks (summary, indexes, statistics) and
-    rewrite metadata.yaml.  For a recording cut short (SIGKILL, power loss).
-
-    :param bag: the bag directory or its .mcap file.
-    :param keep_backup: keep the original as ``<file>.broken`` (else it is replaced).
-    :return: {'path', 'messages', 'counts', 'stopped_at' (why reading stopped, or None)}.
-    """
-    path = Path(bag)
-    if path.is_dir():
-        candidates = sorted(path.glob('*.mcap'))
-        if not candidates:
-            raise FileNotFoundError(f'no .mcap file in {path}')
-        mcap_path, directory = candidates[0], path
-    else:
-        mcap_path, directory = path, path.parent
-    schemas, channels, messages, error = _readable_records(mcap_path)
-    temp = mcap_path.with_name(mcap_path.name + '.repairing')
-    sink = _UnbufferedSink(temp)
-    writer = Writer(_Stream(sink), chunk_size=1 << 20, compression=CompressionType.ZSTD,
-                    index_types=IndexType.ALL)
-    writer.start(profile='ros2', library=LIBRARY + ' (repaired)')
-    schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
-                  for sid, s in schemas.items()}
-    channel_ids, counts = {}, {}
-    for cid, c in channels.items():
-        channel_ids[cid] = writer.register_channel(
-            c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata))
-        counts[cid] = 0
-    start = end = None
-    written = 0
-    for m in messages:
-        if m.channel_id not in channel_ids:
-            continue
-        writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time,
-                           m.sequence)
-        counts[m.channel_id] += 1
-        written += 1
-        start = m.log_time if start is None else min(start, m.log_time)
-        end = m.log_time if end is None else max(end, m.log_time)
-    writer.add_metadata('rosbag2', {'ROS_DISTRO': ROS_DISTRO})
-    writer.finish()
-    sink.fsync()
-    sink.close()
-    if keep_backup:
-        os.replace(mcap_path, mcap_path.with_name(mcap_path.name + '.broken'))
-    os.replace(temp, mcap_path)
-    old_custom = {}
-    meta_path = directory / 'metadata.yaml'
-    if meta_path.exists():
-        try:
-            old = yaml.safe_load(meta_path.read_text())['rosbag2_bagfile_information']
-            old_custom = old.get('custom_data') or {}
-        except Exception:  # noqa: BLE001 - a stale or torn metadata.yaml is simply replaced
-            old_custom = {}
-    custom = dict(old_custom)
-    custom['timo_recorder.repaired'] = 'true'
-    topics = []
-    for cid, c in channels.items():
-        qos_text = c.metadata.get('offered_qos_profiles', '')
-        topics.append((c.topic, schemas[c.schema_id].name if c.schema_id in schemas else '',
-                       yaml.safe_load(qos_text) or [] if qos_text else [],
-                       c.metadata.get('topic_type_hash', ''), counts[cid]))
-    write_metadata(directory, mcap_path, topics, start, end, custom)
-    return {'path': str(mcap_path), 'messages': written,
-            'counts': {channels[cid].topic: n for cid, n in counts.items()},
-            'stopped_at': error}

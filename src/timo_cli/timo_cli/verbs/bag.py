@@ -51,7 +51,7 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _repair(args: argparse.Namespace) -> int:
-    from timo_recorder.bag_writer import repair
+    from timo_recorder.repair import repair
     try:
         result = repair(args.bag, keep_backup=not args.no_backup)
     except (OSError, ValueError) as error:
