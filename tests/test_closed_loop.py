@@ -153,7 +153,8 @@ def test_timo_sim_cli_writes_npz(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize('override, message', [
-    ('timo_plant.segments=1', 'segments = 1 is out of range'),
+    # rclpy's range check of the descriptor (2..100000), as the plant node refuses it
+    ('timo_plant.segments=1', 'Parameter segments out of range. Min: 2'),
     ('timo_controller.k1=-5', 'k1'),
     ('timo_plant.control_period=0.0007', 'whole multiple'),
     ('timo_plant.duration=0.00075', 'whole number of control periods'),

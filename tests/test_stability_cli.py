@@ -42,5 +42,10 @@ def test_conforming_gains_hold_everywhere() -> None:
 
 
 def test_bad_scenario_is_refused() -> None:
+    """With the controller node's reason: -1 is an integer, k5 a double (rclpy refuses it);
+    -1.0 is outside k5's declared range [0, inf]."""
     result = _timo('stability', '--set', 'timo_controller.k5=-1')
-    assert result.returncode == 2 and 'k5 = -1' in result.stderr
+    assert result.returncode == 2
+    assert "Trying to set parameter 'k5' to '-1' of type 'INTEGER'" in result.stderr
+    result = _timo('stability', '--set', 'timo_controller.k5=-1.0')
+    assert result.returncode == 2 and 'Parameter k5 out of range' in result.stderr

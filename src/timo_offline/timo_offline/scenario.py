@@ -5,12 +5,24 @@ grid and step, the initial state, the disturbance, run length and recording deci
 ``timo_controller: ros__parameters:`` section (the fields of
 :class:`timo_controller_node.core.ControllerGains`).  The ROS nodes read the same file with
 ``--ros-args --params-file``; :func:`load_scenario` reads it for the one-process runner.
-Values missing from the file keep the defaults of the paper's scenario; unknown keys are
-errors (a typo must not silently run the paper's value).
+Values missing from the file keep the defaults of the paper's scenario.
+
+One set of rules: :func:`load_scenario` accepts exactly the values the nodes accept from the
+same file and from ``-p`` (``--set section.name=value`` is passed to the node as
+``-p name:=value``), and refuses the others with the node's reason: rcl's YAML typing and
+rclpy's type and range checks (:mod:`timo_offline.params`: ``tip_mass: 3`` is an integer and
+refused, ``k1: "50"`` a string and refused, ``control_period: 5e-4`` a double and taken,
+``hub_clamped: maybe`` a string and refused), then the cores' own validation, the one the
+nodes run.  Stricter than the nodes, on purpose: a section or parameter the nodes do not know
+is an error (a node ignores it silently, so a typo would run the default), and the plant's and
+the controller's ``control_period`` must be equal (each node alone cannot see the other's).
 """
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,14 +30,16 @@ from typing import Any
 import yaml
 
 from timo_controller_node.core import ControllerGains
-from timo_controller_node.core.gains import NODE_ONLY_KEYS as CONTROLLER_NODE_ONLY_KEYS
+from timo_offline import params
+from timo_offline.params import ROS_PARAMETERS, ScenarioError
 from timo_sim_node.core import InitialState, PlantParameters
 from timo_sim_node.core.run import NODE_ONLY_KEYS, RunSettings
 
+__all__ = ['PAPER_SCENARIO', 'Scenario', 'ScenarioError', 'load_scenario', 'node_overrides',
+           'parse_override', 'scenario_from_dict', 'set_value']
+
 PLANT_SECTION = 'timo_plant'
 CONTROLLER_SECTION = 'timo_controller'
-ROS_PARAMETERS = 'ros__parameters'
-
 
 
 def _config_dir() -> Path:
@@ -112,20 +126,66 @@ def section_keys(name: str) -> tuple[str, ...]:
     return (f'/**/{name}', f'/{name}', name)
 
 
-def _normalise(document: dict[str, Any], source: str) -> dict[str, Any]:
-    """Map every accepted section key to the bare node name."""
-    out: dict[str, Any] = {}
-    for key, value in document.items():
-        bare = next((name for name in (PLANT_SECTION, CONTROLLER_SECTION)
-                     if key in section_keys(name)), None)
-        if bare is None:
-            raise ValueError(f'{source}: unknown section {key!r}: expected '
-                             f'{section_keys(PLANT_SECTION)[0]!r} and '
-                             f'{section_keys(CONTROLLER_SECTION)[0]!r}')
-        if bare in out:
-            raise ValueError(f'{source}: node {bare!r} has two sections')
-        out[bare] = value
-    return out
+#: A section for every node (rcl's ``/**``): its parameters go to whichever node declares them.
+ALL_NODES = '/**'
+
+#: What rclpy declares on every node before the node's own parameters.
+_RCLPY_DECLARATIONS = (params.boolean('use_sim_time'),
+                       params.boolean('start_type_description_service'))
+
+
+def _declarations(*items: params.Declaration) -> tuple[params.Declaration, ...]:
+    return _RCLPY_DECLARATIONS + items
+
+
+#: The plant node's parameters in its declaration order, with the type of each default and
+#: the descriptor's range (``timo_sim_node.plant_node.PARAMETERS``; tests/test_scenario_rules.py
+#: compares this table with what a running plant node describes).
+PLANT_DECLARATIONS = _declarations(
+    params.double('mass_per_length', 0.0, 1e6), params.double('tip_mass', 0.0, 1e6),
+    params.double('length', 0.0, 1e3), params.double('bending_stiffness', 0.0, 1e9),
+    params.double('rotary_inertia', 0.0, 1e6), params.double('tip_inertia', 0.0, 1e6),
+    params.double('hub_inertia', 0.0, 1e6), params.double('shear_stiffness', 0.0, 1e9),
+    params.integer('segments', 2, 100000), params.double('time_step', 0.0, 1.0),
+    params.boolean('hub_clamped'), params.double('duration', 0.0, 1e7),
+    params.double('control_period', 0.0, 10.0), params.string('initial_shape'),
+    params.double('initial_hub_angle', -1e3, 1e3), params.string('disturbance'),
+    params.integer('profile_decimation', 1, 1000000), params.string('mode'),
+    params.double('real_time_factor', 0.001, 1000.0),
+    params.double('controller_timeout', 0.001, 3600.0),
+    params.double('resend_interval', 0.001, 60.0), params.double('give_up_timeout', 0.0, 1e7),
+    params.string('frame_id'), params.integer('start_subscribers', 1, 1000),
+    params.integer('start_listeners', 0, 1000), params.dynamic('cpu_affinity'),
+)
+
+_POSITIVE = (0.0, math.inf)
+#: The controller node's parameters in its declaration order (``timo_controller_node.
+#: controller_node._PARAMETERS``, then start_subscribers, start_listeners, open_loop and
+#: cpu_affinity, declared one by one after them).
+CONTROLLER_DECLARATIONS = _declarations(
+    *(params.double(name, *_POSITIVE) for name in ('k1', 'k2', 'k3', 'k4', 'k5')),
+    params.double_array('adaptation_gain1'), params.double_array('adaptation_gain2'),
+    *(params.double(name, *_POSITIVE)
+      for name in ('chi1', 'chi2', 'chi3', 'iota1', 'iota2', 'iota3')),
+    *(params.double(name) for name in ('theta_desired', 'k_hat0', 'm_hat0', 'ei_hat0', 'j_hat0',
+                                       'ih_hat0', 'd1_hat0', 'd2_hat0', 'd3_hat0')),
+    params.double('control_period', *_POSITIVE), params.double('link_length', *_POSITIVE),
+    params.boolean('project_inertia_estimates'),
+    params.integer('start_subscribers', 1, 1000), params.integer('start_listeners', 0, 1000),
+    params.boolean('open_loop'), params.dynamic('cpu_affinity'),
+)
+
+DECLARATIONS = {PLANT_SECTION: PLANT_DECLARATIONS, CONTROLLER_SECTION: CONTROLLER_DECLARATIONS}
+#: Parameters rclpy declares itself, accepted in both sections and ignored offline.
+RCLPY_KEYS = params.names(_RCLPY_DECLARATIONS)
+
+
+def _addressed(key: str) -> tuple[str, ...]:
+    """The node sections a params-file key addresses (none: not one of ours)."""
+    if key == ALL_NODES:
+        return (PLANT_SECTION, CONTROLLER_SECTION)
+    return tuple(name for name in (PLANT_SECTION, CONTROLLER_SECTION)
+                 if key in section_keys(name))
 
 
 def set_value(document: dict[str, Any], section: str, name: str, value: Any) -> None:
@@ -134,75 +194,188 @@ def set_value(document: dict[str, Any], section: str, name: str, value: Any) -> 
     document.setdefault(key, {}).setdefault(ROS_PARAMETERS, {})[name] = value
 
 
-def _section(document: dict[str, Any], name: str, source: str) -> dict[str, Any]:
-    node = document.get(name, {}) or {}
-    if not isinstance(node, dict):
-        raise ValueError(f'{source}: section {name!r} must be a mapping')
-    extra = set(node) - {ROS_PARAMETERS}
-    if extra:
-        raise ValueError(f'{source}: section {name!r} may only hold {ROS_PARAMETERS!r}, '
-                         f'found {sorted(extra)}')
-    values = node.get(ROS_PARAMETERS, {}) or {}
-    if not isinstance(values, dict):
-        raise ValueError(f'{source}: {name}.{ROS_PARAMETERS} must be a mapping')
-    return dict(values)
+class _Values:
+    """The parameter values each node section ends up with, and where each came from."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, dict[str, Any]] = {PLANT_SECTION: {}, CONTROLLER_SECTION: {}}
+        self.where: dict[str, dict[str, str]] = {PLANT_SECTION: {}, CONTROLLER_SECTION: {}}
+
+    def set(self, section: str, name: str, value: Any, where: str) -> None:
+        self.values[section][name] = value
+        self.where[section][name] = where
+
+
+def _collect(sections: list[params.Section], overrides: tuple[str, ...] | list[str],
+             source: str) -> _Values:
+    """Merge the file's sections in file order (a later one wins, as in rcl), then the
+    ``--set`` overrides (as ``-p``, which wins over the file)."""
+    merged = _Values()
+    for section in sections:
+        nodes = _addressed(section.key)
+        if not nodes:
+            raise ScenarioError(
+                f'{source}: line {section.line}: unknown section {section.key!r}: expected '
+                f'{section_keys(PLANT_SECTION)[0]!r} and {section_keys(CONTROLLER_SECTION)[0]!r}'
+                f' (or {ALL_NODES!r}, /<node>, <node>)')
+        for name, value in section.parameters.items():
+            where = f'{source}: line {section.lines.get(name, section.line)}'
+            targets = [node for node in nodes if name in params.names(DECLARATIONS[node])]
+            if not targets:
+                raise ScenarioError(f'{where}: {_unknown(nodes, name)}')
+            for node in targets:
+                merged.set(node, name, value, where)
+    for text in overrides:
+        section, name, value = parse_override(text)
+        merged.set(section, name, value, f'--set {text}')
+    return merged
+
+
+def _unknown(nodes: tuple[str, ...], name: str) -> str:
+    """The message for a parameter no node of ``nodes`` declares (the node would ignore it
+    and run its default, so a typo must not pass)."""
+    known = list(dict.fromkeys(d.name for node in nodes for d in DECLARATIONS[node]))
+    close = difflib.get_close_matches(name, known, n=1)
+    hint = (f'did you mean {close[0]!r}?' if close else
+            'known: ' + ', '.join(k for k in known if k not in RCLPY_KEYS))
+    return (f'unknown {" or ".join(nodes)} parameter {name!r} ({hint} A node ignores a '
+            'parameter it does not declare and runs its default)')
+
+
+def _core(build, values: dict[str, Any], where: dict[str, str], source: str):
+    """Run a core constructor (the nodes' own validation); its ValueError becomes a
+    ScenarioError placed where the named parameter was set."""
+    try:
+        return build()
+    except (ValueError, TypeError) as error:
+        text = str(error)
+        match = re.match(r'(\w+) = ', text)
+        place = where.get(match.group(1), source) if match else source
+        raise ScenarioError(f'{place}: {text}') from None
+
+
+def _check_plant_node_settings(values: dict[str, Any], where: dict[str, str],
+                               source: str) -> None:
+    """The plant node's own settings (mode, pacing, time-outs, CPUs), validated by the
+    node's NodeSettings; imported only when the scenario sets one (it imports rclpy)."""
+    if not any(key in values for key in NODE_ONLY_KEYS):
+        return
+    from timo_sim_node.plant_node import NodeSettings
+
+    defaults = NodeSettings()
+    _core(lambda: NodeSettings(**{key: values.get(key, getattr(defaults, key))
+                                  for key in NODE_ONLY_KEYS}), values, where, source)
+
+
+def _check_controller_node_settings(values: dict[str, Any], where: dict[str, str],
+                                    source: str) -> None:
+    if 'cpu_affinity' in values:
+        from timo_msgs_py.runtime import parse_cpu_list
+
+        _core(lambda: parse_cpu_list(values['cpu_affinity']), values, where, source)
+
+
+def _scenario(merged: _Values, source: str) -> Scenario:
+    """Apply the nodes' rules in the nodes' order: rclpy's declaration checks, then each
+    node's core validation; then the one rule that needs both nodes (equal periods)."""
+    plant_values, plant_where = merged.values[PLANT_SECTION], merged.where[PLANT_SECTION]
+    gain_values, gain_where = merged.values[CONTROLLER_SECTION], merged.where[CONTROLLER_SECTION]
+    params.check_declared(PLANT_DECLARATIONS, plant_values, plant_where)
+    plant = _core(lambda: PlantParameters(**{k: v for k, v in plant_values.items()
+                                             if k in PLANT_FIELDS}),
+                  plant_values, plant_where, source)
+    run = {key: plant_values[key] for key in RUN_KEYS if key in plant_values}
+    _core(lambda: RunSettings(time_step=plant.time_step, **run), plant_values, plant_where,
+          source)
+    _check_plant_node_settings(plant_values, plant_where, source)
+    params.check_declared(CONTROLLER_DECLARATIONS, gain_values, gain_where)
+    gains = {k: tuple(v) if isinstance(v, list) else v for k, v in gain_values.items()
+             if k in GAIN_FIELDS}
+    controller = _core(lambda: ControllerGains(**gains), gain_values, gain_where, source)
+    _check_controller_node_settings(gain_values, gain_where, source)
+    try:
+        return Scenario(plant=plant, gains=controller, **run)
+    except ValueError as error:
+        place = (gain_where.get('control_period') or plant_where.get('control_period')
+                 or source)
+        raise ScenarioError(f'{place}: {error}') from None
+
+
+PLANT_FIELDS = frozenset(PlantParameters.field_names())
+GAIN_FIELDS = frozenset(f.name for f in dataclasses.fields(ControllerGains))
 
 
 def scenario_from_dict(document: dict[str, Any], source: str = 'scenario') -> Scenario:
-    """Build a :class:`Scenario` from a params-file document (see the module docstring)."""
-    document = _normalise(document, source)
-    plant_values = _section(document, PLANT_SECTION, source)
-    gain_values = _section(document, CONTROLLER_SECTION, source)
-    plant_fields = set(PlantParameters.field_names())
-    gain_fields = {f.name for f in dataclasses.fields(ControllerGains)}
-    bad = set(plant_values) - plant_fields - set(RUN_KEYS) - set(NODE_ONLY_KEYS)
-    if bad:
-        raise ValueError(f'{source}: unknown {PLANT_SECTION} parameters {sorted(bad)}')
-    for key in NODE_ONLY_KEYS:          # the plant node's own settings; no effect offline
-        plant_values.pop(key, None)
-    bad = set(gain_values) - gain_fields - set(CONTROLLER_NODE_ONLY_KEYS)
-    if bad:
-        raise ValueError(f'{source}: unknown {CONTROLLER_SECTION} parameters {sorted(bad)}')
-    for key in CONTROLLER_NODE_ONLY_KEYS:
-        gain_values.pop(key, None)
-    run = {key: plant_values.pop(key) for key in RUN_KEYS if key in plant_values}
-    for key in ('duration', 'control_period', 'initial_hub_angle'):
-        if key in run and isinstance(run[key], int) and not isinstance(run[key], bool):
-            run[key] = float(run[key])
-    plant = PlantParameters(**{k: float(v) if isinstance(v, int) and not isinstance(v, bool)
-                               and k not in ('segments',) else v
-                               for k, v in plant_values.items()})
-    gains = ControllerGains(**gain_values)
-    return Scenario(plant=plant, gains=gains, **run)
+    """Build a :class:`Scenario` from a params-file document (see the module docstring): the
+    scenario of the file ``yaml.safe_dump(document)``, read with the nodes' rules."""
+    return load_scenario_text(yaml.safe_dump(document, sort_keys=False), source)
+
+
+def load_scenario_text(text: str, source: str = 'scenario',
+                       overrides: tuple[str, ...] | list[str] = ()) -> Scenario:
+    """Build a :class:`Scenario` from the text of a params file and ``--set`` overrides."""
+    sections = params.parse_params_file(text, source)
+    return _scenario(_collect(sections, overrides, source), source)
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
-    """``'timo_plant.tip_mass=3.0'`` → ``('timo_plant', 'tip_mass', 3.0)`` (YAML-typed value)."""
+    """``'timo_plant.tip_mass=3.0'`` → ``('timo_plant', 'tip_mass', 3.0)``: the value as a
+    node reads ``-p tip_mass:=3.0`` (rcl's YAML typing, :mod:`timo_offline.params`)."""
+    section, name, value = _split_override(text)
+    return section, name, params.parse_value(value, f'--set {text}')
+
+
+def _split_override(text: str) -> tuple[str, str, str]:
     key, sep, value = text.partition('=')
     section, dot, name = key.partition('.')
     if not sep or not dot or section not in (PLANT_SECTION, CONTROLLER_SECTION) or not name:
-        raise ValueError(f'override {text!r} must look like {PLANT_SECTION}.<name>=<value> or '
-                         f'{CONTROLLER_SECTION}.<name>=<value>')
-    return section, name, yaml.safe_load(value)
+        raise ScenarioError(f'--set {text}: must look like {PLANT_SECTION}.<name>=<value> or '
+                            f'{CONTROLLER_SECTION}.<name>=<value>')
+    if name not in params.names(DECLARATIONS[section]):
+        raise ScenarioError(f'--set {text}: {_unknown((section,), name)}')
+    return section, name, value
 
 
-def node_overrides(texts: tuple[str, ...] | list[str]) -> dict[str, dict[str, Any]]:
+def node_overrides(texts: tuple[str, ...] | list[str]) -> dict[str, dict[str, str]]:
     """``section.name=value`` overrides grouped by node section, as ``-p name:=value`` for
-    that node: ``{'timo_plant': {...}, 'timo_controller': {...}}`` (both keys always there)."""
-    grouped: dict[str, dict[str, Any]] = {PLANT_SECTION: {}, CONTROLLER_SECTION: {}}
+    that node: ``{'timo_plant': {...}, 'timo_controller': {...}}`` (both keys always there).
+    The values are the texts as given, so the node parses exactly what
+    :func:`load_scenario` checked."""
+    grouped: dict[str, dict[str, str]] = {PLANT_SECTION: {}, CONTROLLER_SECTION: {}}
     for text in texts:
-        section, name, value = parse_override(text)
+        parse_override(text)
+        section, name, value = _split_override(text)
         grouped[section][name] = value
     return grouped
 
 
+def read_scenario_file(path: str | Path) -> str:
+    """The text of a scenario file; every way of failing names the file."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise ScenarioError(f'{path}: no such scenario file') from None
+    except IsADirectoryError:
+        raise ScenarioError(f'{path}: is a directory, not a scenario file') from None
+    except PermissionError:
+        raise ScenarioError(f'{path}: cannot be read (permission denied)') from None
+    except OSError as error:
+        raise ScenarioError(f'{path}: cannot be read ({error.strerror or error})') from None
+    try:
+        return data.decode('utf-8')
+    except UnicodeDecodeError as error:
+        raise ScenarioError(
+            f'{path}: not a text file (byte {data[error.start]:#04x} at offset {error.start} '
+            'is not UTF-8): a scenario is a YAML params file') from None
+
+
 def load_scenario(path: str | Path | None = None, overrides: tuple[str, ...] = ()) -> Scenario:
-    """Read a scenario file (default: the paper's) and apply ``section.name=value`` overrides."""
+    """Read a scenario file (default: the paper's) and apply ``section.name=value`` overrides,
+    with the rules the nodes apply to the same file and ``-p`` values.
+
+    :raises ScenarioError: (a ValueError) naming the file or the ``--set`` text, the line,
+        the parameter and the reason.
+    """
     path = Path(path) if path is not None else PAPER_SCENARIO
-    document = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(document, dict):
-        raise ValueError(f'{path}: a scenario file must be a mapping of node sections')
-    for text in overrides:
-        section, name, value = parse_override(text)
-        set_value(document, section, name, value)
-    return scenario_from_dict(document, str(path))
+    return load_scenario_text(read_scenario_file(path), str(path), overrides)
