@@ -19,12 +19,24 @@ and gets one line in :data:`VERBS` below (``'module:function'``). Keep heavy imp
 rclpy, the cores) inside ``_run`` so that ``timo --help`` and ``timo --version`` stay fast. A
 verb listed here whose module cannot be imported stops every ``timo`` command, on purpose: the
 colcon build test then fails at once.
+
+Errors
+------
+A user's mistake is one line and an exit code, never a traceback: a verb raises an exception
+that carries an integer ``exit_code`` (:class:`UsageError` here;
+:class:`timo_offline.params.ScenarioError` for a scenario or ``--set`` value, 2;
+:class:`timo_recorder.bag_reader.BagError` for a bag that cannot be used as it is, 1), and
+:func:`main` prints ``timo <verb>: <message>`` on stderr and returns the code.  Any other
+exception is a bug and keeps its traceback.  Ctrl-C ends a verb with status 130 and no
+traceback.  Exit codes: 0 done, 1 the data or the run failed (a damaged bag, a node that
+stopped), 2 the command line or its input files are wrong.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -79,6 +91,22 @@ def _run_info(args: argparse.Namespace) -> int:
     return status
 
 
+class UsageError(ValueError):
+    """A mistake on the command line that a verb finds itself (a bad option value, an
+    output that would overwrite a recording): printed as one line, exit status 2."""
+
+    exit_code = 2
+
+
+def _name_commands(parser: argparse.ArgumentParser, prefix: str) -> None:
+    """Give every (sub)command's namespace its full name (``timo bag info``) for messages."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                sub.set_defaults(_command=f'{prefix} {name}')
+                _name_commands(sub, f'{prefix} {name}')
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the ``timo`` parser with every verb in :data:`VERBS` registered.
 
@@ -94,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     for spec in VERBS:
         module_name, function_name = spec.split(':')
         getattr(importlib.import_module(module_name), function_name)(subparsers)
+    _name_commands(parser, 'timo')
     return parser
 
 
@@ -109,7 +138,21 @@ def main(args: Sequence[str] | None = None) -> int:
     if not hasattr(namespace, 'func'):
         parser.print_help(sys.stderr)
         return 2
-    return int(namespace.func(namespace) or 0)
+    command = getattr(namespace, '_command', 'timo')
+    try:
+        return int(namespace.func(namespace) or 0)
+    except KeyboardInterrupt:
+        print(f'{command}: interrupted', file=sys.stderr)
+        return 130
+    except BrokenPipeError:                     # `timo bag info BAG | head`: the reader left
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except Exception as error:  # noqa: BLE001 - re-raised unless it is a user's mistake
+        code = getattr(error, 'exit_code', None)
+        if not isinstance(code, int) or isinstance(code, bool):
+            raise
+        print(f'{command}: {error}', file=sys.stderr)
+        return code
 
 
 if __name__ == '__main__':

@@ -321,6 +321,19 @@ def echo_qos(node, topic: str, depth: int):
 
 # --- verbs ----------------------------------------------------------------------------------
 
+def _check_field(cls, field: str | None) -> None:
+    """``--field a.b`` must name a field of the message type (else the subscription's
+    callback would fail at the first message).
+
+    :raises ValueError: naming the type and the missing field.
+    """
+    value = cls()
+    for name in (field.split('.') if field else []):
+        if name.startswith('_') or not hasattr(value, name) or callable(getattr(value, name)):
+            raise ValueError(f'--field {field}: {type(value).__name__} has no field {name!r}')
+        value = getattr(value, name)
+
+
 def _run_list(args: argparse.Namespace) -> int:
     node = _node()
     try:
@@ -341,9 +354,18 @@ def _run_list(args: argparse.Namespace) -> int:
 def _run_echo(args: argparse.Namespace) -> int:
     import rclpy
 
+    from timo_cli.cli import UsageError
+    from timo_cli.names import checked_topic
     from timo_recorder.replay import message_class
-    topic = _absolute(args.topic_name)
+    topic = checked_topic(args.topic_name)
     limit = 1 if args.once else args.count
+    if limit is not None and limit < 1:
+        raise UsageError(f'--count {limit}: must be >= 1')
+    if args.message_type is not None:
+        try:
+            _check_field(message_class(args.message_type), args.field)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
     truncate = None if args.full_length else args.truncate_length
     node = _node()
     printed = 0
@@ -357,6 +379,10 @@ def _run_echo(args: argparse.Namespace) -> int:
         except ValueError as error:
             print(f'timo topic echo: {error}', file=sys.stderr)
             return 1
+        try:
+            _check_field(cls, args.field)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
         fields = args.field.split('.') if args.field else []
 
         def on_message(msg) -> None:
@@ -399,8 +425,9 @@ def _run_hz(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
 
+    from timo_cli.names import checked_topic
     from timo_recorder.replay import message_class
-    topic = _absolute(args.topic_name)
+    topic = checked_topic(args.topic_name)
     node = _node()
     try:
         type_name = wait_for_type(node, topic, args.timeout)

@@ -1,0 +1,41 @@
+"""ROS names given on the command line, checked before any node exists (one line on error)."""
+from __future__ import annotations
+
+
+def _first_line(error: Exception) -> str:
+    return str(error).splitlines()[0].rstrip(':')
+
+
+def checked_topic(text: str, what: str = 'topic') -> str:
+    """The fully qualified name of a topic given as ``text`` (a leading ``/`` is added, as
+    ``ros2 topic`` does for names without a namespace).
+
+    :raises timo_cli.cli.UsageError: not a valid ROS topic name (rcl's reason).
+    """
+    from rclpy.exceptions import NameValidationException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+
+    from timo_cli.cli import UsageError
+    name = text if text.startswith('/') else '/' + text
+    try:
+        validate_full_topic_name(name)
+    except NameValidationException as error:
+        raise UsageError(f'{what} {text!r}: {_first_line(error)}') from None
+    return name
+
+
+def checked_namespace(text: str, what: str = 'namespace') -> str:
+    """``text`` as an absolute namespace (``arm2`` → ``/arm2``).
+
+    :raises timo_cli.cli.UsageError: not a valid ROS namespace (rcl's reason).
+    """
+    from rclpy.exceptions import NameValidationException
+    from rclpy.validate_namespace import validate_namespace
+
+    from timo_cli.cli import UsageError
+    name = '/' + text.strip('/') if text.strip('/') else '/'
+    try:
+        validate_namespace(name)
+    except NameValidationException as error:
+        raise UsageError(f'{what} {text!r}: {_first_line(error)}') from None
+    return name
