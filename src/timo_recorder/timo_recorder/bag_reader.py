@@ -13,19 +13,49 @@ API::
 simulation-time stamp for the twin's topics; publish time = the recorder's receive wall time).
 ``m.data`` is the CDR bytes; decode them with ``rclpy.serialization.deserialize_message`` (ROS)
 or ``mcap_ros2.decoder.DecoderFactory`` (no ROS).  ``m.qos`` is the channel's offered QoS
-profiles as a list of dicts (rosbag2's keys).  A file without a summary (a recording that was
-killed) is read in file order up to its last complete chunk; ``timo bag repair`` fixes it.
+profiles as a list of dicts (rosbag2's keys).
+
+Every bag is checked when it is opened (:mod:`timo_recorder.bag_check`: every CRC, every
+record's place, the summary against the data; ``metadata.yaml`` against the MCAP files; CDR
+channels with ROS 2 schemas).  ``open_bag(path)`` raises :class:`BagError` with one line
+naming the first problem (and pointing at ``timo bag repair`` where that helps) unless the bag
+passes every check, so no reader of this module (``timo play``, ``timo report``, analysis)
+ever reads a corrupted, cut-short or foreign file as if it were whole.
+``open_bag(path, strict=False)`` opens what can be read and lists the problems
+(:attr:`Bag.problems`): what ``timo bag info`` shows.  Only chunks that passed their checks
+are ever read.
 """
 from __future__ import annotations
 
 import datetime as _dt
+import heapq
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 
-__all__ = ['Bag', 'BagMessage', 'BagSummary', 'TopicInfo', 'format_info', 'open_bag']
+from timo_recorder.bag_check import (
+    ChunkDamage,
+    FileCheck,
+    Problem,
+    check_file,
+    read_chunk_messages,
+    read_loose_messages,
+)
+
+__all__ = ['Bag', 'BagError', 'BagMessage', 'BagSummary', 'TopicInfo', 'bag_files',
+           'format_info', 'open_bag']
+
+#: Schema encodings of ROS 2 message types (rosbag2 writes ros2msg).
+ROS2_SCHEMA_ENCODINGS = ('ros2msg', 'ros2idl')
+
+
+class BagError(ValueError):
+    """A bag that cannot be used as it is; the message (one line) says which file, what is
+    wrong and where, and what to do.  ``timo`` prints it and exits with :attr:`exit_code`."""
+
+    exit_code = 1
 
 
 @dataclass(frozen=True)
@@ -51,18 +81,20 @@ class TopicInfo:
 
 @dataclass(frozen=True)
 class BagSummary:
-    path: Path                      # the .mcap file
+    path: Path                      # the (first) .mcap file
     directory: Path | None          # the bag directory (None for a bare file)
     size_bytes: int
     storage_id: str
     ros_distro: str
-    message_count: int
+    message_count: int              # messages that passed every check
     start_ns: int
     end_ns: int
     topics: dict[str, TopicInfo]
     chunk_count: int
-    has_summary: bool               # False: the file was cut short (repair it)
+    has_summary: bool               # False: a file was cut short (repair it)
     metadata: dict | None           # the parsed metadata.yaml, if any
+    problems: tuple[str, ...] = ()  # what the checks found (empty: the bag is whole)
+    files: tuple[Path, ...] = ()
 
     @property
     def duration_ns(self) -> int:
@@ -72,26 +104,25 @@ class BagSummary:
 def bag_files(path: str | Path) -> list[Path]:
     """The ``.mcap`` files of a bag: a directory's files in recording order (as its
     ``metadata.yaml`` lists them, else by split index ``<name>_<k>.mcap``), or the file itself.
+
+    :raises BagError: nothing there, or a directory without ``.mcap`` files.
     """
     path = Path(path)
     if path.is_file():
         return [path]
+    if not path.exists():
+        raise BagError(f'{path}: no such bag (neither a bag directory nor a file)')
     if not path.is_dir():
-        raise FileNotFoundError(f'no bag at {path}')
-    metadata = path / 'metadata.yaml'
-    if metadata.is_file():
-        try:
-            info = (yaml.safe_load(metadata.read_text()) or {}).get(
-                'rosbag2_bagfile_information', {})
-            files = [path / name for name in info.get('relative_file_paths') or []
-                     if (path / name).is_file()]
-            if files:
-                return files
-        except (yaml.YAMLError, AttributeError):
-            pass                      # a broken metadata.yaml: fall back to the directory
+        raise BagError(f'{path}: not a bag (neither a directory nor a regular file)')
+    document = _metadata_document(path / 'metadata.yaml')[0]
+    if document is not None:
+        names = document.get('relative_file_paths') or []
+        files = [path / name for name in names if isinstance(name, str)]
+        if files and all(f.is_file() for f in files):
+            return files
     files = sorted(path.glob('*.mcap'), key=_split_index)
     if not files:
-        raise FileNotFoundError(f'no .mcap file in {path}')
+        raise BagError(f'{path}: no .mcap file in this directory: not a bag')
     return files
 
 
@@ -100,29 +131,147 @@ def _split_index(path: Path) -> tuple[int, str]:
     return (int(tail) if tail.isdigit() else 0, path.name)
 
 
-def _resolve(path: str | Path) -> tuple[Path, Path | None]:
-    path = Path(path)
-    return bag_files(path)[0], (path if path.is_dir() else None)
+def _metadata_document(path: Path) -> tuple[dict | None, str | None]:
+    """(rosbag2_bagfile_information, None) or (None, what is wrong with the file)."""
+    try:
+        text = path.read_bytes().decode('utf-8')
+    except FileNotFoundError:
+        return None, 'missing'
+    except UnicodeDecodeError:
+        return None, 'not a text file'
+    except OSError as error:
+        return None, f'cannot be read ({error.strerror or error})'
+    try:
+        document = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, 'problem_mark', None)
+        where = f' at line {mark.line + 1}' if mark is not None else ''
+        return None, f'not YAML{where}'
+    info = document.get('rosbag2_bagfile_information') if isinstance(document, dict) else None
+    if not isinstance(info, dict):
+        return None, 'has no rosbag2_bagfile_information mapping'
+    for key, kind in (('message_count', int), ('relative_file_paths', list),
+                      ('topics_with_message_count', list)):
+        if key in info and not isinstance(info[key], kind):
+            return None, f'its {key} is not a {kind.__name__}'
+    return info, None
+
+
+def _qos_of(text: str) -> list:
+    try:
+        profiles = yaml.safe_load(text) if text else []
+    except yaml.YAMLError:
+        return []
+    if isinstance(profiles, dict):
+        profiles = [profiles]
+    return [p for p in profiles or [] if isinstance(p, dict)]
 
 
 class Bag:
-    """An open bag (see the module docstring)."""
+    """An open, checked bag (see the module docstring).
 
-    def __init__(self, path: str | Path) -> None:
-        from mcap.reader import make_reader
+    :param strict: raise :class:`BagError` unless the bag passes every check.
+    """
 
-        self.path, self.directory = _resolve(path)
-        meta = (self.directory / 'metadata.yaml') if self.directory else None
-        self.metadata = yaml.safe_load(meta.read_text()) if meta and meta.exists() else None
-        self._stream = open(self.path, 'rb')
-        self._reader = make_reader(self._stream)
-        try:
-            self._summary = self._reader.get_summary()
-        except Exception:  # noqa: BLE001 - truncated file: no footer to find the summary by
-            self._summary = None
+    def __init__(self, path: str | Path, strict: bool = True) -> None:
+        self.path = Path(path)
+        self.files = bag_files(self.path)
+        self.directory = self.path if self.path.is_dir() else None
+        self.checks: list[FileCheck] = []
+        for file in self.files:
+            try:
+                self.checks.append(check_file(file))
+            except OSError as error:
+                raise BagError(f'{file}: cannot be read ({error.strerror or error})') from None
+        self.path_of_first = self.files[0]
+        self.metadata: dict | None = None
+        self.problems: list[Problem] = []
+        for check in self.checks:
+            prefix = f'{check.path.name}: ' if len(self.files) > 1 or self.directory else ''
+            self.problems += [Problem(prefix + p.text, p.repairable) for p in check.problems]
+        self.problems += self._ros2_problems()
+        if self.directory is not None:
+            self.problems += self._metadata_problems()
+        if strict:
+            self.check()
 
+    # -- the checks
+    @property
+    def mcap(self) -> bool:
+        """At least one file is an MCAP file (something can be read)."""
+        return any(check.is_mcap for check in self.checks)
+
+    @property
+    def whole(self) -> bool:
+        return not self.problems
+
+    def problem_line(self) -> str:
+        """The problems as one line: the first, how many more, and what to do."""
+        first = self.problems[0].text
+        more = len(self.problems) - 1
+        readable = ''
+        if self.mcap and any(c.readable_to is not None or c.damaged for c in self.checks):
+            count = sum(c.message_count for c in self.checks)
+            readable = f'; {count} messages pass the checks'
+        also = f' (and {more} more: timo bag info {self.path})' if more else ''
+        hint = ''
+        if all(p.repairable for p in self.problems):
+            hint = f'; run `timo bag repair {self.path}`'
+        return f'{self.path}: {first}{readable}{also}{hint}'
+
+    def check(self) -> None:
+        """:raises BagError: unless the bag passed every check (see :meth:`problem_line`)."""
+        if self.problems:
+            raise BagError(self.problem_line())
+
+    def _ros2_problems(self) -> list[Problem]:
+        for check in self.checks:
+            for channel in check.channels.values():
+                schema = check.schemas.get(channel.schema_id)
+                if channel.message_encoding != 'cdr':
+                    what = f'message encoding {channel.message_encoding!r}'
+                elif schema is None:
+                    what = 'no schema'
+                elif schema.encoding not in ROS2_SCHEMA_ENCODINGS:
+                    what = f'a {schema.encoding!r} schema'
+                else:
+                    continue
+                return [Problem(f'not a ROS 2 bag: channel {channel.topic!r} has {what} (a ROS '
+                                f'2 bag has CDR messages with ros2msg schemas; file profile '
+                                f'{check.profile!r})', repairable=False)]
+        return []
+
+    def _metadata_problems(self) -> list[Problem]:
+        document, wrong = _metadata_document(self.directory / 'metadata.yaml')
+        if wrong == 'missing':
+            return [Problem('metadata.yaml is missing (the recorder did not finish the bag: '
+                            'killed, or the disk full)')]
+        if document is None:
+            return [Problem(f'metadata.yaml is not rosbag2 metadata ({wrong})')]
+        self.metadata = {'rosbag2_bagfile_information': document}
+        problems = []
+        for name in document.get('relative_file_paths') or []:
+            if not (self.directory / str(name)).is_file():
+                problems.append(Problem(f'metadata.yaml lists {name}, which is missing'))
+        if any(c.problems for c in self.checks) or problems:
+            return problems
+        listed = document.get('message_count')
+        actual = sum(c.message_count for c in self.checks)
+        if listed is not None and listed != actual:
+            problems.append(Problem(f'metadata.yaml says {listed} messages, the MCAP files '
+                                    f'hold {actual} (it does not describe these files)'))
+        return problems
+
+    @property
+    def custom_data(self) -> dict[str, str]:
+        """``metadata.yaml``'s ``custom_data`` (the recorder's and repair's notes), or {}."""
+        info = (self.metadata or {}).get('rosbag2_bagfile_information') or {}
+        data = info.get('custom_data')
+        return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
+
+    # -- context
     def close(self) -> None:
-        self._stream.close()
+        pass
 
     def __enter__(self) -> Bag:
         return self
@@ -130,107 +279,138 @@ class Bag:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _channels_and_schemas(self):
-        if self._summary is not None:
-            return self._summary.channels, self._summary.schemas
-        channels, schemas = {}, {}
-        for schema, channel, _ in self._scan():
-            channels.setdefault(channel.id, channel)
-            if schema is not None:
-                schemas.setdefault(schema.id, schema)
-        return channels, schemas
-
-    def _scan(self):
-        """(schema, channel, message) in file order, to the last complete record."""
-        from mcap.records import Channel, Message, Schema
-        from mcap.stream_reader import StreamReader
-
-        schemas, channels = {}, {}
-        with open(self.path, 'rb') as stream:
-            try:
-                for record in StreamReader(stream, emit_chunks=False).records:
-                    if isinstance(record, Schema):
-                        schemas[record.id] = record
-                    elif isinstance(record, Channel):
-                        channels[record.id] = record
-                    elif isinstance(record, Message):
-                        channel = channels[record.channel_id]
-                        yield schemas.get(channel.schema_id), channel, record
-            except Exception:  # noqa: BLE001 - stop at the torn end of a killed recording
-                return
-
-    def messages(self, topics: list[str] | None = None, start_ns: int | None = None,
-                 end_ns: int | None = None) -> Iterator[BagMessage]:
-        """The messages in log-time order (file order for a file without summary), optionally
-        only ``topics`` and log times in [start_ns, end_ns)."""
-        wanted = set(topics) if topics else None
-        qos_cache: dict[int, list] = {}
-
-        def qos_of(channel) -> list:
-            if channel.id not in qos_cache:
+    # -- contents
+    @property
+    def topics(self) -> dict[str, TopicInfo]:
+        """Every channel's topic (across the files, counts summed), by name, in id order."""
+        out: dict[str, TopicInfo] = {}
+        for check in self.checks:
+            for cid, channel in sorted(check.channels.items()):
+                schema = check.schemas.get(channel.schema_id)
+                count = check.counts.get(cid, 0)
+                known = out.get(channel.topic)
+                if known is not None:
+                    out[channel.topic] = TopicInfo(
+                        known.name, known.type, known.count + count, known.qos,
+                        known.qos_text, known.serialization_format, known.type_hash)
+                    continue
                 text = channel.metadata.get('offered_qos_profiles', '')
-                qos_cache[channel.id] = (yaml.safe_load(text) or []) if text else []
-            return qos_cache[channel.id]
+                out[channel.topic] = TopicInfo(
+                    channel.topic, schema.name if schema else '', count, _qos_of(text), text,
+                    channel.message_encoding, channel.metadata.get('topic_type_hash', ''))
+        return out
 
-        if self._summary is not None:
-            source = self._reader.iter_messages(topics=topics, start_time=start_ns,
-                                                end_time=end_ns, log_time_order=True)
-        else:
-            source = self._scan()
-        for schema, channel, message in source:
-            if wanted is not None and channel.topic not in wanted:
-                continue
-            if start_ns is not None and message.log_time < start_ns:
-                continue
-            if end_ns is not None and message.log_time >= end_ns:
-                continue
-            yield BagMessage(channel.topic, schema.name if schema else '', message.log_time,
-                             message.publish_time, bytes(message.data), qos_of(channel))
+    @property
+    def message_count(self) -> int:
+        return sum(check.message_count for check in self.checks)
+
+    @property
+    def start_ns(self) -> int | None:
+        starts = [c.start_ns for c in self.checks if c.start_ns is not None]
+        return min(starts) if starts else None
+
+    @property
+    def end_ns(self) -> int | None:
+        ends = [c.end_ns for c in self.checks if c.end_ns is not None]
+        return max(ends) if ends else None
 
     def summary(self) -> BagSummary:
-        """Counts per topic, start/end (log time), size, QoS; from the file's statistics (or a
-        scan of a file without summary)."""
-        channels, schemas = self._channels_and_schemas()
-        if self._summary is not None and self._summary.statistics is not None:
-            st = self._summary.statistics
-            counts = dict(st.channel_message_counts)
-            total, start, end = st.message_count, st.message_start_time, st.message_end_time
-            chunks = st.chunk_count
-        else:
-            counts, total, start, end = {}, 0, None, None
-            for _, channel, message in self._scan():
-                counts[channel.id] = counts.get(channel.id, 0) + 1
-                total += 1
-                start = message.log_time if start is None else min(start, message.log_time)
-                end = message.log_time if end is None else max(end, message.log_time)
-            start, end, chunks = start or 0, end or 0, -1
-        topics = {}
-        for cid, channel in sorted(channels.items()):
-            text = channel.metadata.get('offered_qos_profiles', '')
-            schema = schemas.get(channel.schema_id)
-            topics[channel.topic] = TopicInfo(
-                channel.topic, schema.name if schema else '', counts.get(cid, 0),
-                (yaml.safe_load(text) or []) if text else [], text, channel.message_encoding,
-                channel.metadata.get('topic_type_hash', ''))
+        """Counts per topic, start/end (log time), size, QoS, of what passed the checks."""
         distro = ''
         if self.metadata:
-            distro = self.metadata['rosbag2_bagfile_information'].get('ros_distro', '')
-        elif self._summary is not None:
-            try:
-                for record in self._reader.iter_metadata():
+            distro = str(self.metadata['rosbag2_bagfile_information'].get('ros_distro') or '')
+        if not distro:
+            for check in self.checks:
+                for record in check.metadata:
                     if record.name == 'rosbag2':
                         distro = record.metadata.get('ROS_DISTRO', '')
-            except Exception:  # noqa: BLE001
-                pass
         size = (sum(p.stat().st_size for p in self.directory.iterdir() if p.is_file())
-                if self.directory else self.path.stat().st_size)
-        return BagSummary(self.path, self.directory, size, 'mcap', distro, total, start, end,
-                          topics, chunks, self._summary is not None, self.metadata)
+                if self.directory else self.files[0].stat().st_size)
+        return BagSummary(
+            self.files[0], self.directory, size, 'mcap', distro, self.message_count,
+            self.start_ns or 0, self.end_ns or 0, self.topics,
+            sum(len(c.chunks) for c in self.checks),
+            all(c.summary and c.readable_to is None for c in self.checks), self.metadata,
+            tuple(p.text for p in self.problems), tuple(self.files))
+
+    def messages(self, topics: list[str] | None = None, start_ns: int | None = None,
+                 end_ns: int | None = None, ordered: bool = True) -> Iterator[BagMessage]:
+        """The messages that passed the checks, optionally only ``topics`` and log times in
+        [start_ns, end_ns); in log-time order (file order with ``ordered=False``).
+
+        :raises BagError: a chunk changed since the bag was opened.
+        """
+        streams = [self._file_messages(check, topics, start_ns, end_ns, ordered)
+                   for check in self.checks]
+        merged = heapq.merge(*streams, key=lambda item: item[0]) if ordered and len(
+            streams) > 1 else (item for stream in streams for item in stream)
+        for _, message in merged:
+            yield message
+
+    def _file_messages(self, check: FileCheck, topics: list[str] | None,
+                       start_ns: int | None, end_ns: int | None, ordered: bool
+                       ) -> Iterator[tuple[int, BagMessage]]:
+        wanted = None if topics is None else set(topics)
+        channels = {cid: c for cid, c in check.channels.items()
+                    if wanted is None or c.topic in wanted}
+        types = {cid: (check.schemas[c.schema_id].name if c.schema_id in check.schemas else '')
+                 for cid, c in channels.items()}
+        qos = {cid: _qos_of(c.metadata.get('offered_qos_profiles', ''))
+               for cid, c in channels.items()}
+
+        def keep(cid: int, log_time: int) -> bool:
+            return cid in channels and (start_ns is None or log_time >= start_ns) and (
+                end_ns is None or log_time < end_ns)
+
+        def build(item) -> tuple[int, BagMessage]:
+            log_time, cid, _, publish_time, data = item
+            return log_time, BagMessage(channels[cid].topic, types[cid], log_time,
+                                        publish_time, data, qos[cid])
+
+        groups = [c for c in check.chunks if channels.keys() & c.channels
+                  and (start_ns is None or c.end_ns >= start_ns)
+                  and (end_ns is None or c.start_ns < end_ns)]
+
+        def load(chunk) -> list:
+            try:
+                return read_chunk_messages(check.path, chunk)
+            except (ChunkDamage, OSError) as error:
+                raise BagError(f'{check.path}: chunk at byte {chunk.offset} can no longer be '
+                               f'read ({error})') from None
+
+        loose = [m for m in read_loose_messages(check.path, check.loose) if keep(m[1], m[0])] \
+            if check.loose else []
+        if not ordered:
+            for item in loose:
+                yield build(item)
+            for chunk in groups:
+                for item in load(chunk):
+                    if keep(item[1], item[0]):
+                        yield build(item)
+            return
+        # Chunks may overlap in time: load each chunk when the earliest message not yet
+        # yielded is no earlier than the chunk's first message (its checked start).
+        groups.sort(key=lambda c: (c.start_ns, c.offset))
+        heap: list = []
+        for n, item in enumerate(sorted(loose, key=lambda m: m[0])):
+            heap.append((item[0], -1, n, item))
+        heapq.heapify(heap)
+        index = 0
+        while index < len(groups) or heap:
+            if index < len(groups) and (not heap or groups[index].start_ns <= heap[0][0]):
+                chunk = groups[index]
+                for n, item in enumerate(load(chunk)):
+                    if keep(item[1], item[0]):
+                        heapq.heappush(heap, (item[0], chunk.offset, n, item))
+                index += 1
+                continue
+            yield build(heapq.heappop(heap)[3])
 
 
-def open_bag(path: str | Path) -> Bag:
-    """Open a bag directory (with metadata.yaml) or a bare .mcap file."""
-    return Bag(path)
+def open_bag(path: str | Path, strict: bool = True) -> Bag:
+    """Open a bag directory (with metadata.yaml) or a bare .mcap file, checked (see the
+    module docstring); ``strict``: raise :class:`BagError` unless it passes every check."""
+    return Bag(path, strict=strict)
 
 
 def _size(n: int) -> str:
@@ -249,8 +429,8 @@ def _time(ns: int) -> str:
 
 
 def format_info(summary: BagSummary, verbose_qos: bool = False) -> str:
-    """The summary laid out as ``ros2 bag info`` (Jazzy) prints it."""
-    files = [summary.path.name]
+    """The summary laid out as ``ros2 bag info`` (Jazzy) prints it, then the problems."""
+    files = [f.name for f in summary.files] or [summary.path.name]
     indent = ' ' * 19
     lines = ['', f'Files:             {files[0]}']
     lines += [indent + f for f in files[1:]]
@@ -271,11 +451,13 @@ def format_info(summary: BagSummary, verbose_qos: bool = False) -> str:
         if verbose_qos:
             for p in t.qos:
                 lines.append(indent + '    QoS: ' + ', '.join(
-                    f'{k}={v["sec"]}.{v["nsec"]:09d}s' if isinstance(v, dict) else f'{k}={v}'
-                    for k, v in p.items()))
+                    f'{k}={v.get("sec")}.{v.get("nsec", 0):09d}s' if isinstance(v, dict)
+                    else f'{k}={v}' for k, v in p.items()))
     if not summary.topics:
         lines.append(prefix)
     lines += ['Service:           0', 'Service information: ']
-    if not summary.has_summary:
-        lines.append('(no summary: the recording was cut short; run `timo bag repair`)')
+    if summary.problems:
+        lines.append(f'PROBLEMS ({len(summary.problems)}; counts above are of what passed the '
+                     'checks):')
+        lines += ['  ' + text for text in summary.problems]
     return '\n'.join(lines)

@@ -2,7 +2,9 @@
 
 A bag is rosbag2's MCAP layout: a directory ``<run>/`` with ``<run>_0.mcap`` (more split files
 are read in the order of ``metadata.yaml``'s ``relative_file_paths``, else by name) and
-``metadata.yaml``; a single ``.mcap`` file works too.  Channels carry rosbag2's
+``metadata.yaml``; a single ``.mcap`` file works too.  It is read through
+:mod:`timo_recorder.bag_reader`, which checks it first (CRCs, a cut-short end, a foreign or
+wrong file): a bag that fails a check is not played at all.  Channels carry rosbag2's
 ``offered_qos_profiles`` metadata (YAML, Jazzy's string form or Humble's integers); schemas
 name the ROS type (``sensor_msgs/msg/JointState``).  The bag is read with the ``mcap`` package
 directly, messages are never deserialised: their CDR bytes are published as they were recorded
@@ -29,7 +31,7 @@ from pathlib import Path
 
 import yaml
 
-from timo_recorder.bag_reader import bag_files
+from timo_recorder.bag_reader import open_bag
 
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 #: rmw's "infinite" duration as rosbag2 writes it in offered_qos_profiles.
@@ -62,52 +64,24 @@ def parse_offered_qos(text: str | None) -> list[dict]:
 
 
 class Bag:
-    """A bag's topics, time range and messages (as (topic, log time ns, CDR bytes))."""
+    """A bag's topics, time range and messages (as (topic, log time ns, CDR bytes)), checked
+    as :func:`timo_recorder.bag_reader.open_bag` checks it.
+
+    :raises timo_recorder.bag_reader.BagError: the bag does not pass every check (damaged,
+        cut short, foreign, or with a missing or wrong metadata.yaml): one line saying what
+        is wrong and where, pointing at ``timo bag repair`` where that helps.
+    """
 
     def __init__(self, path: str | Path) -> None:
-        from mcap.reader import make_reader
-
         self.path = Path(path)
-        self.files = bag_files(path)
-        self.topics: dict[str, BagTopic] = {}
-        self.start_ns: int | None = None
-        self.end_ns: int | None = None
-        self.message_count = 0
-        for file in self.files:
-            with open(file, 'rb') as stream:
-                reader = make_reader(stream)
-                summary = reader.get_summary()
-                if summary is None:           # unfinished file: scan it
-                    self._scan(reader)
-                    continue
-                counts = summary.statistics.channel_message_counts if summary.statistics else {}
-                for channel_id, channel in summary.channels.items():
-                    schema = summary.schemas.get(channel.schema_id)
-                    topic = self._topic(channel, schema)
-                    topic.count += counts.get(channel_id, 0)
-                if summary.statistics and summary.statistics.message_count:
-                    stats = summary.statistics
-                    self.message_count += stats.message_count
-                    self._extend(stats.message_start_time, stats.message_end_time)
-
-    def _topic(self, channel, schema) -> BagTopic:
-        topic = self.topics.get(channel.topic)
-        if topic is None:
-            type_name = schema.name if schema is not None else ''
-            topic = BagTopic(channel.topic, type_name,
-                             parse_offered_qos(channel.metadata.get('offered_qos_profiles')))
-            self.topics[channel.topic] = topic
-        return topic
-
-    def _scan(self, reader) -> None:
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            self._topic(channel, schema).count += 1
-            self.message_count += 1
-            self._extend(message.log_time, message.log_time)
-
-    def _extend(self, start: int, end: int) -> None:
-        self.start_ns = start if self.start_ns is None else min(self.start_ns, start)
-        self.end_ns = end if self.end_ns is None else max(self.end_ns, end)
+        self._bag = open_bag(path)
+        self.files = self._bag.files
+        self.topics: dict[str, BagTopic] = {
+            name: BagTopic(name, info.type, parse_offered_qos(info.qos_text), info.count)
+            for name, info in self._bag.topics.items()}
+        self.start_ns: int | None = self._bag.start_ns
+        self.end_ns: int | None = self._bag.end_ns
+        self.message_count = self._bag.message_count
 
     @property
     def duration_ns(self) -> int:
@@ -115,17 +89,10 @@ class Bag:
 
     def messages(self, topics: Iterable[str] | None = None,
                  start_ns: int | None = None) -> Iterator[tuple[str, int, bytes]]:
-        """(topic, log time ns, CDR bytes) in log-time order, file after file."""
-        from mcap.reader import make_reader
-
+        """(topic, log time ns, CDR bytes) in log-time order."""
         wanted = None if topics is None else list(topics)
-        for file in self.files:
-            with open(file, 'rb') as stream:
-                reader = make_reader(stream)
-                for _, channel, message in reader.iter_messages(topics=wanted,
-                                                                start_time=start_ns,
-                                                                log_time_order=True):
-                    yield channel.topic, message.log_time, message.data
+        for message in self._bag.messages(topics=wanted, start_ns=start_ns):
+            yield message.topic, message.log_time_ns, message.data
 
 
 # --- types and QoS ----------------------------------------------------------------------------

@@ -29,24 +29,25 @@ def add_bag_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from timo_recorder.bag_reader import format_info, open_bag
-    try:
-        with open_bag(args.bag) as bag:
-            summary = bag.summary()
-    except (OSError, ValueError) as error:
-        print(f'timo bag info: {error}', file=sys.stderr)
-        return 1
+    from timo_recorder.bag_reader import BagError, format_info, open_bag
+    bag = open_bag(args.bag, strict=False)
+    if not bag.mcap:                        # nothing readable: the one line says why
+        raise BagError(bag.problem_line())
+    summary = bag.summary()
     if args.json:
         print(json.dumps({
             'file': str(summary.path), 'size_bytes': summary.size_bytes,
             'storage_id': summary.storage_id, 'ros_distro': summary.ros_distro,
             'message_count': summary.message_count, 'start_ns': summary.start_ns,
             'end_ns': summary.end_ns, 'duration_ns': summary.duration_ns,
-            'complete': summary.has_summary,
+            'complete': summary.has_summary, 'problems': list(summary.problems),
             'topics': {name: {'type': t.type, 'count': t.count, 'qos': t.qos}
                        for name, t in summary.topics.items()}}, indent=2))
     else:
         print(format_info(summary, verbose_qos=args.qos))
+    if bag.problems:
+        print(f'timo bag info: {bag.problem_line()}', file=sys.stderr)
+        return 1
     return 0
 
 

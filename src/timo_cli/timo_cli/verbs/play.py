@@ -71,20 +71,21 @@ def _progress_printer(bag, stream=sys.stderr):
 def _run(args: argparse.Namespace) -> int:
     import threading
 
+    from timo_cli.cli import UsageError
     from timo_recorder.replay import Bag, Player, install_pause_toggle
 
+    if not args.rate > 0:
+        raise UsageError(f'--rate {args.rate:g}: must be > 0')
+    if args.namespace:
+        from timo_cli.names import checked_namespace
+        checked_namespace(args.namespace, '--namespace')
     paused = threading.Event()
     if args.start_paused:
         paused.set()
     install_pause_toggle(paused)
-    try:
-        bag = Bag(args.bag)
-    except (OSError, ValueError) as error:
-        print(f'timo play: {error}', file=sys.stderr)
-        return 2
-    if args.rate <= 0:
-        print('timo play: --rate must be > 0', file=sys.stderr)
-        return 2
+    # checked before anything starts: a damaged, cut-short or foreign bag ends here, with one
+    # line (timo_recorder.bag_reader.BagError, exit status 1)
+    bag = Bag(args.bag)
 
     import rclpy
 
