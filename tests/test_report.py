@@ -176,8 +176,10 @@ def test_report_of_one_bag(bags):
         _check_png(path)
     document = json.loads(report.metrics_json.read_text())
     assert list(document['runs']) == ['closed loop']
+    run = load_bag(bags['closed'])
     assert document['runs']['closed loop'] == metrics_from_arrays(
-        load_bag(bags['closed']).arrays(), report.theta_desired)
+        run.arrays(), report.theta_desired, run.input_check())
+    assert document['runs']['closed loop']['input_complete'] is True
 
 
 def test_report_of_two_bags_has_both_loops(bags, tmp_path):

@@ -38,9 +38,23 @@ estimates, ``e`` or ``zeta``.
 
 :func:`write_run_bag` does the reverse for tests and demos: it writes an in-process run
 (:func:`timo_offline.closed_loop.run_scenario`) as the bag the ROS graph would record.
+
+What is trusted
+---------------
+:func:`load_bag` reads only a bag that passes every check of
+:func:`timo_recorder.bag_reader.open_bag` (CRCs, a cut-short end, metadata.yaml, a ROS 2 bag):
+anything else raises :class:`~timo_recorder.bag_reader.BagError`, pointing at
+``timo bag repair``.  A whole bag may still be incomplete: :meth:`Run.input_check` says so
+(:class:`InputCheck`), from the recorder's own counts in ``metadata.yaml``'s ``custom_data``
+(``timo_recorder.stamp_gaps``, ``timo_recorder.messages_lost_events``), from what
+``timo bag repair`` dropped (``timo_recorder.repair``), and from the bag itself: each
+JointState topic and ``clock`` against the samples its stamps span (the control period from
+``boundary_state``, the profile period from each profile topic), over the span of
+``boundary_state``.
 """
 from __future__ import annotations
 
+import json
 import re
 import struct
 from collections.abc import Iterable, Iterator, Mapping
@@ -53,7 +67,7 @@ from numpy.typing import NDArray
 
 from timo_msgs_py import layout
 from timo_msgs_py import topics as twin_topics
-from timo_recorder.bag_reader import bag_files
+from timo_recorder.bag_reader import BagError, open_bag
 
 #: Notes on the arrays of :meth:`Run.arrays` that differ from an in-process run's.
 BAG_ARRAY_NOTES: dict[str, str] = {
@@ -135,6 +149,7 @@ class Run:
     joint_states: dict[str, TopicArrays]
     raw: dict[str, tuple[str, str, list[tuple[int, bytes]]]] = field(default_factory=dict)
     message_counts: dict[str, int] = field(default_factory=dict)
+    custom_data: dict[str, str] = field(default_factory=dict)
 
     @property
     def topics(self) -> list[str]:
@@ -174,6 +189,10 @@ class Run:
             return True
         return bool(np.all(command.effort == 0.0))
 
+    def input_check(self) -> InputCheck:
+        """Whether this bag holds every sample of its run (see the module docstring)."""
+        return input_check(self)
+
     def arrays(self) -> dict[str, NDArray]:
         """The run as the arrays of :data:`timo_offline.closed_loop.ARRAY_DOCS`.
 
@@ -184,6 +203,10 @@ class Run:
         out: dict[str, NDArray] = {}
         js = self.joint_states
         base = js.get(twin_topics.BOUNDARY_STATE)
+        if base is None or len(base) == 0:
+            raise BagError(f'{self.path}: no {twin_topics.BOUNDARY_STATE} messages (topics: '
+                           f'{", ".join(self.topics) or "none"}): not a twin run, nothing to '
+                           'analyse')
         if base is not None:
             n = len(layout.BOUNDARY_QUANTITIES)
             if base.position.shape[1] != n or base.velocity.shape[1] != n:
@@ -247,7 +270,8 @@ class Run:
 def _node_position(name: str) -> float:
     match = _HEADER_RE.search(name)
     if match is None:
-        raise ValueError(f'profile entry {name!r} does not end in _z<position>')
+        raise BagError(f'profile entry {name!r} does not end in _z<position>: not a twin '
+                       'profile')
     return float(match.group(1))
 
 
@@ -324,7 +348,7 @@ def _stack(rows: list[NDArray], what: str, topic: str) -> NDArray:
         return np.empty((0, 0))
     widths = {r.size for r in rows}
     if len(widths) != 1:
-        raise ValueError(f'{topic}: {what} has varying lengths {sorted(widths)}')
+        raise BagError(f'{topic}: {what} has varying lengths {sorted(widths)}')
     return np.array(rows, dtype=np.float64).reshape(len(rows), widths.pop())
 
 
@@ -338,8 +362,6 @@ def load_bag(path: str | Path, namespace: str | None = None,
     :param topics: relative topic names to read (default: all).
     :return: a :class:`Run`; ``run.arrays()`` gives the names of ``closed_loop.ARRAY_DOCS``.
     """
-    from mcap.reader import make_reader
-
     path = Path(path)
     wanted = None if topics is None else {t.rsplit('/', 1)[-1] for t in topics}
     prefix = None if namespace is None else '/' + namespace.strip('/')
@@ -349,36 +371,39 @@ def load_bag(path: str | Path, namespace: str | None = None,
     raw: dict[str, tuple[str, str, list[tuple[int, bytes]]]] = {}
     counts: dict[str, int] = {}
     fallback = None
-    for file in bag_files(path):
-        with open(file, 'rb') as stream:
-            reader = make_reader(stream)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                full = channel.topic
-                parent, _, relative = full.rpartition('/')
-                if prefix is not None and (parent or '/') != prefix:
-                    continue
-                if wanted is not None and relative not in wanted:
-                    continue
-                type_name = schema.name if schema is not None else ''
-                counts[relative] = counts.get(relative, 0) + 1
-                if _normal_type(type_name) != _JOINT_STATE:
-                    entry = raw.setdefault(relative, (full, _normal_type(type_name), []))
-                    _same_topic(entry[0], full)
-                    entry[2].append((message.log_time, message.data))
-                    continue
-                entry = collected.setdefault(relative, (full, []))
-                _same_topic(entry[0], full)
-                try:
-                    parsed = parser.parse(message.data)
-                except (ValueError, IndexError):
-                    if fallback is None:
-                        fallback = _rclpy_joint_state()
-                    parsed = fallback(message.data)
-                entry[1].append((message.log_time,) + parsed)
+    bag = open_bag(path)                # checked: raises BagError unless the bag is whole
+    for message in bag.messages(ordered=False):
+        full = message.topic
+        parent, _, relative = full.rpartition('/')
+        if prefix is not None and (parent or '/') != prefix:
+            continue
+        if wanted is not None and relative not in wanted:
+            continue
+        type_name = message.type
+        counts[relative] = counts.get(relative, 0) + 1
+        if _normal_type(type_name) != _JOINT_STATE:
+            entry = raw.setdefault(relative, (full, _normal_type(type_name), []))
+            _same_topic(entry[0], full)
+            entry[2].append((message.log_time_ns, message.data))
+            continue
+        entry = collected.setdefault(relative, (full, []))
+        _same_topic(entry[0], full)
+        try:
+            parsed = parser.parse(message.data)
+        except (ValueError, IndexError, struct.error):
+            if fallback is None:
+                fallback = _rclpy_joint_state()
+            try:
+                parsed = fallback(message.data)
+            except Exception as error:  # noqa: BLE001 - rclpy's deserialiser raises bare ones
+                raise BagError(f'{path}: a {full} message at log time {message.log_time_ns} '
+                               f'ns is not a JointState ({error})') from None
+        entry[1].append((message.log_time_ns,) + parsed)
     joint_states = {}
     for relative, (full, rows) in collected.items():
         joint_states[relative] = _topic_arrays(full, rows)
-    return Run(path=path, joint_states=joint_states, raw=raw, message_counts=counts)
+    return Run(path=path, joint_states=joint_states, raw=raw, message_counts=counts,
+               custom_data=bag.custom_data)
 
 
 def _normal_type(name: str) -> str:
@@ -391,7 +416,8 @@ def _normal_type(name: str) -> str:
 
 def _same_topic(first: str, other: str) -> None:
     if first != other:
-        raise ValueError(f'the bag has both {first} and {other}: pass namespace= to choose')
+        raise BagError(f'the bag has both {first} and {other}: choose one twin with its '
+                       'namespace (namespace=, timo report --namespace)')
 
 
 def _rclpy_joint_state():
@@ -417,7 +443,7 @@ def _topic_arrays(topic: str, rows: list) -> TopicArrays:
     names = kept[0][2] if kept else ()
     for r in kept:
         if r[2] != names:
-            raise ValueError(f'{topic}: entry names change from {names} to {r[2]}')
+            raise BagError(f'{topic}: entry names change from {names} to {r[2]}')
     stamp_ns = sorted_stamps[keep]
     return TopicArrays(
         topic=topic, names=tuple(names), stamp_ns=stamp_ns, t=stamp_ns / 1e9,
@@ -432,9 +458,162 @@ def load_arrays(path: str | Path, namespace: str | None = None) -> dict[str, NDA
     """The arrays of a bag (``load_bag(path).arrays()``) or of a ``timo sim`` ``.npz``."""
     path = Path(path)
     if path.suffix == '.npz':
-        with np.load(path) as data:
-            return {k: data[k] for k in data.files}
+        return load_npz(path)
     return load_bag(path, namespace=namespace).arrays()
+
+
+def load_npz(path: str | Path) -> dict[str, NDArray]:
+    """The arrays of a ``timo sim`` ``.npz``.
+
+    :raises BagError: not there, not an ``.npz``, or without the run's arrays.
+    """
+    import zipfile
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise BagError(f'{path}: no such file') from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        raise BagError(f'{path}: not a timo sim .npz ({error})') from None
+    missing = [k for k in ('t', 'theta', 'w_tip') if k not in arrays]
+    if missing:
+        raise BagError(f'{path}: not a timo sim run (no {", ".join(missing)} array)')
+    return arrays
+
+
+# --- completeness ------------------------------------------------------------------------
+
+#: Topics with one sample per control period, and topics at the profile rate.
+CONTROL_RATE_TOPICS = (twin_topics.BOUNDARY_STATE, twin_topics.COMMAND,
+                       twin_topics.CONTROLLER_STATE, twin_topics.DISTURBANCE, twin_topics.CLOCK)
+PROFILE_RATE_TOPICS = (twin_topics.DEFLECTION_PROFILE, twin_topics.ROTATION_PROFILE,
+                       twin_topics.ENERGY, twin_topics.LINK_MARKER)
+#: custom_data keys: the recorder's stamp gaps and lost events, what repair dropped.
+STAMP_GAPS_KEY = 'timo_recorder.stamp_gaps'
+LOST_EVENTS_KEY = 'timo_recorder.messages_lost_events'
+REPAIR_KEY = 'timo_recorder.repair'
+OLD_REPAIR_KEY = 'timo_recorder.repaired'
+
+
+@dataclass(frozen=True)
+class InputCheck:
+    """Whether a run's input is complete.
+
+    :ivar complete: no sample is known or seen to be missing.
+    :ivar missing: relative topic → samples missing (the larger of what the stamps show and
+        what the recorder or repair counted).
+    :ivar expected: relative topic → samples its stamps' period spans over the run.
+    :ivar warnings: one line per finding, for people (``timo report`` prints them).
+    """
+
+    complete: bool = True
+    missing: dict[str, int] = field(default_factory=dict)
+    expected: dict[str, int] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def missing_total(self) -> int:
+        return sum(self.missing.values())
+
+    def to_dict(self) -> dict[str, Any]:
+        return {'complete': self.complete, 'missing': dict(self.missing),
+                'expected': dict(self.expected), 'warnings': list(self.warnings)}
+
+
+def _dominant_step(stamps: NDArray[np.int64]) -> int | None:
+    steps = np.diff(stamps)
+    steps = steps[steps > 0]
+    return int(np.median(steps)) if steps.size else None
+
+
+def missing_samples(stamps: NDArray[np.int64], period: int, start: int, end: int) -> int:
+    """Samples missing from sorted unique ``stamps`` of a topic sampled every ``period`` ns
+    over [start, end]: the gaps inside, and what is missing before the first and after the
+    last (a gap of k periods is k - 1 missing samples, as the recorder counts them)."""
+    if stamps.size == 0:
+        return (end - start) // period + 1
+    gaps = np.rint(np.diff(stamps) / period).astype(np.int64) - 1
+    inside = int(gaps[gaps > 0].sum())
+    head = max((int(stamps[0]) - start) // period, 0)
+    tail = max((end - int(stamps[-1])) // period, 0)
+    return inside + head + tail
+
+
+def _custom_json(custom: Mapping[str, str], key: str) -> Any:
+    try:
+        return json.loads(custom[key]) if key in custom else None
+    except (TypeError, ValueError):
+        return None
+
+
+def input_check(run: Run) -> InputCheck:
+    """See :class:`InputCheck` and the module docstring."""
+    custom = run.custom_data
+    base = run.joint_states.get(twin_topics.BOUNDARY_STATE)
+    missing: dict[str, int] = {}
+    expected: dict[str, int] = {}
+    warnings: list[str] = []
+    seen: dict[str, int] = {}
+    if base is not None and len(base) >= 2:
+        start, end = int(base.stamp_ns[0]), int(base.stamp_ns[-1])
+        control = _dominant_step(base.stamp_ns)
+        stamps_of: dict[str, NDArray[np.int64]] = {
+            name: topic.stamp_ns for name, topic in run.joint_states.items()}
+        for name in (twin_topics.CLOCK, twin_topics.LINK_MARKER):
+            if name in run.raw:
+                stamps_of[name] = np.unique(np.array([log for log, _ in run.raw[name][2]],
+                                                     dtype=np.int64))
+        for name, stamps in stamps_of.items():
+            if name in CONTROL_RATE_TOPICS:
+                period = control
+            elif name in PROFILE_RATE_TOPICS and stamps.size >= 2:
+                period = _dominant_step(stamps)
+            else:
+                continue
+            if not period:
+                continue
+            expected[name] = (end - start) // period + 1
+            inside = stamps[(stamps >= start) & (stamps <= end)]
+            seen[name] = missing_samples(inside, period, start, end)
+    gaps = _custom_json(custom, STAMP_GAPS_KEY)
+    reported: dict[str, int] = {}
+    if isinstance(gaps, dict):
+        reported = {str(k): int(v) for k, v in gaps.items()
+                    if isinstance(v, int) and not isinstance(v, bool)}
+    for name in sorted(set(seen) | set(reported)):
+        count = max(seen.get(name, 0), reported.get(name, 0))
+        if count > 0:
+            missing[name] = count
+            source = []
+            if seen.get(name):
+                source.append(f'{seen[name]} in the stamps')
+            if reported.get(name):
+                source.append(f'{reported[name]} counted by the recorder')
+            of = f' of {expected[name]}' if name in expected else ''
+            warnings.append(f'{name}: {count}{of} samples missing ({", ".join(source)})')
+    lost = custom.get(LOST_EVENTS_KEY, '0')
+    if lost.isdigit() and int(lost) > 0:
+        warnings.append(f'the recorder reported {lost} lost-message events')
+    repair = _custom_json(custom, REPAIR_KEY)
+    if isinstance(repair, dict):
+        dropped = repair.get('dropped_messages') or {}
+        total = sum(v for v in dropped.values() if isinstance(v, int))
+        unknown = repair.get('dropped_unknown_chunks') or 0
+        if total or unknown or repair.get('cut_at') is not None:
+            what = f'{total} messages' + (f' and {unknown} chunk(s) of unknown content'
+                                           if unknown else '')
+            cut = ' and its file was cut short' if repair.get('cut_at') is not None else ''
+            warnings.append(f'the bag was repaired: {what} were dropped{cut} '
+                            '(timo bag repair)')
+            for topic, count in dropped.items():
+                relative = str(topic).rsplit('/', 1)[-1]
+                if isinstance(count, int) and count > missing.get(relative, 0):
+                    missing[relative] = count
+    elif custom.get(OLD_REPAIR_KEY) == 'true':
+        warnings.append('the bag was repaired after its recording was cut short: what was '
+                        'lost is not recorded')
+    return InputCheck(not warnings, missing, expected, tuple(warnings))
 
 
 # --- writing (tests, demos) ----------------------------------------------------------------

@@ -28,6 +28,9 @@ Metric definitions (also in :data:`METRIC_DOCS` and at the top of ``metrics.md``
 * **Estimates** K̂, M̂, EÎ, Ĵ, Îh at the last sample (closed loop only).
 
 Samples that are not finite (a missing message in a bag) are left out of every statistic.
+A bag whose input is incomplete (:meth:`timo_analysis.analysis.Run.input_check`) is reported
+all the same, with ``input_complete`` false, the count in ``input_missing_samples``, and its
+warnings in ``metrics.md``, ``metrics.json`` (``input``) and on stderr (``timo report``).
 """
 from __future__ import annotations
 
@@ -53,6 +56,10 @@ METRIC_DOCS: dict[str, tuple[str, str]] = {
     'open_loop': ('', 'u = γ1 = γ2 = 0 (no or all-zero commands)'),
     'duration': ('s', 't_end − t0'),
     'samples': ('', 'control instants'),
+    'input_complete': ('', 'the input holds every sample its stamps span, and neither the '
+                       'recorder nor timo bag repair counted a loss (bags only)'),
+    'input_missing_samples': ('', 'samples missing over all topics (stamp gaps, the '
+                              "recorder's counts, what repair dropped; bags only)"),
     'late_window_start': ('s', 'start of the late window (10 s for a ≥ 19 s run, else the '
                           'second half)'),
     'tip_deflection_max_abs': ('m', 'max |ω(l)|, whole run'),
@@ -162,12 +169,15 @@ def _energy_samples(arrays: Mapping[str, NDArray]) -> tuple[NDArray, NDArray, ND
 
 
 def metrics_from_arrays(arrays: Mapping[str, NDArray],
-                        theta_desired: float | None = None) -> dict[str, Any]:
+                        theta_desired: float | None = None,
+                        input_check: Any = None) -> dict[str, Any]:
     """The metrics of :data:`METRIC_DOCS` for one run (bag arrays or in-process arrays).
 
     :param arrays: ``load_bag(path).arrays()`` or ``closed_loop.run_scenario(...)``.
     :param theta_desired: θd (rad) for e = θ − θd when the run has no controller e (open
         loop); None leaves the e metrics of such a run undefined.
+    :param input_check: the bag's :class:`timo_analysis.analysis.InputCheck`, for the
+        ``input_*`` metrics (None: not a bag, they stay None).
     :return: metric name → float, int, bool, str or None (JSON-ready).
     """
     t_ns = _ns(arrays['t'])
@@ -178,6 +188,9 @@ def metrics_from_arrays(arrays: Mapping[str, NDArray],
     m['duration'] = float((t_ns[-1] - t_ns[0]) / 1e9)
     m['samples'] = int(t_ns.size)
     m['late_window_start'] = float(late_window_start_ns(t_ns) / 1e9)
+    if input_check is not None:
+        m['input_complete'] = input_check.complete
+        m['input_missing_samples'] = input_check.missing_total
 
     w = np.asarray(arrays['w_tip'])
     m['tip_deflection_max_abs'] = _max_abs(w)
@@ -244,6 +257,7 @@ class ReportRun:
     source: str = ''
     metrics: dict[str, Any] = field(default_factory=dict)
     index: int = 0
+    input: Any = None               # analysis.InputCheck of a bag (None: arrays, .npz)
 
     @property
     def slug(self) -> str:
@@ -436,6 +450,12 @@ def metrics_markdown(runs: Sequence[ReportRun], figures: Sequence[Path] = ()) ->
     lines += [f'- `{name}` ({unit or "-"}): {doc}' for name, (unit, doc) in METRIC_DOCS.items()]
     lines += ['', '## Sources', '']
     lines += [f'- {r.label}: `{r.source}`' for r in runs]
+    incomplete = [r for r in runs if r.input is not None and not r.input.complete]
+    if incomplete:
+        lines += ['', '## Incomplete input', '',
+                  'These runs miss samples; their metrics use what is there.', '']
+        lines += [f'- **{r.label}**: {warning}' for r in incomplete
+                  for warning in r.input.warnings]
     if figures:
         lines += ['', '## Figures', '']
         lines += [f'- [{p.name}]({p.name})' for p in figures]
@@ -467,16 +487,23 @@ def write_report(sources: Sequence[str | Path | Mapping[str, NDArray]],
     :param theta_desired: θd for the open-loop e and the θ(t) reference; default: inferred
         from a closed-loop run (θ − e), else the paper's π/3.
     """
-    from timo_analysis.analysis import load_arrays
+    from timo_analysis.analysis import load_bag, load_npz
 
-    arrays_list, source_names = [], []
+    arrays_list, source_names, checks = [], [], []
     for i, source in enumerate(sources):
         if isinstance(source, Mapping):
             arrays_list.append(source)
             source_names.append(f'run {i + 1}')
-        else:
-            arrays_list.append(load_arrays(source, namespace=namespace))
+            checks.append(None)
+        elif Path(source).suffix == '.npz':
+            arrays_list.append(load_npz(source))
             source_names.append(str(source))
+            checks.append(None)
+        else:
+            run = load_bag(source, namespace=namespace)
+            arrays_list.append(run.arrays())
+            source_names.append(str(source))
+            checks.append(run.input_check())
     if names is None:
         names = [Path(n).name if not n.startswith('run ') else n for n in source_names]
     if out is None:
@@ -490,12 +517,13 @@ def write_report(sources: Sequence[str | Path | Mapping[str, NDArray]],
     runs = label_runs(arrays_list, names)
     for run in runs:
         run.source = source_names[run.index]
+        run.input = checks[run.index]
     if theta_desired is None:
         theta_desired = infer_theta_desired(runs)
         if theta_desired is None:
             theta_desired = PAPER_THETA_DESIRED
     for run in runs:
-        run.metrics = metrics_from_arrays(run.arrays, theta_desired)
+        run.metrics = metrics_from_arrays(run.arrays, theta_desired, run.input)
     figures = make_figures(runs, out, theta_desired)
     md = out / 'metrics.md'
     md.write_text(metrics_markdown(runs, figures))
@@ -507,6 +535,7 @@ def write_report(sources: Sequence[str | Path | Mapping[str, NDArray]],
                            'settling_time_0p01rad': '0.01 rad'},
         'definitions': {k: {'unit': u, 'description': d} for k, (u, d) in METRIC_DOCS.items()},
         'runs': {r.label: r.metrics for r in runs},
+        'input': {r.label: r.input.to_dict() for r in runs if r.input is not None},
         'sources': {r.label: r.source for r in runs},
         'figures': [p.name for p in figures],
     }

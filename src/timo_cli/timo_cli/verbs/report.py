@@ -27,23 +27,36 @@ def add_report_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from timo_cli.cli import UsageError
     if len(args.bags) > 2:
-        print('timo report: give one or two bags', file=sys.stderr)
-        return 2
+        raise UsageError('give one or two bags')
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise UsageError(f'--out {args.out}: exists and is not a directory')
+    if args.namespace is not None:
+        from timo_cli.names import checked_namespace
+        checked_namespace(args.namespace, '--namespace')
     from timo_analysis.report import write_report
 
-    try:
-        report = write_report(args.bags, out=args.out, theta_desired=args.theta_desired,
-                              namespace=args.namespace)
-    except (OSError, ValueError, KeyError) as error:
-        print(f'timo report: {error}', file=sys.stderr)
-        return 1
+    # a bag that fails its checks, or is no twin run, ends here with one line
+    # (timo_recorder.bag_reader.BagError, exit status 1)
+    report = write_report(args.bags, out=args.out, theta_desired=args.theta_desired,
+                          namespace=args.namespace)
+    for run in report.runs:
+        for warning in (run.input.warnings if run.input is not None else ()):
+            print(f'timo report: WARNING: {run.label} ({run.source}) is incomplete: {warning}',
+                  file=sys.stderr)
     for run in report.runs:
         m = run.metrics
         settle = m['settling_time_2pct']
-        print(f'{run.label}: RMS ω(l) late {m["tip_deflection_rms_late"]:.3e} m, '
-              f'final |e| {m["e_final_abs"] if m["e_final_abs"] is not None else float("nan"):.3e}'
-              f' rad, settling (2 %) {"-" if settle is None else f"{settle:.3f} s"}')
+        print(f'{run.label}: RMS ω(l) late {_number(m["tip_deflection_rms_late"])} m, '
+              f'final |e| {_number(m["e_final_abs"])} rad, settling (2 %) '
+              f'{"-" if settle is None else f"{settle:.3f} s"}')
     print(f'wrote {len(report.figures)} figures, {report.metrics_md.name} and '
           f'{report.metrics_json.name} to {report.out}')
     return 0
+
+
+def _number(value: float | None) -> str:
+    return 'nan' if value is None else f'{value:.3e}'
