@@ -45,7 +45,7 @@ from timo_recorder.bag_check import (
 )
 
 __all__ = ['Bag', 'BagError', 'BagMessage', 'BagSummary', 'TopicInfo', 'bag_files',
-           'format_info', 'open_bag']
+           'format_info', 'open_bag', 'raw_messages']
 
 #: Schema encodings of ROS 2 message types (rosbag2 writes ros2msg).
 ROS2_SCHEMA_ENCODINGS = ('ros2msg', 'ros2idl')
@@ -357,54 +357,62 @@ class Bag:
                  for cid, c in channels.items()}
         qos = {cid: _qos_of(c.metadata.get('offered_qos_profiles', ''))
                for cid, c in channels.items()}
+        for log_time, cid, _, publish_time, data in raw_messages(
+                check, set(channels), start_ns, end_ns, ordered):
+            yield log_time, BagMessage(channels[cid].topic, types[cid], log_time,
+                                       publish_time, data, qos[cid])
 
-        def keep(cid: int, log_time: int) -> bool:
-            return cid in channels and (start_ns is None or log_time >= start_ns) and (
-                end_ns is None or log_time < end_ns)
 
-        def build(item) -> tuple[int, BagMessage]:
-            log_time, cid, _, publish_time, data = item
-            return log_time, BagMessage(channels[cid].topic, types[cid], log_time,
-                                        publish_time, data, qos[cid])
+def raw_messages(check: FileCheck, channel_ids: set[int] | None = None,
+                 start_ns: int | None = None, end_ns: int | None = None, ordered: bool = True
+                 ) -> Iterator[tuple[int, int, int, int, bytes]]:
+    """(log time, channel id, sequence, publish time, data) of the messages of one checked
+    file that passed the checks: of ``channel_ids`` (None: every channel, also those without
+    a channel record) and log times in [start_ns, end_ns); in log-time order (ties in file
+    order), or in file order.
 
-        groups = [c for c in check.chunks if channels.keys() & c.channels
-                  and (start_ns is None or c.end_ns >= start_ns)
-                  and (end_ns is None or c.start_ns < end_ns)]
+    :raises BagError: a chunk changed since the file was checked.
+    """
+    def keep(cid: int, log_time: int) -> bool:
+        return (channel_ids is None or cid in channel_ids) and (
+            start_ns is None or log_time >= start_ns) and (end_ns is None or log_time < end_ns)
 
-        def load(chunk) -> list:
-            try:
-                return read_chunk_messages(check.path, chunk)
-            except (ChunkDamage, OSError) as error:
-                raise BagError(f'{check.path}: chunk at byte {chunk.offset} can no longer be '
-                               f'read ({error})') from None
+    groups = [c for c in check.chunks
+              if (channel_ids is None or channel_ids & c.channels)
+              and (start_ns is None or c.end_ns >= start_ns)
+              and (end_ns is None or c.start_ns < end_ns)]
 
-        loose = [m for m in read_loose_messages(check.path, check.loose) if keep(m[1], m[0])] \
-            if check.loose else []
-        if not ordered:
-            for item in loose:
-                yield build(item)
-            for chunk in groups:
-                for item in load(chunk):
-                    if keep(item[1], item[0]):
-                        yield build(item)
-            return
-        # Chunks may overlap in time: load each chunk when the earliest message not yet
-        # yielded is no earlier than the chunk's first message (its checked start).
-        groups.sort(key=lambda c: (c.start_ns, c.offset))
-        heap: list = []
-        for n, item in enumerate(sorted(loose, key=lambda m: m[0])):
-            heap.append((item[0], -1, n, item))
-        heapq.heapify(heap)
-        index = 0
-        while index < len(groups) or heap:
-            if index < len(groups) and (not heap or groups[index].start_ns <= heap[0][0]):
-                chunk = groups[index]
-                for n, item in enumerate(load(chunk)):
-                    if keep(item[1], item[0]):
-                        heapq.heappush(heap, (item[0], chunk.offset, n, item))
-                index += 1
-                continue
-            yield build(heapq.heappop(heap)[3])
+    def load(chunk) -> list:
+        try:
+            return read_chunk_messages(check.path, chunk)
+        except (ChunkDamage, OSError) as error:
+            raise BagError(f'{check.path}: chunk at byte {chunk.offset} can no longer be '
+                           f'read ({error})') from None
+
+    loose = [m for m in read_loose_messages(check.path, check.loose) if keep(m[1], m[0])] \
+        if check.loose else []
+    if not ordered:
+        yield from loose
+        for chunk in groups:
+            for item in load(chunk):
+                if keep(item[1], item[0]):
+                    yield item
+        return
+    # Chunks may overlap in time: a chunk is loaded once the earliest message not yet yielded
+    # is no earlier than the chunk's first message (its checked start).
+    groups.sort(key=lambda c: (c.start_ns, c.offset))
+    heap = [(item[0], -1, n, item) for n, item in enumerate(loose)]
+    heapq.heapify(heap)
+    index = 0
+    while index < len(groups) or heap:
+        if index < len(groups) and (not heap or groups[index].start_ns <= heap[0][0]):
+            chunk = groups[index]
+            for n, item in enumerate(load(chunk)):
+                if keep(item[1], item[0]):
+                    heapq.heappush(heap, (item[0], chunk.offset, n, item))
+            index += 1
+            continue
+        yield heapq.heappop(heap)[3]
 
 
 def open_bag(path: str | Path, strict: bool = True) -> Bag:

@@ -53,13 +53,30 @@ def _info(args: argparse.Namespace) -> int:
 
 def _repair(args: argparse.Namespace) -> int:
     from timo_recorder.repair import repair
-    try:
-        result = repair(args.bag, keep_backup=not args.no_backup)
-    except (OSError, ValueError) as error:
-        print(f'timo bag repair: {error}', file=sys.stderr)
-        return 1
-    print(f"timo bag repair: {result['path']}: {result['messages']} messages recovered"
-          + (f" (reading stopped at: {result['stopped_at']})" if result['stopped_at'] else ''))
-    for topic, count in result['counts'].items():
-        print(f'  {topic}  {count}')
+
+    # refusals (not MCAP, empty, foreign, no bag) are BagErrors: one line, exit status 1
+    result = repair(args.bag, keep_backup=not args.no_backup)
+    if not result.changed:
+        print(f'timo bag repair: {result.path}: nothing to repair (it passes every check: '
+              f'{result.messages} messages); nothing was changed')
+        return 0
+    print(f'timo bag repair: {result.path}: {result.messages} messages kept')
+    for problem in result.problems:
+        print(f'  found: {problem}')
+    if result.dropped or result.dropped_unknown_chunks:
+        unknown = (f' and {result.dropped_unknown_chunks} damaged chunk(s) of unknown content'
+                   if result.dropped_unknown_chunks else '')
+        print(f'  dropped {result.dropped_messages} messages it cannot trust{unknown}:')
+        for topic, count in sorted(result.dropped.items()):
+            print(f'    {topic}  {count}')
+    for name, offset in result.cut_at.items():
+        print(f'  {name}: read up to byte {offset}; the bytes after it are lost')
+    print('  kept:')
+    for topic, count in result.counts.items():
+        print(f'    {topic}  {count}')
+    for backup in result.backups:
+        print(f'  the original is kept as {backup}')
+    if result.metadata_written:
+        print('  metadata.yaml rewritten (custom_data timo_recorder.repair says what was '
+              'dropped)')
     return 0
