@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 
 
 def add_record_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -31,14 +32,66 @@ def add_record_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_run)
 
 
+def checked_output(text: str) -> Path:
+    """The bag directory to record into, refused before anything starts if recording there
+    could overwrite or mix with something: an existing file, a directory that is not empty
+    (an earlier recording), or a place that cannot be created.
+
+    :raises timo_cli.cli.UsageError: saying which and why.
+    """
+    from timo_cli.cli import UsageError
+    path = Path(text)
+    if path.is_symlink() and not path.exists():
+        raise UsageError(f'--output {text}: a dangling symbolic link')
+    if path.exists():
+        if not path.is_dir():
+            raise UsageError(f'--output {text}: is a file, not a bag directory; nothing was '
+                             'recorded and the file is unchanged')
+        if any(path.iterdir()):
+            raise UsageError(f'--output {text}: exists and is not empty (an earlier '
+                             'recording?); a recording is never overwritten: choose another '
+                             'name')
+    ancestor = path.parent if not path.exists() else path
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise UsageError(f'--output {text}: {ancestor} is a file, so the bag directory '
+                         'cannot be made')
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise UsageError(f'--output {text}: {ancestor} is not writable')
+    return path
+
+
+def _quoted(text: str) -> str:
+    """A -p value that rcl reads as this exact string (single-quoted YAML)."""
+    return "'" + text.replace("'", "''") + "'"
+
+
 def _run(args: argparse.Namespace) -> int:
-    if args.domain is not None:
-        os.environ['ROS_DOMAIN_ID'] = str(args.domain)
+    from timo_cli.cli import UsageError
     from timo_recorder import record_node
 
-    ros_args = ['--ros-args']
-    if args.output:
-        ros_args += ['-p', f'output:={args.output}']
+    # every check before anything starts (no node, no file)
+    if args.domain is not None and not 0 <= args.domain <= 232:
+        raise UsageError(f'--domain {args.domain}: a ROS_DOMAIN_ID is 0-232')
+    if args.chunk_size is not None and args.chunk_size <= 0:
+        raise UsageError(f'--chunk-size {args.chunk_size}: must be > 0 bytes')
+    if args.chunk_interval is not None and not args.chunk_interval >= 0:
+        raise UsageError(f'--chunk-interval {args.chunk_interval:g}: must be >= 0 s '
+                         '(0: by size only)')
+    if args.namespace:
+        from timo_cli.names import checked_namespace
+        checked_namespace(args.namespace, '--namespace')
+    if args.topics:
+        try:
+            record_node.topic_selection(' '.join(args.topics))
+        except ValueError as error:
+            raise UsageError(f'--topics: {error}') from None
+    output = checked_output(args.output or record_node.default_output())
+    if args.domain is not None:
+        os.environ['ROS_DOMAIN_ID'] = str(args.domain)
+
+    ros_args = ['--ros-args', '-p', f'output:={_quoted(str(output))}']
     if args.namespace:
         ros_args += ['-r', f'__ns:={args.namespace}']
     if args.chunk_size is not None:
@@ -48,5 +101,5 @@ def _run(args: argparse.Namespace) -> int:
     if args.cpu_priority is not None:
         ros_args += ['-p', f'cpu_priority:={args.cpu_priority}']
     if args.topics:
-        ros_args += ['-p', f'topics:={" ".join(args.topics)}']
+        ros_args += ['-p', f'topics:={_quoted(" ".join(args.topics))}']
     return record_node.main(['timo_record'] + ros_args)
