@@ -148,11 +148,29 @@ def main(args: Sequence[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     except Exception as error:  # noqa: BLE001 - re-raised unless it is a user's mistake
-        code = getattr(error, 'exit_code', None)
-        if not isinstance(code, int) or isinstance(code, bool):
+        found = _user_error(error)
+        if found is None:
             raise
-        print(f'{command}: {error}', file=sys.stderr)
+        code, message = found
+        print(f'{command}: {message}', file=sys.stderr)
         return code
+
+
+def _user_error(error: Exception) -> tuple[int, str] | None:
+    """(exit code, one-line message) of an exception that reports a user's mistake, else
+    None (a bug: it keeps its traceback).
+
+    Ours carry an ``exit_code``; rclpy's refusal of a name given on the command line (a
+    namespace, a topic, a node name) is one too, whichever verb passed it on.
+    """
+    code = getattr(error, 'exit_code', None)
+    if isinstance(code, int) and not isinstance(code, bool):
+        return code, ' '.join(str(error).split('\n'))
+    exceptions = sys.modules.get('rclpy.exceptions')
+    if exceptions is not None and isinstance(error, exceptions.NameValidationException):
+        lines = str(error).splitlines()           # rclpy: reason, the name, a caret
+        return 2, ' '.join(line.strip() for line in lines[:2])
+    return None
 
 
 if __name__ == '__main__':

@@ -77,7 +77,7 @@ def _run(args: argparse.Namespace) -> int:
     if not args.rate > 0:
         raise UsageError(f'--rate {args.rate:g}: must be > 0')
     if args.namespace:
-        from timo_cli.names import checked_namespace
+        from timo_cli.arguments import checked_namespace
         checked_namespace(args.namespace, '--namespace')
     paused = threading.Event()
     if args.start_paused:

@@ -80,7 +80,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f'--chunk-interval {args.chunk_interval:g}: must be >= 0 s '
                          '(0: by size only)')
     if args.namespace:
-        from timo_cli.names import checked_namespace
+        from timo_cli.arguments import checked_namespace
         checked_namespace(args.namespace, '--namespace')
     if args.topics:
         try:

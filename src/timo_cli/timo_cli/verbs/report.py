@@ -35,7 +35,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
         raise UsageError(f'--out {args.out}: exists and is not a directory')
     if args.namespace is not None:
-        from timo_cli.names import checked_namespace
+        from timo_cli.arguments import checked_namespace
         checked_namespace(args.namespace, '--namespace')
     from timo_analysis.report import write_report
 

@@ -37,6 +37,8 @@ def _run(args: argparse.Namespace) -> int:
     if not args.out:
         print('timo sim: --out FILE.npz is required', file=sys.stderr)
         return 2
+    from timo_cli.arguments import checked_output_file
+    checked_output_file(args.out)               # before the run, not after it
     try:
         scenario = load_scenario(args.scenario, tuple(args.overrides))
     except (OSError, ValueError, TypeError) as error:

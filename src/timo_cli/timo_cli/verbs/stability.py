@@ -90,7 +90,11 @@ def _run(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario, tuple(args.overrides))
         estimates = None
         if args.estimates is not None:
-            estimates = tuple(float(x) for x in args.estimates.split(','))
+            try:
+                estimates = tuple(float(x) for x in args.estimates.split(','))
+            except ValueError:
+                raise ValueError(f'--estimates = {args.estimates!r} must be 5 numbers '
+                                 'K,M,EI,J,Ih') from None
             if len(estimates) != 5:
                 raise ValueError(f'--estimates = {args.estimates!r} must be 5 numbers '
                                  'K,M,EI,J,Ih')

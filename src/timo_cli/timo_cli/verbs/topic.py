@@ -354,8 +354,8 @@ def _run_list(args: argparse.Namespace) -> int:
 def _run_echo(args: argparse.Namespace) -> int:
     import rclpy
 
+    from timo_cli.arguments import checked_topic
     from timo_cli.cli import UsageError
-    from timo_cli.names import checked_topic
     from timo_recorder.replay import message_class
     topic = checked_topic(args.topic_name)
     limit = 1 if args.once else args.count
@@ -425,7 +425,7 @@ def _run_hz(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
 
-    from timo_cli.names import checked_topic
+    from timo_cli.arguments import checked_topic
     from timo_recorder.replay import message_class
     topic = checked_topic(args.topic_name)
     node = _node()

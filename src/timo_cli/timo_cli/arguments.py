@@ -1,4 +1,7 @@
-"""ROS names given on the command line, checked before any node exists (one line on error)."""
+"""Command-line values checked before anything starts: ROS names, output paths.
+
+Each check raises :class:`timo_cli.cli.UsageError` (one line, exit status 2).
+"""
 from __future__ import annotations
 
 
@@ -39,3 +42,25 @@ def checked_namespace(text: str, what: str = 'namespace') -> str:
     except NameValidationException as error:
         raise UsageError(f'{what} {text!r}: {_first_line(error)}') from None
     return name
+
+
+def checked_output_file(text: str, option: str = '--out') -> None:
+    """An output file that can be written: not a directory, its folder not a file.
+
+    :raises timo_cli.cli.UsageError: naming the option and the reason.
+    """
+    import os
+    from pathlib import Path
+
+    from timo_cli.cli import UsageError
+    path = Path(text)
+    if path.is_dir():
+        raise UsageError(f'{option} {text}: is a directory, not a file name')
+    ancestor = path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise UsageError(f'{option} {text}: {ancestor} is a file, not a folder')
+    if not os.access(ancestor, os.W_OK | os.X_OK) or (
+            path.exists() and not os.access(path, os.W_OK)):
+        raise UsageError(f'{option} {text}: cannot be written (permission denied)')
