@@ -49,7 +49,8 @@ def add_play_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_run)
 
 
-def _progress_printer(bag, stream=sys.stderr):
+def _progress_printer(bag, stream=None):
+    stream = stream or sys.stderr          # the stream of now, not of import time
     tty = stream.isatty()
     start = bag.start_ns or 0
     duration = bag.duration_ns * 1e-9
