@@ -52,8 +52,8 @@ import yaml
 ROS_PARAMETERS = 'ros__parameters'
 
 BOOL, INTEGER, DOUBLE, STRING = 'BOOL', 'INTEGER', 'DOUBLE', 'STRING'
-BOOL_ARRAY, INTEGER_ARRAY, DOUBLE_ARRAY, STRING_ARRAY = (
-    'BOOL_ARRAY', 'INTEGER_ARRAY', 'DOUBLE_ARRAY', 'STRING_ARRAY')
+BOOL_ARRAY, INTEGER_ARRAY, DOUBLE_ARRAY, STRING_ARRAY, BYTE_ARRAY = (
+    'BOOL_ARRAY', 'INTEGER_ARRAY', 'DOUBLE_ARRAY', 'STRING_ARRAY', 'BYTE_ARRAY')
 NOT_SET = 'NOT_SET'
 
 _TRUE = frozenset('Y y yes Yes YES true True TRUE on On ON'.split())
@@ -69,10 +69,16 @@ class ScenarioError(ValueError):
     """A scenario file, a ``--set`` value or a parameter value that the twin refuses.
 
     The message says where (file and line, or the ``--set`` text), which parameter, and why;
-    ``timo`` prints it as one line and exits with :attr:`exit_code`.
+    ``timo`` prints it as one line and exits with :attr:`exit_code`.  :attr:`reason` is the
+    why alone: for a parameter value, the text the node itself gives (rclpy's exception, or
+    the core's ValueError), without the place and without a hint.
     """
 
     exit_code = 2
+
+    def __init__(self, message: str, reason: str | None = None) -> None:
+        super().__init__(message)
+        self.reason = message if reason is None else reason
 
 
 # --- scalars: rcl's get_value --------------------------------------------------------------
@@ -143,6 +149,8 @@ def type_of(value: Any) -> str:
         if isinstance(value, kind):
             return name
     if isinstance(value, (list, tuple)):
+        if not value:                   # rclpy: all() of nothing is true for bytes first
+            return BYTE_ARRAY
         for kind, name in ((bool, BOOL_ARRAY), (int, INTEGER_ARRAY), (float, DOUBLE_ARRAY),
                            (str, STRING_ARRAY)):
             if all(isinstance(v, kind) for v in value):
@@ -429,7 +437,13 @@ def check_declared(declarations: Sequence[Declaration], values: Mapping[str, Any
                 if declaration.type == DOUBLE and type_of(values[declaration.name]) == INTEGER:
                     hint = (f' (a double needs a decimal point: '
                             f'{values[declaration.name]}.0)')
-                raise ScenarioError(f'{where[declaration.name]}: {reason}{hint}')
+                raise ScenarioError(f'{where[declaration.name]}: {reason}{hint}', reason)
+
+
+def uninitialized(name: str) -> str:
+    """rclpy's ParameterUninitializedException text: what ``get_parameter`` raises for a
+    parameter declared without a value (a NOT_SET override: ``[]``, ``{}``, a comment)."""
+    return f"The parameter '{name}' is not initialized: {name}"
 
 
 def names(declarations: Iterable[Declaration]) -> tuple[str, ...]:

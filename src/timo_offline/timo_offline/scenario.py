@@ -251,7 +251,7 @@ def _core(build, values: dict[str, Any], where: dict[str, str], source: str):
         text = str(error)
         match = re.match(r'(\w+) = ', text)
         place = where.get(match.group(1), source) if match else source
-        raise ScenarioError(f'{place}: {text}') from None
+        raise ScenarioError(f'{place}: {text}', text) from None
 
 
 def _check_plant_node_settings(values: dict[str, Any], where: dict[str, str],
@@ -281,6 +281,13 @@ def _scenario(merged: _Values, source: str) -> Scenario:
     plant_values, plant_where = merged.values[PLANT_SECTION], merged.where[PLANT_SECTION]
     gain_values, gain_where = merged.values[CONTROLLER_SECTION], merged.where[CONTROLLER_SECTION]
     params.check_declared(PLANT_DECLARATIONS, plant_values, plant_where)
+    for declaration in PLANT_DECLARATIONS[len(_RCLPY_DECLARATIONS):]:
+        # the plant reads every parameter with get_parameter, which refuses a NOT_SET one
+        # (the controller passes it on: its core names it)
+        if declaration.name in plant_values and plant_values[declaration.name] is None:
+            reason = params.uninitialized(declaration.name)
+            raise ScenarioError(f'{plant_where[declaration.name]}: {reason} (an empty value: '
+                                'write one)', reason)
     plant = _core(lambda: PlantParameters(**{k: v for k, v in plant_values.items()
                                              if k in PLANT_FIELDS}),
                   plant_values, plant_where, source)
