@@ -202,6 +202,61 @@ def test_report_of_two_bags_has_both_loops(bags, tmp_path):
     assert len(row.split('|')) == 6
 
 
+def _copy_without(source: Path, target: Path, drop, custom_data=None) -> Path:
+    """A copy of a bag without the messages ``drop(topic, log_time)`` selects (what a
+    stalled recorder leaves), with the recorder's writer and ``custom_data``."""
+    from timo_recorder.bag_reader import open_bag
+    from timo_recorder.bag_writer import BagWriter as RecorderWriter
+    with open_bag(source) as bag, RecorderWriter(target, custom_data=custom_data) as out:
+        channels = {name: out.add_topic(name, info.type, info.qos_text)
+                    for name, info in bag.topics.items()}
+        for message in bag.messages():
+            if not drop(message.topic, message.log_time_ns):
+                out.write(channels[message.topic], message.data, log_time=message.log_time_ns,
+                          publish_time=message.publish_time_ns)
+    return target
+
+
+def test_a_bag_with_lost_samples_is_reported_as_incomplete(bags, tmp_path, capsys):
+    """The issue's case: a recorder stopped for a while loses disturbance and controller_state
+    samples that no counter of its reported.  The report still runs, but says so: per topic on
+    stderr and in metrics.md, and in metrics.json (input_complete false, the count).  A loss
+    the recorder counted (its stamp_gaps in custom_data) is reported too, even where the
+    stamps cannot show it."""
+    from timo_cli.cli import main
+
+    window = (500_000_000, 700_000_000)                        # 0.2 s: 400 periods
+
+    def stalled(topic: str, log_time: int) -> bool:
+        return topic.endswith(('/disturbance', '/controller_state')) and (
+            window[0] <= log_time < window[1])
+    bag = _copy_without(bags['closed'], tmp_path / 'stalled', stalled, custom_data={
+        'timo_recorder.stamp_gaps': '{"boundary_state": 0, "clock": 3, "command": 0}'})
+    run = load_bag(bag)
+    check = run.input_check()
+    assert not check.complete
+    assert check.missing == {'disturbance': 400, 'controller_state': 400, 'clock': 3}
+    assert check.expected['disturbance'] == 4001
+    assert main(['report', str(bag), '--out', str(tmp_path / 'report')]) == 0
+    err = capsys.readouterr().err
+    assert 'WARNING' in err and 'disturbance: 400 of 4001 samples missing' in err
+    assert 'clock: 3' in err and 'counted by the recorder' in err
+    document = json.loads((tmp_path / 'report' / 'metrics.json').read_text())
+    metrics = document['runs']['closed loop']
+    assert metrics['input_complete'] is False and metrics['input_missing_samples'] == 803
+    assert document['input']['closed loop']['missing']['controller_state'] == 400
+    assert 'controller_state: 400 of 4001 samples missing' in (
+        tmp_path / 'report' / 'metrics.md').read_text()
+    # the samples that are there are used: metrics over the rest, NaN rows left out
+    assert metrics['K_hat_final'] is not None
+
+
+def test_a_whole_bag_is_complete(bags):
+    for name in ('closed', 'open'):
+        check = load_bag(bags[name]).input_check()
+        assert check.complete and not check.missing and not check.warnings, check
+
+
 # --- Foxglove layout -----------------------------------------------------------------------
 
 def _topic_references(node, found):
