@@ -41,6 +41,16 @@ from timo_cli.cli import main
 PERIODS = 300
 
 
+@pytest.fixture(autouse=True)
+def _rclpy_left_as_found():
+    """A verb run in this process may init rclpy and, refusing, not shut it down (timo twin
+    with a bad namespace does: a process would just end); the next tests init it again."""
+    yield
+    if 'rclpy' in sys.modules:
+        import rclpy
+        rclpy.try_shutdown()
+
+
 def timo(capsys, *argv: str) -> tuple[int, str, str]:
     """Run ``timo argv`` in this process: (exit status, stdout, stderr); no traceback."""
     code = main([str(a) for a in argv])
