@@ -481,3 +481,30 @@ def test_a_scenario_reads_back_as_written(plant, gains) -> None:
         return                                      # a combination the cores refuse
     text = yaml.safe_dump(scenario.to_yaml_dict(), sort_keys=False)
     assert load_scenario_text(text, 'written.yaml') == scenario
+
+
+def test_the_node_only_keys_are_the_plant_nodes_settings():
+    """The loader validates exactly the settings the plant node keeps for itself (a setting
+    added to the node and not to NODE_ONLY_KEYS would be passed to the run core and refused)."""
+    from timo_sim_node.core.run import NODE_ONLY_KEYS
+    from timo_sim_node.plant_node import NodeSettings, fields_of
+
+    assert set(NODE_ONLY_KEYS) == set(fields_of(NodeSettings))
+
+
+def test_override_texts_reach_a_params_file_typed_as_rcl_types_them():
+    """timo twin/demo (composed) hand --set texts to the container in a params file: a dumped
+    text would be a quoted string there, and the node would refuse it for a double."""
+    import yaml
+
+    from timo_offline.scenario import node_overrides, params_file_values
+
+    texts = node_overrides(['timo_plant.duration=0.0', 'timo_plant.segments=40',
+                            'timo_plant.mode=realtime', 'timo_plant.hub_clamped=true',
+                            'timo_controller.adaptation_gain1=[1.0, 2.0]'])
+    assert texts['timo_plant']['duration'] == '0.0'
+    typed = {node: params_file_values(values) for node, values in texts.items()}
+    assert typed['timo_plant'] == {'duration': 0.0, 'segments': 40, 'mode': 'realtime',
+                                   'hub_clamped': True}
+    assert typed['timo_controller'] == {'adaptation_gain1': [1.0, 2.0]}
+    assert yaml.safe_load(yaml.safe_dump(typed)) == typed

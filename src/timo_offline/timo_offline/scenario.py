@@ -36,7 +36,7 @@ from timo_sim_node.core import InitialState, PlantParameters
 from timo_sim_node.core.run import NODE_ONLY_KEYS, RunSettings
 
 __all__ = ['PAPER_SCENARIO', 'Scenario', 'ScenarioError', 'load_scenario', 'node_overrides',
-           'parse_override', 'scenario_from_dict', 'set_value']
+           'params_file_values', 'parse_override', 'scenario_from_dict', 'set_value']
 
 PLANT_SECTION = 'timo_plant'
 CONTROLLER_SECTION = 'timo_controller'
@@ -151,22 +151,25 @@ PLANT_DECLARATIONS = _declarations(
     params.double('length', 0.0, 1e3), params.double('bending_stiffness', 0.0, 1e9),
     params.double('rotary_inertia', 0.0, 1e6), params.double('tip_inertia', 0.0, 1e6),
     params.double('hub_inertia', 0.0, 1e6), params.double('shear_stiffness', 0.0, 1e9),
-    params.integer('segments', 2, 100000), params.double('time_step', 0.0, 1.0),
+    params.integer('segments', 2, 10000), params.double('time_step', 0.0, 1.0),
     params.boolean('hub_clamped'), params.double('duration', 0.0, 1e7),
     params.double('control_period', 0.0, 10.0), params.string('initial_shape'),
     params.double('initial_hub_angle', -1e3, 1e3), params.string('disturbance'),
+    params.double('disturbance_scale', 0.0, 1e6),
     params.integer('profile_decimation', 1, 1000000), params.string('mode'),
-    params.double('real_time_factor', 0.001, 1000.0),
+    params.double('real_time_factor', 0.001, 1000.0), params.boolean('busy_wait'),
+    params.double('answer_grace', 0.0, 1.0),
     params.double('controller_timeout', 0.001, 3600.0),
     params.double('resend_interval', 0.001, 60.0), params.double('give_up_timeout', 0.0, 1e7),
-    params.string('frame_id'), params.integer('start_subscribers', 1, 1000),
+    params.string('frame_id'), params.double('divergence_bound', 1.0, 1e300),
+    params.integer('start_subscribers', 1, 1000),
     params.integer('start_listeners', 0, 1000), params.dynamic('cpu_affinity'),
 )
 
 _POSITIVE = (0.0, math.inf)
 #: The controller node's parameters in its declaration order (``timo_controller_node.
-#: controller_node._PARAMETERS``, then start_subscribers, start_listeners, open_loop and
-#: cpu_affinity, declared one by one after them).
+#: controller_node._PARAMETERS``, then start_subscribers, start_listeners, open_loop,
+#: max_stamp_jump and cpu_affinity, declared one by one after them).
 CONTROLLER_DECLARATIONS = _declarations(
     *(params.double(name, *_POSITIVE) for name in ('k1', 'k2', 'k3', 'k4', 'k5')),
     params.double_array('adaptation_gain1'), params.double_array('adaptation_gain2'),
@@ -177,7 +180,8 @@ CONTROLLER_DECLARATIONS = _declarations(
     params.double('control_period', *_POSITIVE), params.double('link_length', *_POSITIVE),
     params.boolean('project_inertia_estimates'),
     params.integer('start_subscribers', 1, 1000), params.integer('start_listeners', 0, 1000),
-    params.boolean('open_loop'), params.dynamic('cpu_affinity'),
+    params.boolean('open_loop'), params.double('max_stamp_jump', 0.0, 1e6),
+    params.dynamic('cpu_affinity'),
 )
 
 DECLARATIONS = {PLANT_SECTION: PLANT_DECLARATIONS, CONTROLLER_SECTION: CONTROLLER_DECLARATIONS}
@@ -359,6 +363,15 @@ def node_overrides(texts: tuple[str, ...] | list[str]) -> dict[str, dict[str, st
         section, name, value = _split_override(text)
         grouped[section][name] = value
     return grouped
+
+
+def params_file_values(values: dict[str, object]) -> dict[str, object]:
+    """``{name: -p text or value}`` → the values a params file must hold for the node to read
+    the same: a text is typed as rcl types ``-p name:=<text>`` (``'3.0'`` a double, ``'[1, 2]'``
+    an integer array), any other value is kept.  A YAML dump of the texts themselves would
+    quote them, and the node would refuse a string for a double."""
+    return {name: params.parse_value(value, f'{name}:={value}') if isinstance(value, str)
+            else value for name, value in values.items()}
 
 
 def read_scenario_file(path: str | Path) -> str:

@@ -66,6 +66,7 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
     """Run one scenario over the graph with the recorder into ``bag`` (which must not exist);
     return the exit codes.  Raises RuntimeError with the nodes' own reasons if one stops."""
     from timo_bringup.twin import executable, start_container, start_node, stop_process
+    from timo_offline.scenario import params_file_values
 
     log_dir = bag.parent / f'{bag.name}_logs'
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -76,7 +77,8 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
     if layout == 'composed':
         procs['container'], watched = start_container(
             ['plant', 'controller', 'recorder'] + (['live'] if live else []), path, None,
-            {'timo_plant': plant_params, 'timo_controller': ctrl_params,
+            {'timo_plant': params_file_values(plant_params),
+             'timo_controller': params_file_values(ctrl_params),
              'timo_recorder': {'output': str(bag)},
              'timo_live': {'port': live_port} if live else {}}, env, log_dir)
     else:

@@ -114,7 +114,10 @@ def _composed(args, path, plant_params, ctrl_params, final_stamp, timeout, log_d
 
     roles = (['plant', 'controller'] + (['recorder'] if args.record else [])
              + (['live'] if args.live else []))
-    parameters = {'timo_plant': plant_params, 'timo_controller': ctrl_params}
+    from timo_offline.scenario import params_file_values
+
+    parameters = {'timo_plant': params_file_values(plant_params),
+                  'timo_controller': params_file_values(ctrl_params)}
     if args.record:
         parameters['timo_recorder'] = {'output': str(Path(args.record).resolve())}
     if args.live:

@@ -15,9 +15,9 @@ from timo_sim_node.core.plant import InitialState, paper_initial_state, rest_sta
 INITIAL_SHAPES = ('paper', 'rest')
 #: Plant-node settings that do not change the numbers of a run (mode, pacing, time-outs).  The
 #: scenario loader accepts them in the plant section and the one-process runner ignores them.
-NODE_ONLY_KEYS = ('mode', 'real_time_factor', 'controller_timeout', 'resend_interval',
-                  'give_up_timeout', 'frame_id', 'divergence_bound', 'start_subscribers',
-                  'start_listeners', 'cpu_affinity')
+NODE_ONLY_KEYS = ('mode', 'real_time_factor', 'busy_wait', 'answer_grace', 'controller_timeout',
+                  'resend_interval', 'give_up_timeout', 'frame_id', 'divergence_bound',
+                  'start_subscribers', 'start_listeners', 'cpu_affinity')
 
 
 @dataclass(frozen=True)
