@@ -95,9 +95,9 @@ def write_twin_bag(directory: Path, periods: int = 400, chunk_size: int = 8192) 
             stamp = k * PERIOD_NS
             values = [0.001 * k + i for i in range(10)]
             bag.write(state, serialize_message(convert.measurement_to_msg(values, stamp)),
-                      publish_time=stamp)
+                      log_time=stamp)
             bag.write(command, serialize_message(convert.command_to_msg(
-                [0.5, -0.25, 0.125], stamp, JointState())), publish_time=stamp)
+                [0.5, -0.25, 0.125], stamp, JointState())), log_time=stamp)
     return directory
 
 

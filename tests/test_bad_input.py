@@ -113,7 +113,7 @@ BAD_SCENARIOS = [
      "Trying to set parameter 'hub_clamped' to 'maybe' of type 'STRING', expecting type "
      "'BOOL'"),
     ('out of the declared range', PLANT + '    segments: 1\n',
-     'Parameter segments out of range. Min: 2, Max: 100000, value: 1'),
+     'Parameter segments out of range. Min: 2, Max: 10000, value: 1'),
     ('a negative mass', PLANT + '    tip_mass: -1.0\n', 'Parameter tip_mass out of range'),
     ('refused by the core', PLANT + '    mass_per_length: 0.0\n',
      'mass_per_length = 0.0 is out of range: must be > 0'),
@@ -491,6 +491,16 @@ def test_record_refuses_to_record_over_anything(healthy, tmp_path, capsys) -> No
     assert not (tmp_path / 'new').exists()
 
 
+@pytest.mark.parametrize('domain', ['233', '-5'])
+def test_demo_refuses_a_domain_dds_has_not(domain, tmp_path, capsys, monkeypatch) -> None:
+    """Before any node starts and before anything is written (Fast DDS would fail to create
+    the participant in every node, and the demo would report three crashed processes)."""
+    monkeypatch.chdir(tmp_path)
+    code, _, err = timo(capsys, 'demo', '--domain', domain, '--out', 'never_bags')
+    assert code == 2 and f'--domain {domain} is out of range' in one_line(err, 'demo'), err
+    assert '0 to 232' in err and not (tmp_path / 'never_bags').exists()
+
+
 @pytest.mark.parametrize('argv, message', [
     (('topic', 'echo', 'bad name!'), 'Invalid topic name'),
     (('topic', 'echo', '/a//b'), "must not contain repeated '/'"),
@@ -547,3 +557,20 @@ def test_the_installed_command_prints_one_line_and_no_traceback(healthy, layout,
         assert 'Traceback' not in result.stderr, result.stderr
         errors = [line for line in result.stderr.splitlines() if line.startswith('timo ')]
         assert len(errors) == 1 and message in errors[0], (argv, result.stderr)
+
+
+def test_stability_refuses_a_grid_too_large_for_its_dense_model(tmp_path, capsys,
+                                                                monkeypatch) -> None:
+    """The plant runs to 10000 segments; the linearised loop is dense (size 4N+2), so beyond
+    1000 segments timo stability names the limit instead of running out of memory."""
+    from timo_sim_node.core.discretisation import MAX_LINEAR_MODEL_SEGMENTS
+
+    monkeypatch.chdir(tmp_path)
+    # a grid that large needs a step below its stability bound
+    code, _, err = timo(capsys, 'stability', '--set',
+                        f'timo_plant.segments={MAX_LINEAR_MODEL_SEGMENTS + 1}', '--set',
+                        'timo_plant.time_step=1e-7', '--set', 'timo_plant.control_period=1e-4',
+                        '--set', 'timo_controller.control_period=1e-4')
+    line = one_line(err, 'stability')
+    assert code == 2 and f'segments = {MAX_LINEAR_MODEL_SEGMENTS + 1} is out of range' in line
+    assert f'2 to {MAX_LINEAR_MODEL_SEGMENTS}' in line

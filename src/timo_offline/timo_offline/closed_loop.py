@@ -271,11 +271,11 @@ def save_run(path: str | Path, record: dict[str, NDArray]) -> Path:
 class ProgressLine:
     """A one-line progress indicator on stderr (rewritten in place on a terminal)."""
 
-    def __init__(self, label: str, stream=sys.stderr) -> None:
+    def __init__(self, label: str, stream=None) -> None:
         self.label = label
-        self.stream = stream
+        self.stream = sys.stderr if stream is None else stream   # the one of the call's time
         self.start = time.perf_counter()
-        self.tty = stream.isatty()
+        self.tty = self.stream.isatty()
         self.last_percent = -1
 
     def __call__(self, k: int, total: int) -> None:

@@ -381,7 +381,8 @@ class _Walker:
             if op == Opcode.DATA_END:
                 self.data_end_at = pos
                 stored, = struct.unpack_from('<I', body, 0) if len(body) >= 4 else (0,)
-                if stored != 0 and crc_valid and stored != crc:
+                # a damaged chunk breaks this CRC too: it is reported as the chunk it is
+                if stored != 0 and crc_valid and stored != crc and not check.damaged:
                     check.problem(f'data section CRC mismatch (stored {stored:#010x}, computed '
                                   f'{crc:#010x}): bytes outside the chunks\' contents are '
                                   'corrupted (headers or indexes)')

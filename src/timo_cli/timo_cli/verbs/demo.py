@@ -154,6 +154,10 @@ def _run(args: argparse.Namespace) -> int:
     from timo_analysis.report import write_report
     from timo_offline.scenario import PAPER_SCENARIO, load_scenario, node_overrides
 
+    if args.domain is not None and not 0 <= args.domain <= 232:
+        print(f'timo demo: --domain {args.domain} is out of range: a ROS_DOMAIN_ID is 0 to 232',
+              file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(args.scenario, tuple(args.overrides))
         overrides = node_overrides(args.overrides)

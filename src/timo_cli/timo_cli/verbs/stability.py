@@ -73,9 +73,9 @@ def _run(args: argparse.Namespace) -> int:
             if len(estimates) != 5:
                 raise ValueError(f'--estimates = {args.estimates!r} must be 5 numbers '
                                  'K,M,EI,J,Ih')
+        report = stability_report(scenario, estimates)
     except (OSError, ValueError, TypeError) as error:
         print(f'timo stability: {error}', file=sys.stderr)
         return 2
-    report = stability_report(scenario, estimates)
     print(json.dumps(report, indent=2) if args.json else _format(report))
     return 0

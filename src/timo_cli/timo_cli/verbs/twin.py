@@ -62,6 +62,9 @@ def _run(args: argparse.Namespace) -> int:
 
     overrides = list(args.overrides)
     try:
+        if args.namespace:
+            from timo_cli.arguments import checked_namespace
+            args.namespace = checked_namespace(args.namespace, '--namespace')
         overrides_by_node = node_overrides(overrides)
         endless = float(overrides_by_node[PLANT_SECTION].get('duration', 1.0)) == 0.0
         # duration 0 (until stopped) is for the nodes: check the rest with a finite one

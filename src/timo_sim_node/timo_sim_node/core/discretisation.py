@@ -187,9 +187,23 @@ class LinearModel:
     labels: tuple[str, ...]
 
 
+#: The largest grid the dense linear model (and the closed-loop eigenvalues on it) is built
+#: for: A is (4N+2)², 0.5 GB and about a minute of eigenvalues at N = 1000, O(N²) memory and
+#: O(N³) time beyond.  The plant itself runs to ``MAX_SEGMENTS`` of the node.
+MAX_LINEAR_MODEL_SEGMENTS = 1000
+
+
 def linear_model(p: PlantLike) -> LinearModel:
-    """Build :class:`LinearModel` from the stiffness and masses above."""
+    """Build :class:`LinearModel` from the stiffness and masses above (dense).
+
+    :raises ValueError: naming ``segments`` beyond :data:`MAX_LINEAR_MODEL_SEGMENTS`.
+    """
     n = p.segments
+    if n > MAX_LINEAR_MODEL_SEGMENTS:
+        raise ValueError(f'segments = {n} is out of range for the linearised model: must be 2 '
+                         f'to {MAX_LINEAR_MODEL_SEGMENTS} (dense matrices of size 4N+2, '
+                         'O(N²) memory and O(N³) eigenvalues; the stability conditions do not '
+                         'depend on the grid)')
     dz = p.length / p.segments
     s, d = stiffness_and_mass(p)
     size = s.shape[0]
