@@ -10,6 +10,7 @@ Python code they port (the controller's ``update``, the plant's ``measurement`` 
 """
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 
@@ -227,7 +228,13 @@ def test_paper_disturbance_sampled_alone_or_in_an_array_is_the_same() -> None:
 
 @pytest.mark.parametrize('value', ['-1.0', '.nan', 'true'])
 def test_bad_disturbance_scale_is_named(value: str) -> None:
-    """disturbance_scale must be a finite float >= 0: the error names it and the range."""
+    """disturbance_scale must be a finite float >= 0: the loader refuses it as the plant
+    node's descriptor does (its range, its type), the run core with its own rule."""
+    with pytest.raises(ValueError, match=r"disturbance_scale out of range Min: 0.0, Max: "
+                                         r"1000000.0|parameter 'disturbance_scale' to 'True' "
+                                         r"of type 'BOOL', expecting type 'DOUBLE'"):
+        load_scenario(overrides=(f'timo_plant.disturbance_scale={value}',))
+    from timo_sim_node.core.run import RunSettings
     with pytest.raises(ValueError, match=r'disturbance_scale = .* is out of range: must be a '
                                          r'finite float >= 0'):
-        load_scenario(overrides=(f'timo_plant.disturbance_scale={value}',))
+        RunSettings(disturbance_scale={'-1.0': -1.0, '.nan': math.nan, 'true': True}[value])

@@ -212,8 +212,7 @@ def _copy_without(source: Path, target: Path, drop, custom_data=None) -> Path:
                     for name, info in bag.topics.items()}
         for message in bag.messages():
             if not drop(message.topic, message.log_time_ns):
-                out.write(channels[message.topic], message.data, log_time=message.log_time_ns,
-                          publish_time=message.publish_time_ns)
+                out.write(channels[message.topic], message.data, log_time=message.log_time_ns)
     return target
 
 

@@ -150,7 +150,7 @@ stability: true
     # the stability core takes M > 0 only (the plant takes M >= 0): a column says so
     assert 'tip_mass = 0.0' in diverged['stability_error']
     assert ok['conditions_all_hold'] is False and ok['linearised_stable'] is True
-    assert invalid['status'] == 'invalid' and 'tip_mass = -1.0' in invalid['reason']
+    assert invalid['status'] == 'invalid' and 'tip_mass out of range Min: 0.0' in invalid['reason']
     assert ok['status'] == 'ok' and ok['tip_deflection_rms_late'] > 0
     written = write_outputs(spec, run_sweep(spec, tmp_path / 'out', serial=True,
                                             quiet=True), tmp_path / 'out')
@@ -187,7 +187,8 @@ def test_outputs_of_a_2d_grid_and_a_monte_carlo(tmp_path: Path) -> None:
     ('random: {timo_plant.tip_mass: {uniform: [1.0, 2.0]}}', 'samples = None'),
     ('grid: {timo_controller.k3: [1.0]}\nsamples: 3', 'needs random draws'),
     ('sample: 3', "unknown keys ['sample']"),
-    ('base: {set: [timo_plant.tip_mas=1.0]}', "unknown timo_plant parameters ['tip_mas']"),
+    ('base: {set: [timo_plant.tip_mas=1.0]}',
+     "unknown timo_plant parameter 'tip_mas' (did you mean 'tip_mass'?"),
     ('random: {timo_controller.k_hat0: {relative: 0.5}}\nsamples: 2', 'zero base value'),
 ])
 def test_bad_sweep_files_are_named(tmp_path: Path, text: str, message: str) -> None:
