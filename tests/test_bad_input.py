@@ -574,3 +574,39 @@ def test_stability_refuses_a_grid_too_large_for_its_dense_model(tmp_path, capsys
     line = one_line(err, 'stability')
     assert code == 2 and f'segments = {MAX_LINEAR_MODEL_SEGMENTS + 1} is out of range' in line
     assert f'2 to {MAX_LINEAR_MODEL_SEGMENTS}' in line
+
+
+@pytest.mark.ros
+def test_nodes_name_the_parameters_they_were_given_and_do_not_declare(capfd,
+                                                                      tmp_path) -> None:
+    """rclpy ignores a parameter a node does not declare (the node runs its default): each
+    node says so once at start-up, with the declared name it was probably meant to be."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from timo_controller_node.controller_node import ControllerNode
+    from timo_recorder.record_node import RecorderNode
+    from timo_sim_node.plant_node import PlantNode
+
+    (tmp_path / 'file').write_text('x')
+    context = Context()
+    rclpy.init(context=context, domain_id=231)
+    try:
+        for cls, typo, meant, extra in ((PlantNode, 'tip_mas', 'tip_mass', {}),
+                                        (ControllerNode, 'k55', 'k5', {}),
+                                        (RecorderNode, 'chunk_sise', 'chunk_size',
+                                         {'output': str(tmp_path / 'file' / 'bag')})):
+            overrides = [Parameter(typo, value=1.0)] + [Parameter(k, value=v)
+                                                        for k, v in extra.items()]
+            try:
+                node = cls(context=context, parameter_overrides=overrides)
+            except (OSError, ValueError):
+                node = None                    # the recorder refuses the output after warning
+            if node is not None:
+                assert not node.has_parameter(typo)
+                node.destroy_node()
+            err = capfd.readouterr().err
+            assert f'does not declare: {typo} (did you mean {meant}?)' in err, err
+    finally:
+        rclpy.shutdown(context=context)

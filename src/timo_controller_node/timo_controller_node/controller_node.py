@@ -213,6 +213,7 @@ class ControllerNode(Node):
                 floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6,
                                                          step=0.0)])).value)
         cpu_affinity = runtime.declare_cpu_affinity(self)
+        runtime.warn_undeclared(self)
         if runtime.apply_cpu_affinity(cpu_affinity):
             self.get_logger().info(f'on CPU {cpu_affinity}')
         if runtime.middleware_setup:

@@ -428,6 +428,7 @@ class LiveBridge:
             'cpu_priority', 'idle', "'idle' (SCHED_IDLE: only CPU time the loop leaves over) "
             "or 'normal'; applied by live_bridge, not in a process shared with the loop")))
         self.cpu_affinity = runtime.declare_cpu_affinity(node)
+        runtime.warn_undeclared(node)
 
         self._work = _Work()
         self._closed = False

@@ -142,6 +142,24 @@ def declare_cpu_affinity(node: Node) -> str:
     return value
 
 
+def warn_undeclared(node: Node) -> list[str]:
+    """Warn once about the parameters given to ``node`` (params file, ``-p``) that it does not
+    declare: rclpy ignores them and the node runs its default, so a typo (``tip_mas``) would
+    pass unnoticed.  Call after the node's last declaration; returns the names."""
+    import difflib
+    declared = set(getattr(node, '_parameters', {}))
+    extra = sorted(set(getattr(node, '_parameter_overrides', {})) - declared)
+    if extra:
+        hints = []
+        for name in extra:
+            close = difflib.get_close_matches(name, sorted(declared), n=1)
+            hints.append(f'{name} (did you mean {close[0]}?)' if close else name)
+        node.get_logger().warning(
+            f'ignoring parameters {node.get_name()} does not declare: {", ".join(hints)}; '
+            'it runs with its defaults for them')
+    return extra
+
+
 #: What :func:`init` did about Fast DDS (for the node's start-up log).
 middleware_setup = ''
 #: Set by SIGINT or SIGTERM once :func:`init` ran: :func:`spin` returns, the caller cleans up.

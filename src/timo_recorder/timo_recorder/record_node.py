@@ -161,6 +161,7 @@ class RecorderNode(Node):
         self.in_process_roles = tuple(in_process_roles)
         self.max_pending = int(self.declare_parameter('max_pending_bytes',
                                                       MAX_PENDING_BYTES).value)
+        runtime.warn_undeclared(self)
         self.bag = BagWriter(output, chunk_size=chunk_size, chunk_interval=chunk_interval,
                              compression=compression, background_io=True, custom_data={
                                  'timo_recorder.log_time': 'simulation time (message stamp)'})

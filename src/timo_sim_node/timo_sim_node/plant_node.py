@@ -238,6 +238,7 @@ class PlantNode(Node):
             elif value_range:
                 descriptor.integer_range = value_range
             self.declare_parameter(name, default, descriptor)
+        runtime.warn_undeclared(self)
         values = {name: self.get_parameter(name).value for name in PARAMETERS}
         self.params, self.run, self.settings = build_configuration(values)
         self._pending_values: dict[str, Any] = values

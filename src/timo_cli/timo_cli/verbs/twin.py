@@ -179,7 +179,11 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
         plant_params.setdefault('start_listeners', listeners)
         ctrl_params.setdefault('start_listeners', listeners)
     runtime.init(signals='flag')
-    monitor = LoopMonitor(args.namespace)
+    try:
+        monitor = LoopMonitor(args.namespace)
+    except BaseException:
+        rclpy.try_shutdown()
+        raise
     order = ['controller', 'plant'] if args.controller_first else ['plant', 'controller']
     procs = {}
     last_report = [-1]
