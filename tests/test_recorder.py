@@ -507,3 +507,68 @@ def test_topic_selection_reads_strings_and_lists() -> None:
         topic_selection('tip')
     with pytest.raises(ValueError, match='must be a string or a list of strings'):
         topic_selection(3)
+
+
+def _mount_namespaces() -> str | None:
+    """Why a private tmpfs cannot be mounted here (None: it can)."""
+    if os.geteuid() != 0:
+        return 'needs root (a tmpfs in a mount namespace of its own)'
+    probe = subprocess.run(['unshare', '-m', '--propagation', 'private', 'sh', '-c',
+                            'mount -t tmpfs -o size=1m timo_probe /mnt'],
+                           capture_output=True, text=True)
+    return None if probe.returncode == 0 else f'unshare/mount failed: {probe.stderr.strip()}'
+
+
+def test_a_full_disk_stops_the_recording_with_a_finished_bag_and_the_loop_goes_on(tmp_path):
+    """A real full disk: the composed twin (plant, controller, recorder in one process)
+    records a 3 s run onto a 5 MiB tmpfs (mounted in a mount namespace of its own; the
+    recorder holds 4 MiB of it for the summary).  The disk fills after about a second:
+    the recorder says so and stops, the bag is finished where it stopped (summary and
+    metadata.yaml: every reader takes it without repair, the first messages in order), the
+    loop runs to its end (every command heard by a probe over DDS), the container exits 1."""
+    from graph_support import Probe, init_rclpy, shutdown_rclpy
+
+    from timo_bringup.twin import container_command, popen
+    reason = _mount_namespaces()
+    if reason:
+        pytest.skip(f'full-disk test: {reason}')
+    from timo_recorder.bag_writer import RESERVE_NAME
+    disk, kept = tmp_path / 'disk', tmp_path / 'kept'
+    disk.mkdir()
+    domain_id = next_domain_id()
+    env = graph_env(domain_id)
+    init_rclpy(domain_id)
+    try:
+        probe = Probe(NS)
+        cmd = container_command(
+            ['plant', 'controller', 'recorder'], PAPER_SCENARIO, NS,
+            {'timo_plant': {'duration': 3.0, 'start_subscribers': 2},
+             'timo_controller': {'start_subscribers': 2},
+             'timo_recorder': {'output': str(disk / 'bag')}}, tmp_path)
+        # the tmpfs lives as long as the namespace: the bag is copied out before it goes
+        script = ('mount -t tmpfs -o size=5m timo_full "$0" || exit 99; "$@"; code=$?; '
+                  f'df -k "$0" | tail -1 > {tmp_path}/df.txt; cp -a "$0/bag" {kept}; '
+                  'exit $code')
+        log = tmp_path / 'container.log'
+        proc = popen(['unshare', '-m', '--propagation', 'private', 'sh', '-c', script,
+                      str(disk), *cmd], open(log, 'w'), env)
+        final = 3_000_000_000
+        assert probe.spin_until(lambda: final in probe.commands, 120.0), log.read_text()
+        # the run is over: stop the container as a user would (the shell then copies the bag)
+        children = Path(f'/proc/{proc.pid}/task/{proc.pid}/children').read_text().split()
+        assert len(children) == 1, children
+        os.kill(int(children[0]), signal.SIGINT)
+        code = proc.wait(timeout=60.0)
+    finally:
+        shutdown_rclpy()
+    text = log.read_text()
+    assert code == 1, text
+    assert 'No space left on device' in text and 'finished with the' in text, text
+    report = read_report(kept)
+    assert 'No space left on device' in report['error']
+    saved = report['counts'][f'{NS}/boundary_state']
+    assert 0 < saved < 6001 and report['encoded_counts'][f'{NS}/boundary_state'] >= saved
+    with open_bag(kept) as bag:                            # strict: every check passes
+        stamps = [m.log_time_ns for m in bag.messages() if m.topic == f'{NS}/boundary_state']
+    assert stamps == [k * 500_000 for k in range(saved)]
+    assert not (kept / RESERVE_NAME).exists()

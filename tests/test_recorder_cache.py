@@ -91,9 +91,13 @@ def test_without_a_stall_nothing_is_dropped(context, tmp_path) -> None:
     assert report['counts']['/boundary_state'] == 3000 and report['drops'] == 0
 
 
-def test_a_failing_disk_ends_the_recording_with_the_error(context, tmp_path, monkeypatch):
-    """The disk fills after 40 kB: the report names the error (no space left), the messages
-    written before it are in the file, readable by the repair, and nothing raises."""
+def test_a_failing_disk_ends_the_recording_with_a_finished_bag(context, tmp_path, monkeypatch):
+    """The disk fills after 40 kB (every later write fails with ENOSPC): the report names the
+    error, the recording stops, and the bag is finished where the disk stopped it (a summary
+    after the last complete chunk, metadata.yaml): every reader takes it without repair, it
+    holds the first messages in order, and the report's counts are what it holds."""
+    from timo_recorder.bag_writer import RESERVE_NAME
+
     class FullDisk(bag_writer.BackgroundFile):
         def _write_all(self, data: bytes) -> None:
             if self._written + len(data) > 40_000:
@@ -102,5 +106,11 @@ def test_a_failing_disk_ends_the_recording_with_the_error(context, tmp_path, mon
     monkeypatch.setattr(bag_writer, 'BackgroundFile', FullDisk)
     report, _ = _record(context, tmp_path, 3000, chunk_size=8192, writer_period=0.002)
     assert report['error'] and 'No space left on device' in report['error']
-    assert 0 < (tmp_path / 'bag' / 'bag_0.mcap').stat().st_size <= 40_000
-    assert (tmp_path / 'bag' / 'metadata.yaml').exists()
+    assert 'finished with the' in report['error']
+    saved = report['counts']['/boundary_state']
+    assert 0 < saved < report['encoded_counts']['/boundary_state'] <= 3000
+    with open_bag(tmp_path / 'bag') as bag:                 # strict: every check passes
+        stamps = [m.log_time_ns for m in bag.messages()]
+        assert bag.topics['/boundary_state'].count == saved
+    assert stamps == [k * 500_000 for k in range(saved)]
+    assert not (tmp_path / 'bag' / RESERVE_NAME).exists()

@@ -21,7 +21,7 @@ held (from its message indexes, else from the summary's chunk index).
 
 What is checked cannot be checked without CRCs: a chunk written with ``uncompressed_crc`` 0
 is only checked for layout, and a data section CRC of 0 means none was written (the twin's
-recorder writes chunk and summary CRCs; ``timo bag repair`` writes all three).
+recorder and ``timo bag repair`` write all three).
 """
 from __future__ import annotations
 

@@ -32,6 +32,7 @@ The file is written by foxglove-sdk's MCAP writer (:class:`BagWriter`);
 """
 from __future__ import annotations
 
+import errno
 import os
 import re
 import struct
@@ -307,6 +308,34 @@ def bag_paths(bag: str | Path) -> tuple[Path, Path]:
     return directory, directory / f'{directory.name}_0.mcap'
 
 
+#: Disk space the recorder holds in a file beside the bag while it records, and frees when a
+#: write fails, so that a full disk still leaves room for the bag's summary and metadata.yaml
+#: (a summary takes ~100 bytes a chunk: 4 MiB cover ~40000 chunks, hours of a run).
+RESERVE_BYTES = 4 << 20
+RESERVE_NAME = '.timo_recorder_reserve'
+
+
+def _make_reserve(path: Path) -> None:
+    """Allocate :data:`RESERVE_BYTES` on the disk in ``path`` (blocks, not a sparse file).
+
+    :raises OSError: naming the bag when the disk has not even that much free.
+    """
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        try:
+            os.posix_fallocate(fd, 0, RESERVE_BYTES)
+        except OSError as error:
+            if error.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                raise
+            os.write(fd, bytes(RESERVE_BYTES))  # a file system without fallocate
+    except OSError as error:
+        os.close(fd)
+        path.unlink(missing_ok=True)
+        raise OSError(error.errno, f'cannot reserve {RESERVE_BYTES >> 20} MiB beside the bag '
+                      f'for its summary ({error.strerror})', str(path.parent)) from None
+    os.close(fd)
+
+
 class BackgroundFile:
     """A file-like object for foxglove-sdk's writer whose bytes reach the disk in a thread of
     its own: ``write`` only queues them, so a slow or stalled disk never blocks the caller.
@@ -443,6 +472,10 @@ class BagWriter:
         # compression_threads=0: zstd in the writing thread; with worker threads a chunk's
         # close waited up to 2.7 ms here, in the thread itself at most ~0.1 ms for 256 KiB.
         self._file = BackgroundFile(self.path, overwrite) if background_io else None
+        self._reserve = self.directory / RESERVE_NAME if background_io else None
+        self.saved_counts: dict[str, int] | None = None
+        if self._reserve is not None:
+            _make_reserve(self._reserve)
         self._writer = foxglove.open_mcap(
             self._file if background_io else str(self.path), allow_overwrite=overwrite,
             context=self._context,
@@ -569,11 +602,59 @@ class BagWriter:
         self._writer.write_metadata('rosbag2', {'ROS_DISTRO': ROS_DISTRO})
         self._writer.close()
         if self._file is not None:
-            self._file.close()                # raises the write error, if one happened
+            try:
+                self._file.close()            # raises the write error, if one happened
+            except OSError as error:
+                self._finish_after(error)
+                raise
+        self._release_reserve()
         self.metadata = write_metadata(self.directory, self.path, [
             (c.topic, c.type_name, c.qos_profiles, c.type_hash, c.count)
             for c in self._channels], self.start_ns, self.end_ns, self.custom_data)
         return self.metadata
+
+    def _finish_after(self, error: OSError) -> None:
+        """A write failed (a full disk): free the reserve, finish the MCAP file where it
+        stops (:func:`timo_recorder.finish.finish_in_place`, a summary of the chunks that
+        reached the disk) and write metadata.yaml with what the file holds; if the file cannot
+        be finished, metadata.yaml says it needs ``timo bag repair``.  :attr:`saved_counts`
+        is what the file holds per topic (None if it could not be finished)."""
+        import json
+
+        from timo_recorder.finish import FinishError, finish_in_place
+        self._release_reserve()
+        try:
+            finished = finish_in_place(self.path, ROS_DISTRO)
+        except (FinishError, OSError):
+            try:
+                self.write_metadata_only()
+            except OSError:
+                pass                          # nothing more can be written: the log says why
+            return
+        by_topic = {c.topic: n for cid, c in finished.channels.items()
+                    for n in [finished.counts.get(cid, 0)]}
+        self.saved_counts = {c.topic: by_topic.get(c.topic, 0) for c in self._channels}
+        self._saved_span = (finished.start_ns, finished.end_ns)
+        self.custom_data['timo_recorder.write_error'] = json.dumps({
+            'error': str(error), 'encoded': self.counts(), 'saved': self.saved_counts},
+            sort_keys=True)
+        try:
+            self.write_saved_metadata()
+        except OSError:
+            pass
+
+    def write_saved_metadata(self) -> dict:
+        """(Re)write metadata.yaml of a bag finished after a failed write (what its file
+        holds, :attr:`custom_data` as it is now); returns the document."""
+        assert self.saved_counts is not None
+        self.metadata = write_metadata(self.directory, self.path, [
+            (c.topic, c.type_name, c.qos_profiles, c.type_hash, self.saved_counts[c.topic])
+            for c in self._channels], *self._saved_span, self.custom_data)
+        return self.metadata
+
+    def _release_reserve(self) -> None:
+        if self._reserve is not None:
+            self._reserve.unlink(missing_ok=True)
 
     def write_metadata_only(self) -> dict:
         """metadata.yaml for what was written, when the MCAP file could not be finished (a

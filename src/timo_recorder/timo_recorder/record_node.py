@@ -317,10 +317,20 @@ class RecorderNode(Node):
             self._fail(error)
 
     def _fail(self, error: Exception) -> None:
+        """A write failed (a full disk): the recording stops at once and the bag is finished
+        with what reached the disk (summary, metadata.yaml with the report); the nodes it
+        records are not touched.  :attr:`finished` is then true (``recorder`` exits 1)."""
         self.error = f'writing {self.bag.path} failed: {error}'
-        self.get_logger().error(f'{self.error}; the recording stops, what was written is kept')
+        self.get_logger().error(f'{self.error}; the recording stops, the bag is finished with '
+                                'what reached the disk')
         for cache in self._caches:
             cache.items.clear()
+        self.finish()
+
+    @property
+    def finished(self) -> bool:
+        """The bag is closed (:meth:`finish` ran: at the end, or after a write error)."""
+        return self._finished_report is not None
 
     # --- the end -----------------------------------------------------------------------------
 
@@ -374,15 +384,33 @@ class RecorderNode(Node):
         try:
             self.bag.close()
         except OSError as error:
-            report['error'] = self.error = f'writing {self.bag.path} failed: {error}'
-            try:
-                self.bag.write_metadata_only()  # the counts of what was encoded; repairable
-            except OSError:
-                pass                            # the disk is full: the log says what is lost
+            self.error = self.error or f'writing {self.bag.path} failed: {error}'
+        if self.error:
+            report['error'] = self.error
+            saved = self.bag.saved_counts
+            if saved is not None:               # finished where it stops: a readable bag
+                report['error'] += (f'; the bag was finished with the {sum(saved.values())} '
+                                    'messages that reached the disk')
+                report['encoded_counts'] = counts
+                report['counts'] = counts = saved
+                report['message_count'] = sum(saved.values())
+                self.bag.custom_data['timo_recorder.report'] = json.dumps(report,
+                                                                           sort_keys=True)
+                try:
+                    self.bag.write_saved_metadata()
+                except OSError:
+                    pass                        # the first metadata.yaml stays
+            else:
+                report['error'] += '; the bag needs `timo bag repair`'
         self._finished_report = report
         log = self.get_logger()
         log.info(f"wrote {report['message_count']} messages to {report['output']}: "
                  + ', '.join(f'{t.rsplit("/", 1)[-1]} {n}' for t, n in counts.items()))
+        if 'encoded_counts' in report:
+            lost = {t: n - counts.get(t, 0) for t, n in report['encoded_counts'].items()}
+            log.warning(f'encoded and lost to the failed write: {sum(lost.values())} ('
+                        + ', '.join(f'{t.rsplit("/", 1)[-1]} {n}' for t, n in lost.items()
+                                    if n) + ')')
         losses = {name: gaps[name] + cache_drops[name] + self.lost_by_topic.get(topic, 0)
                   for name, topic in zip(relative, self._topics, strict=True)}
         (log.warning if report['drops'] else log.info)(
@@ -390,7 +418,7 @@ class RecorderNode(Node):
             + (' (' + ', '.join(f'{t} {n}' for t, n in losses.items() if n)
                + ')' if report['drops'] else ''))
         if self.error:
-            log.error(self.error)
+            log.error(report['error'])
         return report
 
     def destroy_node(self) -> None:
@@ -447,8 +475,9 @@ def main(args=None) -> int:
         if runtime.apply_cpu_affinity(recorder.cpu_affinity):
             applied += f', CPU {recorder.cpu_affinity}'
         recorder.get_logger().info(f'CPU priority {applied}; {runtime.middleware_setup}')
-        runtime.spin([recorder], executor=executor)
-        recorder.drain(executor)
+        runtime.spin([recorder], executor=executor, until=lambda: recorder.finished)
+        if not recorder.finished:
+            recorder.drain(executor)
     finally:
         report = recorder.finish() if recorder is not None else None
         if executor is not None:

@@ -34,7 +34,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from timo_recorder.bag_check import FileCheck, check_file
 from timo_recorder.bag_reader import Bag, BagError, _metadata_document, bag_files, raw_messages
-from timo_recorder.bag_writer import LIBRARY, ROS_DISTRO, metadata_document
+from timo_recorder.bag_writer import LIBRARY, RESERVE_NAME, ROS_DISTRO, metadata_document
 
 __all__ = ['RepairResult', 'repair']
 
@@ -204,6 +204,9 @@ def repair(bag: str | Path, keep_backup: bool = True) -> RepairResult:
         raise BagError(f'{path}: {unrepairable[0].text}: timo bag repair cannot make this a '
                        'ROS 2 bag; nothing was changed')
     directory = _bag_directory(path, files)
+    if directory is not None:
+        # the disk space a killed recorder held for its summary (never part of the bag)
+        (directory / RESERVE_NAME).unlink(missing_ok=True)
     if checked.whole:
         result.messages = checked.message_count
         result.counts = {name: info.count for name, info in checked.topics.items()}
