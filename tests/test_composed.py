@@ -315,3 +315,19 @@ def test_timo_play_into_a_live_twin_is_refused_by_the_twin(domain) -> None:
     procs.append(player)
     assert proc.wait(timeout=60) == 5, log.read_text()[-3000:]
     assert 'publishers on /boundary_state' in log.read_text()
+
+
+@pytest.mark.parametrize('layout', ['composed', 'processes'])
+def test_timo_twin_exits_with_the_status_of_a_diverged_loop(domain, layout) -> None:
+    """`timo twin` passes the nodes' status on: 4 for a loop that diverged (tip_mass = 0 with
+    the paper's gains), with the plant's reason on its stderr, in both layouts."""
+    env, _, tmp_path = domain
+    proc = subprocess.run(
+        [sys.executable, '-m', 'timo_cli.cli', 'twin', '--layout', layout, '--quiet',
+         '--set', 'timo_plant.tip_mass=0.0', '--log-dir', str(tmp_path / 'logs')],
+        env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 4, proc.stderr[-3000:] + proc.stdout[-2000:]
+    assert 'Traceback' not in proc.stderr
+    # composed: the nodes log on this command's stderr; processes: into their log files
+    logs = proc.stderr + ''.join(p.read_text() for p in (tmp_path / 'logs').glob('*.log'))
+    assert 'closed loop diverged at t = ' in logs

@@ -72,6 +72,21 @@ def overrides_file(parameters: dict[str, dict[str, object]], directory: Path | N
     return Path(handle.name)
 
 
+#: Node exit statuses that say what ended a run, in the order one is reported when several
+#: nodes stopped: diverged, a conflicting publisher, a silent controller, refused parameters.
+MEANINGFUL_STATUSES = (4, 5, 3, 2)
+
+
+def run_status(codes: dict[str, int]) -> int:
+    """The status a command that ran the twin exits with, from its nodes' exit codes: the
+    first of :data:`MEANINGFUL_STATUSES` any node returned, else 1 if any failed, else 0."""
+    values = [code for code in codes.values() if code]
+    for status in MEANINGFUL_STATUSES:
+        if status in values:
+            return status
+    return 1 if values else 0
+
+
 def _die_with_parent() -> None:
     """preexec_fn: SIGTERM this child when the process that started it dies (Linux)."""
     import ctypes

@@ -109,7 +109,7 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
                 break
             for name, proc in procs.items():
                 if proc.poll() is not None:
-                    raise RuntimeError(_why(name, proc.returncode, log_dir))
+                    raise NodeStopped(_why(name, proc.returncode, log_dir), proc.returncode)
             elapsed = time.monotonic() - start
             marks = PROGRESS.findall(text)
             done = int(marks[-1][1]) if marks else 0
@@ -126,6 +126,14 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
                 codes[name] = stop_process(procs[name], timeout=60.0 if name in (
                     'recorder', 'container') else 10.0)
     return codes
+
+
+class NodeStopped(RuntimeError):
+    """A node of the run stopped before the run's end; ``status`` is its exit code."""
+
+    def __init__(self, text: str, status: int) -> None:
+        super().__init__(text)
+        self.status = status
 
 
 def _announce(log_dir: Path, label: str) -> bool:
@@ -152,6 +160,7 @@ def _why(name: str, code: int, log_dir: Path) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     from timo_analysis.report import write_report
+    from timo_bringup.twin import run_status
     from timo_offline.scenario import PAPER_SCENARIO, load_scenario, node_overrides
 
     if args.domain is not None and not 0 <= args.domain <= 232:
@@ -198,7 +207,10 @@ def _run(args: argparse.Namespace) -> int:
                                args.port if args.live else None)
             if any(codes.values()):
                 print(f'timo demo: {label}: exit codes {codes}', file=sys.stderr)
-                return 1
+                return run_status(codes)
+    except NodeStopped as error:
+        print(f'timo demo: {error}', file=sys.stderr)
+        return run_status({'node': error.status})
     except RuntimeError as error:
         print(f'timo demo: {error}', file=sys.stderr)
         return 1
