@@ -176,4 +176,13 @@ def test_a_killed_process_leaves_zombies_a_live_one_does_not() -> None:
         live.stdin.close()                        # a normal exit: Fast DDS removes its files
         if live.wait(timeout=30) != 0:
             live.kill()
-    assert not any(path.exists() for path in live_files), 'a normal exit left files'
+    # ... all but a port another process had opened: a normal exit does not remove a port
+    # file still mapped by a peer (seen for fastrtps_port7000, shared by every participant,
+    # when the killed peer held it); what is left is then a port without a lock file, which
+    # zombie_files reports, so ``timo shm clean`` finds everything the two processes left.
+    left = {path for path in live_files if path.exists()}
+    assert all(fastdds._PORT.match(path.name) or path.name.startswith('sem.')
+               for path in left), left
+    assert left <= set(fastdds.zombie_files(min_age_s=0)), left
+    for path in left:
+        path.unlink()

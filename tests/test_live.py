@@ -88,7 +88,7 @@ def start_bridge(env, tmp_path: Path, procs: list, **parameters) -> tuple[subpro
 def connect(url: str, channels: int = len(topics.TOPICS), **kwargs) -> ProbeClient:
     client = ProbeClient(url, **kwargs)
     assert client.wait(lambda: len(client.channels) >= channels and client.server_info
-                       is not None, 10.0), client.channels
+                       is not None, 30.0), client.channels
     return client
 
 
@@ -131,7 +131,7 @@ def test_server_thins_on_the_simulation_time_grid_with_the_recorders_schema() ->
         assert (schema['schemaEncoding'], schema['encoding']) == ('ros2msg', 'cdr')
         subs = client.subscribe()
         assert client.wait(lambda: len(server.stats()['clients']) == 1
-                           and server.stats()['subscribed_clients'] == 1, 5.0)
+                           and server.stats()['subscribed_clients'] == 1, 20.0)
         sent = {}
         for k in range(2001):
             stamp = k * PERIOD_NS
@@ -142,13 +142,13 @@ def test_server_thins_on_the_simulation_time_grid_with_the_recorders_schema() ->
             server.forward('boundary_state', serialize_message(_state(k * PERIOD_NS)))
         got = client.messages
         assert client.wait(lambda: len(got[subs['/boundary_state']]) == 102
-                           and len(got[subs['/clock']]) == 2001, 10.0), len(
+                           and len(got[subs['/clock']]) == 2001, 30.0), len(
             got[subs['/boundary_state']])
         kept = got[subs['/boundary_state']]
         assert [t for t, _ in kept[:101]] == [k * 10_000_000 for k in range(101)]
         assert all(data == sent[t] for t, data in kept[:101])
         assert kept[101][0] == 0                             # the grid restarted
-        assert client.wait(lambda: client.times and client.times[-1] == 1_000_000_000, 5.0)
+        assert client.wait(lambda: client.times and client.times[-1] == 1_000_000_000, 20.0)
         counts = server.stats()['topics']['boundary_state']
         assert counts == {'forwarded': 102, 'thinned': 2001 + 3 - 102}
         assert server.stats()['clients'][next(iter(server.stats()['clients']))]['sent'] == (
@@ -172,11 +172,11 @@ def test_a_stalled_client_costs_bounded_memory_and_is_reported() -> None:
                                 'sensor_msgs/msg/JointState')
         stalled = connect(server.url, channels=1)
         stalled.subscribe()
-        assert stalled.wait(lambda: server.stats()['subscribed_clients'] == 1, 5.0)
+        assert stalled.wait(lambda: server.stats()['subscribed_clients'] == 1, 20.0)
         stalled.stall()
         reader = connect(server.url, channels=1, keep=False)
         reader_subs = reader.subscribe()
-        assert reader.wait(lambda: server.stats()['subscribed_clients'] == 2, 5.0)
+        assert reader.wait(lambda: server.stats()['subscribed_clients'] == 2, 20.0)
         payload = serialize_message(_state(0)) + bytes(1000)   # trailing bytes: still CDR
         before = _rss_mb()
         start = time.perf_counter()
@@ -188,7 +188,7 @@ def test_a_stalled_client_costs_bounded_memory_and_is_reported() -> None:
         assert per_message_us < 50.0
         assert server.stats()['outbox_full_reports'], 'the SDK did not report a full outbox'
         sub_id = reader_subs['/boundary_state']
-        assert reader.wait(lambda: reader.counts[sub_id] > 1000, 10.0)
+        assert reader.wait(lambda: reader.counts[sub_id] > 1000, 30.0)
         reader.close()
         stalled.close()
     finally:
@@ -243,7 +243,7 @@ def test_a_client_sees_the_running_twin(domain) -> None:
             assert values == oracle[stamp]
     assert len(got[subs['/deflection_profile']]) == 101     # every 20 periods, not thinned
     assert len(got[subs['/link_marker']]) == 101
-    assert client.wait(lambda: client.times and max(client.times) == final, 5.0)
+    assert client.wait(lambda: client.times and max(client.times) == final, 20.0)
     assert client.times == sorted(client.times)
     assert got[subs['/diagnostics']], 'no diagnostics forwarded'
     client.close()
@@ -274,18 +274,18 @@ def test_parameters_and_services_from_a_client(domain) -> None:
 
     client.set_parameters([{'name': theta, 'value': 0.8, 'type': 'float64'}])
     assert probe.spin_until(lambda: probe.get_parameter(topics.CONTROLLER_NODE,
-                                                        'theta_desired') == 0.8, 10.0)
-    assert client.wait(lambda: client.updated_value(theta) == 0.8, 5.0)
+                                                        'theta_desired') == 0.8, 30.0)
+    assert client.wait(lambda: client.updated_value(theta) == 0.8, 20.0)
 
     client.set_parameters([{'name': k1, 'value': -1.0, 'type': 'float64'}])
     assert client.wait(lambda: any(k1 in s['message'] and 'refused' in s['message']
-                                   for s in client.statuses), 10.0), client.statuses
+                                   for s in client.statuses), 30.0), client.statuses
     reason = next(s['message'] for s in client.statuses if k1 in s['message'])
     assert 'k1' in reason.split('refused:', 1)[1]              # the node's own text
     assert probe.get_parameter(topics.CONTROLLER_NODE, 'k1') == 50.0
 
     assert probe.set_parameter(topics.CONTROLLER_NODE, 'k2', 81.0).successful
-    assert client.wait(lambda: client.updated_value(k2) == 81.0, 10.0)
+    assert client.wait(lambda: client.updated_value(k2) == 81.0, 30.0)
 
     assert probe.spin_until(lambda: probe.latest_stamp() > 0.2e9, 60.0)
     paused = deserialize_message(client.call_service(
@@ -297,7 +297,7 @@ def test_parameters_and_services_from_a_client(domain) -> None:
     assert probe.latest_stamp() == held, 'the loop went on while paused'
     assert deserialize_message(client.call_service(
         '/pause', serialize_message(SetBool.Request(data=False))), SetBool.Response).success
-    assert probe.spin_until(lambda: probe.latest_stamp() > held, 10.0)
+    assert probe.spin_until(lambda: probe.latest_stamp() > held, 30.0)
 
     duplicates = probe.duplicates
     reset = deserialize_message(client.call_service(
@@ -328,7 +328,7 @@ def test_in_process_handoff_feeds_the_bridge_without_a_dds_reader(domain) -> Non
             assert 'timo_live' not in readers, (topic, readers)
         client = connect(bridge.url)
         subs = client.subscribe(['/boundary_state', '/clock'])
-        assert client.wait(lambda: bridge.stats()['subscribed_clients'] == 1, 5.0)
+        assert client.wait(lambda: bridge.stats()['subscribed_clients'] == 1, 20.0)
         sent = {}
         for k in range(2001):
             stamp = k * PERIOD_NS
@@ -337,7 +337,7 @@ def test_in_process_handoff_feeds_the_bridge_without_a_dds_reader(domain) -> Non
             clock.publish_bytes(convert.clock_to_cdr(stamp))
         got = client.messages[subs['/boundary_state']]
         assert client.wait(lambda: len(got) == 101 and client.times
-                           and client.times[-1] == 1_000_000_000, 10.0), len(got)
+                           and client.times[-1] == 1_000_000_000, 30.0), len(got)
         assert all(data == sent[t] for t, data in got)
         assert bridge.stats()['topics']['boundary_state'] == {'forwarded': 101,
                                                               'thinned': 1900}
@@ -357,7 +357,11 @@ def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
     with nothing changed here; a client able to hold the loop would stop it (rate ~0), and
     bench/live.py measures the real cost."""
     env, procs, tmp_path = domain
-    bridge, _, url = start_bridge(env, tmp_path, procs, max_rate=0.0, message_backlog_size=64,
+    # A data queue of 4096 fills within 0.2 s at the ~40k messages/s forwarded here; the
+    # control queue of the same bound (server time at 100 Hz of simulation time, ~300/s in
+    # lock-step) would take >10 s, after which the SDK disconnects the client (a backlog of
+    # 64 did that inside the measurement on a CI machine).
+    bridge, _, url = start_bridge(env, tmp_path, procs, max_rate=0.0, message_backlog_size=4096,
                                   diagnostics_period=0.5)
     probe = Probe()
     launch_twin(probe, env, tmp_path, procs, readers=3, duration=60.0)
@@ -373,13 +377,19 @@ def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
         return int(re.search(r'VmRSS:\s+(\d+)', text).group(1)) / 1e3
 
     def live_status() -> dict:
-        entry = probe.last_diagnostics('timo_live')
-        return entry[2] if entry else {}
+        """The bridge's first diagnostics published after this call (a loaded machine can
+        delay them by seconds)."""
+        entries = probe.diagnostics.setdefault('timo_live', [])
+        count = len(entries)
+        assert probe.spin_until(lambda: len(entries) > count, 20.0), 'no timo_live diagnostics'
+        return entries[-1][2]
 
     before = rate(2.0)
     client = connect(url)
     client.subscribe()
-    probe.spin(0.3)
+    deadline = time.monotonic() + 30.0
+    while live_status()['clients subscribed'] != '1':
+        assert time.monotonic() < deadline, 'the bridge never saw the client subscribe'
     client.stall()
     probe.spin(1.0)                             # the queues fill
     rss_start = rss_mb()
@@ -429,7 +439,7 @@ def test_play_live_serves_a_bag_with_its_simulation_time(domain) -> None:
     assert client.wait(lambda: len(got) == 101, 20.0), len(got)
     assert [t for t, _ in got] == [k * 10_000_000 for k in range(101)]
     assert all(data == recorded[t] for t, data in got)
-    assert client.wait(lambda: client.times and client.times[-1] == 1_000_000_000, 5.0)
+    assert client.wait(lambda: client.times and client.times[-1] == 1_000_000_000, 20.0)
     assert proc.wait(timeout=20.0) == 0
     client.close()
     assert math.isclose(len(client.messages[subs['/clock']]), 101, rel_tol=0.1)

@@ -13,8 +13,9 @@ plugin speak) in a :class:`foxglove.Context` of its own, so that two bridges in 
 * **Log times** are simulation time, as in the recorder's bags: the message's stamp
   (:func:`timo_recorder.bag_writer.cdr_stamp_ns`, 8 bytes at a fixed offset); wall-stamped
   ``diagnostics`` is logged at the latest simulation stamp seen.  The **Time capability** is
-  fed from the ``clock`` channel (``broadcast_time`` of each forwarded clock), so Foxglove's
-  timeline follows simulation time.
+  fed from the ``clock`` channel (``broadcast_time`` of the first forwarded clock of each
+  :data:`TIME_PERIOD_NS` = 10 ms of simulation time), so Foxglove's timeline follows
+  simulation time.
 * **Thinning**: a topic added with ``rate_hz > 0`` keeps one message per ``1/rate_hz`` of
   *simulation* time, the first whose stamp reaches the next multiple of the period (so a
   100 Hz view of a 2 kHz topic holds exactly the samples at t = 0, 10 ms, 20 ms, ... and lines
@@ -24,7 +25,11 @@ plugin speak) in a :class:`foxglove.Context` of its own, so that two bridges in 
 * **Slow clients**: ``channel.log`` never waits: the SDK puts each message into a bounded
   per-client queue (``message_backlog_size`` messages, default 1024) and drops that client's
   oldest data message when it is full, so a stalled client costs neither time nor unbounded
-  memory.  foxglove-sdk 0.30.3 does not count those drops (it discards the result of its
+  memory.  Control messages (the server time, parameter updates, service answers) have a
+  queue of the same bound that is never thinned: a client that stops reading altogether is
+  disconnected by the SDK once ``message_backlog_size`` of them wait (with the time at
+  100 Hz of simulation time and the default 1024, after ~10 s of simulation time stalled;
+  the Foxglove app then reconnects), and its subscriptions end.  foxglove-sdk 0.30.3 does not count those drops (it discards the result of its
   lossy send and logs "outbox for client ADDR full" at most once per 30 s); the server counts
   what it can see: messages sent towards each client's queue (per subscription, exact) and the
   SDK's "outbox full" reports per client address (:meth:`LiveServer.stats`).
@@ -49,6 +54,11 @@ DEFAULT_HOST = '127.0.0.1'
 DEFAULT_PORT = 8765
 #: Default live rate (Hz of simulation time) of the control-rate topics.
 DEFAULT_MAX_RATE = 100.0
+#: Simulation time between two broadcasts of the server time (the Time capability), whatever
+#: the clock channel's rate: the SDK queues time messages on each client's control plane and
+#: disconnects a client whose control queue is full, so 2 kHz of them would drop a merely slow
+#: client within a second.
+TIME_PERIOD_NS = 10_000_000
 SUBPROTOCOL = 'foxglove.sdk.v1'
 #: The SDK logger that reports a client whose queue is full (foxglove-sdk 0.30.3).
 SDK_LOSSY_LOGGER = 'foxglove.websocket.connected_client.send_lossy'
@@ -207,6 +217,7 @@ class LiveServer:
         self._lock = threading.Lock()
         #: [latest simulation stamp forwarded] (the log time of wall-stamped topics).
         self._now = [0]
+        self._time_grid = [0, -1]       # [next time broadcast due, last stamp broadcast]
         self.time_from_any = time_from_any
         self.message_backlog_size = int(message_backlog_size)
         capabilities = [Capability.Time]
@@ -268,6 +279,7 @@ class LiveServer:
         now = self._now
         stamp_of = cdr_stamp_ns
         broadcast = self.server.broadcast_time
+        time_grid = self._time_grid
         grid = [0, -1]                  # [next stamp due, last stamp kept]
 
         def sink(data: bytes) -> None:
@@ -288,7 +300,9 @@ class LiveServer:
                 stamp = now[0]
             log(data, stamp)
             counts.forwarded += 1
-            if broadcasts_time:
+            if broadcasts_time and (stamp >= time_grid[0] or stamp < time_grid[1]):
+                time_grid[0] = (stamp // TIME_PERIOD_NS + 1) * TIME_PERIOD_NS
+                time_grid[1] = stamp
                 broadcast(stamp)
         return sink
 

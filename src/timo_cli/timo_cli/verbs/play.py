@@ -8,6 +8,10 @@ import argparse
 import os
 import sys
 
+#: Wall seconds a finished ``--live`` playback keeps serving, so that what the clients' queues
+#: still hold (the last messages, the final server time) reaches them before the server stops.
+LIVE_DRAIN_S = 1.0
+
 
 def add_play_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -130,6 +134,9 @@ def _run(args: argparse.Namespace) -> int:
         stats = player.run()
         if not stats.interrupted:
             player.flush()
+            if live is not None:
+                import time
+                time.sleep(LIVE_DRAIN_S)   # the clients' queues empty before the server stops
         if not args.quiet and sys.stderr.isatty():
             sys.stderr.write('\n')
         print(f'played {stats.messages} messages and {stats.clock_ticks} clock ticks in '
