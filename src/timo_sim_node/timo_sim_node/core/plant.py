@@ -20,6 +20,11 @@ from timo_sim_node.core.discretisation import lumped_masses, nodes
 from timo_sim_node.core.disturbances import Disturbance, resolve
 from timo_sim_node.core.parameters import PlantParameters
 
+#: Columns of an input row (u, γ1, γ2) in disturbance order (d1 goes with u, d2 with γ2, d3
+#: with γ1).
+_DISTURBANCE_ORDER = [layout.TIP_FORCE, layout.TIP_TORQUE, layout.HUB_TORQUE]
+_ZERO_COMMAND = np.zeros(3)
+
 
 @dataclass(frozen=True)
 class InitialState:
@@ -150,6 +155,55 @@ class Plant:
         self._kernel(self.w, self.phi, self.v, self.phid, self.hub, command, dist, self._acc)
         self.step_index += n_steps
         self.last_disturbance = dist[-1].copy()
+
+    def advance_inputs(self, n_steps: int, inputs: NDArray[np.float64] | list[list[float]]
+                       ) -> None:
+        """Integrate ``n_steps`` steps with inputs that vary within the call (an actuator lag).
+
+        :param inputs: (n_steps + 1, 3) applied (u, γ1, γ2) at t_k, ..., t_{k+n}, sampled at
+            the step ends as the disturbance is; each step's two half kicks use the inputs at
+            its two ends (with constant rows this is :meth:`advance`, up to the sign of zero).
+        """
+        if n_steps < 1:
+            raise ValueError(f'n_steps = {n_steps} is out of range: must be >= 1')
+        inputs = np.asarray(inputs, dtype=np.float64)
+        if inputs.shape != (n_steps + 1, 3) or not np.all(np.isfinite(inputs)):
+            raise ValueError(f'inputs must be {n_steps + 1} rows of three finite numbers '
+                             '(u, γ1, γ2)')
+        dt = self.params.time_step
+        steps = self._steps.get(n_steps)
+        if steps is None:
+            steps = self._steps[n_steps] = np.arange(n_steps + 1)
+        times = (self.step_index + steps) * dt
+        dist = np.ascontiguousarray(self.disturbance(times), dtype=np.float64)
+        # the kernel adds the held command to each disturbance sample: a zero command and the
+        # inputs folded into the samples (d1 + u, d2 + γ2, d3 + γ1) give it varying inputs
+        forcing = dist + inputs[:, _DISTURBANCE_ORDER]
+        self._kernel(self.w, self.phi, self.v, self.phid, self.hub, _ZERO_COMMAND, forcing,
+                     self._acc)
+        self.step_index += n_steps
+        self.last_disturbance = dist[-1].copy()
+
+    def set_parameters(self, params: PlantParameters) -> None:
+        """Change the physical parameters now, at fixed state (positions and velocities): an
+        event such as a payload picked up (a jump ΔM of the tip mass changes E by
+        ½ ΔM ẏ(l)²).  The grid, the step and the clamp must stay as they are."""
+        for name in ('segments', 'length', 'time_step', 'hub_clamped'):
+            if getattr(params, name) != getattr(self.params, name):
+                raise ValueError(f'{name} cannot change during a run ('
+                                 f'{getattr(self.params, name)!r} -> {getattr(params, name)!r})')
+        m, j = lumped_masses(params)
+        self.params = params
+        self._inv_m = 1.0 / m
+        self._inv_j = 1.0 / j
+        self._inv_hub = 1.0 / params.hub_inertia
+
+    def set_disturbance(self, disturbance: str | Disturbance) -> None:
+        """Change the disturbance from now on; :attr:`last_disturbance` becomes its value at
+        the current time (the steps from now sample the new one)."""
+        self.disturbance = resolve(disturbance)
+        self.last_disturbance = np.ascontiguousarray(self.disturbance(
+            np.array([self.step_index * self.params.time_step])), dtype=np.float64)[0].copy()
 
     def _kernel(self, w, phi, v, phid, hub, command, dist, acc) -> None:
         """The backend's ``advance`` on these state arrays, with this plant's constants."""
