@@ -12,7 +12,11 @@ numba function (plant kernel + observers + the controller's laws (8)-(27)), for 
   measurement and energy with :mod:`timo_sim_node.core.observers`, the controller with
   :mod:`timo_controller_node.core.compiled`, each a line-for-line port of the Python code with
   its operation order;
-- the divergence check is the one of ``run_scenario`` (same quantities, same order, same bound).
+- the divergence check is the one of ``run_scenario`` (same quantities, same order, same bound);
+- the realism options (:mod:`timo_sim_node.core.realism`) run through their compiled ports
+  (:mod:`timo_sim_node.core.realism_compiled`), the sensor noise is numpy's, drawn in Python
+  before the run (``realism.noise_table``: the rows the Python loop's ``Sensor`` draws), and
+  the events are applied between segments of the run with the Python loop's own function.
 
 The tests compare both loops with ``np.array_equal`` on every array (paper scenario, open loop,
 clamped hub, another N, Tc = 2Δt, non-zero initial estimates, projection on, a diverging run).
@@ -50,6 +54,8 @@ from timo_offline.scenario import Scenario
 from timo_sim_node.core import Plant
 from timo_sim_node.core.kernel import advance
 from timo_sim_node.core.observers import energy_into, measure_into
+from timo_sim_node.core.realism import apply_event, noise_table
+from timo_sim_node.core.realism_compiled import actuate_into, limit_into, sense_into
 
 _MEAS = layout.MEASUREMENT_SIZE
 _ENERGY_INDEX = _MEAS                        # index of 'energy' in CHECKED_QUANTITIES
@@ -82,14 +88,22 @@ def closed_loop_compiled(
         steps, dist, beam_m, beam_j, tip_mass, tip_inertia, hub_inertia,
         gains, period, state, open_loop, every, bound,
         measurement, command, estimates, diagnostics, disturbance, energy, beam_energy,
-        w_profile, phi_profile):  # pragma: no cover - compiled
-    """Run the sampled loop in place; return (rows done, index of the quantity out of bounds
-    in ``CHECKED_QUANTITIES`` or -1, its value).
+        w_profile, phi_profile, k_start, k_end,
+        sensor_on, sigma, bias, quantisation, noisy, noise, line, delay, measurement_true,
+        actuator_on, limits, factors, lagged, any_lag, actuator_state, saturated,
+        applied):  # pragma: no cover - compiled
+    """Run rows ``k_start`` to ``k_end - 1`` of the sampled loop in place; return (rows done,
+    index of the quantity out of bounds in ``CHECKED_QUANTITIES`` or -1, its value).
 
     :param w, phi, v, phid, hub: the plant state (overwritten), as in ``Plant``.
-    :param dist: (K·steps + 1, 3) disturbances at every plant step time k Δt.
+    :param dist: (L, 3) disturbances at every plant step time from k_start Tc on, L = the
+        steps of the rows' periods + 1.
     :param gains: ``gains_vector(gains)``; ``state``: (8,) initial estimates (overwritten).
-    :param measurement … phi_profile: the raw arrays of ``closed_loop.empty_arrays``.
+    :param measurement … phi_profile, measurement_true, applied: the raw arrays of
+        ``closed_loop.empty_arrays``.
+    :param sensor_on … measurement_true: the sensor model (``realism_compiled.sense_into``);
+        ``noise`` (K+1, 10) the run's noise (read when ``noisy``), ``line`` its delay line.
+    :param actuator_on … applied: the actuator model (``realism_compiled.actuate_into``).
     """
     count = measurement.shape[0]
     n = w.shape[0] - 1
@@ -98,11 +112,20 @@ def closed_loop_compiled(
     parts = np.zeros(7)
     zero = np.zeros(3)
     diag = np.empty(DIAGNOSTICS_SIZE)
-    for k in range(count):
+    forcing = np.zeros((steps + 1, 3))
+    applied_now = np.zeros(3)
+    for k in range(k_start, k_end):
         y = measurement[k]
-        measure_into(w, phi, v, phid, hub, z, dz, y)
+        if sensor_on:
+            y_true = measurement_true[k]
+            measure_into(w, phi, v, phid, hub, z, dz, y_true)
+            sense_into(y_true, sigma, bias, quantisation, noisy, noise[k if noisy else 0],
+                       line, k, delay, y)
+        else:
+            measure_into(w, phi, v, phid, hub, z, dz, y)
+            y_true = y
         estimates[k, :] = state
-        disturbance[k, :] = dist[k * steps]
+        disturbance[k, :] = dist[(k - k_start) * steps]
         energy_into(w, phi, v, phid, hub, dz, beam_m, beam_j, bending, shear, tip_mass,
                     tip_inertia, hub_inertia, scratch, parts)
         total = 0.0 + parts[0]
@@ -120,10 +143,10 @@ def closed_loop_compiled(
             update_into(state, y, gains, period, c, diag)
             diagnostics[k, :] = diag
         # the estimates used in c_k are those recorded in row k (update_into moved state on)
-        bad = _first_out_of_bounds(y, total, estimates[k], c, bound)
+        bad = _first_out_of_bounds(y_true, total, estimates[k], c, bound)
         if bad >= 0:
             if bad < _MEAS:
-                value = y[bad]
+                value = y_true[bad]
             elif bad == _ENERGY_INDEX:
                 value = total
             elif bad < _COMMAND_INDEX:
@@ -132,9 +155,28 @@ def closed_loop_compiled(
                 value = c[bad - _COMMAND_INDEX]
             return k + 1, bad, value
         if k + 1 < count:
-            advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
-                    clamped, dt, c, dist[k * steps:(k + 1) * steps + 1], acc)
-    return count, -1, 0.0
+            first = (k - k_start) * steps
+            window = dist[first:first + steps + 1]
+            if not actuator_on:
+                advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
+                        clamped, dt, c, window, acc)
+            else:
+                lag = actuate_into(c, limits, factors, lagged, any_lag, actuator_state,
+                                   saturated, steps, window, forcing, applied_now)
+                applied[k, :] = applied_now
+                if lag:
+                    advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending,
+                            shear, clamped, dt, zero, forcing, acc)
+                else:
+                    advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending,
+                            shear, clamped, dt, applied_now, window, acc)
+        elif actuator_on:            # the last row: what the actuators would apply now
+            limit_into(c, limits, applied_now)
+            for i in range(3):
+                if lagged[i]:
+                    applied_now[i] = actuator_state[i]
+            applied[k, :] = applied_now
+    return k_end, -1, 0.0
 
 
 def _dependency_digest() -> str:
@@ -143,10 +185,10 @@ def _dependency_digest() -> str:
     import inspect
 
     from timo_controller_node.core import compiled as controller_compiled
-    from timo_sim_node.core import kernel, observers
+    from timo_sim_node.core import kernel, observers, realism_compiled
 
     digest = hashlib.sha256()
-    for module in (kernel, observers, controller_compiled, layout):
+    for module in (kernel, observers, realism_compiled, controller_compiled, layout):
         digest.update(Path(inspect.getfile(module)).read_bytes())
     return digest.hexdigest()
 
@@ -185,39 +227,74 @@ def run_compiled(scenario: Scenario, open_loop: bool = False,
     """Run ``scenario`` through the compiled loop; the record of ``run_scenario``.
 
     Memory beyond the record: the disturbance of every plant step, 24 bytes a step (0.9 MB for
-    the paper's 38000 steps).
+    the paper's 38000 steps), and with sensor noise the noise of every row (80 bytes a row).
+    Events split the run into segments at their instants: between two segments the event is
+    applied to the plant in Python (``realism.apply_event``, as ``run_scenario`` does) and the
+    next segment's disturbance and constants are taken from the changed plant.
 
     :raises Diverged: as ``run_scenario`` does, at the same row with the same reason.
     """
     plant = Plant(scenario.plant, initial=scenario.initial_state(),
                   disturbance=scenario.run.disturbance_function())
-    p = scenario.plant
     steps = scenario.steps_per_period
     count = scenario.periods + 1
     every = scenario.profile_decimation
     raw = empty_arrays(count, every, plant.z.size)
-    # The times Plant.advance samples: (step_index + arange(n + 1)) * dt, i.e. k Δt.
-    times = np.arange((count - 1) * steps + 1) * p.time_step
-    dist = np.ascontiguousarray(plant.disturbance(times), dtype=np.float64)
-    # the Plant's own constants (what Plant._kernel passes), so the kernel sees the same bits
-    dz = plant._dz
-    beam_m = np.full(plant.z.size, p.mass_per_length * dz)
-    beam_m[0] = beam_m[-1] = 0.5 * p.mass_per_length * dz
-    beam_j = beam_m * (p.rotary_inertia / p.mass_per_length)
     state = np.array(initial_state(scenario.gains), dtype=np.float64)
-    rows, bad, value = closed_loop_compiled(
-        plant.w, plant.phi, plant.v, plant.phid, plant.hub, plant.z, plant._inv_m,
-        plant._inv_j, plant._inv_hub, dz, p.bending_stiffness, p.shear_stiffness,
-        p.hub_clamped, p.time_step, steps, dist, beam_m, beam_j, p.tip_mass, p.tip_inertia,
-        p.hub_inertia, gains_vector(scenario.gains), scenario.control_period, state,
-        open_loop, every, float(divergence_bound), raw['measurement'], raw['command'],
-        raw['estimates'], raw['diagnostics'], raw['disturbance'], raw['energy'],
-        raw['beam_energy'], raw['w_profile'], raw['phi_profile'])
-    if bad >= 0:
-        raise Diverged(scenario, rows - 1, count - 1, CHECKED_QUANTITIES[bad], float(value),
-                       divergence_bound,
-                       assemble_record(raw, scenario, plant.z, open_loop, rows=rows))
+    gains = gains_vector(scenario.gains)
+    sensor = _sensor_arguments(scenario, count)
+    actuator = _actuator_arguments(scenario)
+    events: dict[int, list] = {}
+    for scheduled in scenario.event_schedule():
+        events.setdefault(scheduled.period, []).append(scheduled)
+    starts = [0] + sorted(k for k in events if k < count)
+    for k_start, k_end in zip(starts, starts[1:] + [count], strict=True):
+        for scheduled in events.get(k_start, ()):
+            apply_event(plant, scheduled, scenario.disturbance)
+        p = plant.params
+        # The times Plant.advance samples: (step_index + arange(n + 1)) * dt, i.e. k Δt.
+        last = k_end if k_end < count else count - 1
+        times = (k_start * steps + np.arange((last - k_start) * steps + 1)) * p.time_step
+        dist = np.ascontiguousarray(plant.disturbance(times), dtype=np.float64)
+        # the Plant's own constants (what Plant._kernel passes), so the kernel sees the same
+        # bits
+        dz = plant._dz
+        beam_m = np.full(plant.z.size, p.mass_per_length * dz)
+        beam_m[0] = beam_m[-1] = 0.5 * p.mass_per_length * dz
+        beam_j = beam_m * (p.rotary_inertia / p.mass_per_length)
+        rows, bad, value = closed_loop_compiled(
+            plant.w, plant.phi, plant.v, plant.phid, plant.hub, plant.z, plant._inv_m,
+            plant._inv_j, plant._inv_hub, dz, p.bending_stiffness, p.shear_stiffness,
+            p.hub_clamped, p.time_step, steps, dist, beam_m, beam_j, p.tip_mass,
+            p.tip_inertia, p.hub_inertia, gains, scenario.control_period, state,
+            open_loop, every, float(divergence_bound), raw['measurement'], raw['command'],
+            raw['estimates'], raw['diagnostics'], raw['disturbance'], raw['energy'],
+            raw['beam_energy'], raw['w_profile'], raw['phi_profile'], k_start, k_end,
+            *sensor, raw['measurement_true'], *actuator, raw['applied'])
+        if bad >= 0:
+            raise Diverged(scenario, rows - 1, count - 1, CHECKED_QUANTITIES[bad],
+                           float(value), divergence_bound,
+                           assemble_record(raw, scenario, plant.z, open_loop, rows=rows))
     return assemble_record(raw, scenario, plant.z, open_loop)
+
+
+def _sensor_arguments(scenario: Scenario, count: int) -> tuple:
+    """(sensor_on, sigma, bias, quantisation, noisy, noise, line, delay) of the loop."""
+    model = scenario.realism.sensor
+    noise = (noise_table(model.seed, count) if model.noisy
+             else np.zeros((1, layout.MEASUREMENT_SIZE)))
+    return (model.enabled, np.array(model.noise), np.array(model.bias),
+            np.array(model.quantisation), model.noisy, noise,
+            np.zeros((model.delay + 1, layout.MEASUREMENT_SIZE)), model.delay)
+
+
+def _actuator_arguments(scenario: Scenario) -> tuple:
+    """(actuator_on, limits, factors, lagged, any_lag, state, saturated) of the loop."""
+    model = scenario.realism.actuator
+    lagged = np.array([tau > 0.0 for tau in model.time_constants])
+    return (model.enabled, np.array(model.limits),
+            np.array(model.lag_factors(scenario.plant.time_step)), lagged,
+            bool(lagged.any()), np.zeros(3), np.zeros(4, dtype=np.int64))
 
 
 def warm_up() -> float:

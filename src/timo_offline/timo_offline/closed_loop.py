@@ -9,6 +9,11 @@ calls in two processes, so this run is the reference it must equal bit for bit.
 Open loop: c_k = 0 (u = γ1 = γ2 = 0) with the same disturbances; the controller is not run and
 its estimates stay at their initial values.
 
+Realism (:mod:`timo_sim_node.core.realism`, off by default): an event of instant k is applied
+before y_k is taken; the sensor model turns the exact y_k into what the controller is given
+(``measurement``; the exact one is ``measurement_true``); c_k reaches the plant through the
+actuators (saturation, lag: ``u_applied`` ...).  The row check reads the exact y_k.
+
 Recorded arrays (:data:`ARRAY_DOCS` documents every name written to the ``.npz``); a row per
 control instant k = 0..K (K = duration/Tc), the last row's command never being applied.
 """
@@ -27,19 +32,28 @@ from timo_controller_node.core import initial_state, update
 from timo_msgs_py import layout
 from timo_offline.scenario import ROS_PARAMETERS, Scenario
 from timo_sim_node.core import Plant
+from timo_sim_node.core.realism import Actuators, Sensor, apply_event, event_arrays
 
-#: Every array of a run record, with its shape and units (K+1 rows, P profile rows).
+#: Every array of a run record, with its shape and units (K+1 rows, P profile rows; E events).
+#: θ, θ̇, ω(l), φ(l) are the exact (plant) values.
 ARRAY_DOCS: dict[str, str] = {
     't': '(K+1,) s, control instants t_k = k Tc',
     'theta': '(K+1,) rad, hub angle θ',
     'theta_dot': '(K+1,) rad/s, θ̇',
     'w_tip': '(K+1,) m, tip deflection ω(l)',
     'phi_tip': '(K+1,) rad, tip rotation φ(l)',
-    'measurement': '(K+1, 10) the boundary measurement, columns = measurement_fields',
+    'measurement': '(K+1, 10) the boundary measurement the controller was given (published on '
+                   'boundary_state), columns = measurement_fields',
+    'measurement_true': '(K+1, 10) the exact boundary measurement (boundary_state_true); '
+                        'equal to measurement without the sensor model',
     'measurement_fields': '(10,) names of the measurement columns (timo_msgs_py.layout)',
     'u': '(K+1,) N, tip force u (eq. 11) answering the measurement of the same row',
     'gamma1': '(K+1,) N m, hub torque γ1 (eq. 12)',
     'gamma2': '(K+1,) N m, tip torque γ2 (eq. 13)',
+    'u_applied': '(K+1,) N, u applied by the actuator at t_k (saturated, lagged; equal to u '
+                 'without actuator limits)',
+    'gamma1_applied': '(K+1,) N m, γ1 applied at t_k',
+    'gamma2_applied': '(K+1,) N m, γ2 applied at t_k',
     'K_hat': '(K+1,) N, K̂ used in the row\'s command (before that sample\'s update)',
     'M_hat': '(K+1,) kg, M̂',
     'EI_hat': '(K+1,) N m², EÎ',
@@ -55,6 +69,10 @@ ARRAY_DOCS: dict[str, str] = {
     't_profile': '(P,) s, times of the profile rows (every profile_decimation periods)',
     'w_profile': '(P, N+1) m, ω(z, t)',
     'phi_profile': '(P, N+1) rad, φ(z, t)',
+    'event_t': '(E,) s, times of the events applied in the run',
+    'event_parameters': '(P,) names of the parameters an event may change',
+    'event_values': '(E, P) those parameters after each event',
+    'event_values_before': '(E, P) those parameters before each event',
     'open_loop': '() bool',
     'scenario_yaml': '() str, the scenario that produced the run (params-file layout)',
 }
@@ -69,7 +87,8 @@ ProgressCallback = Callable[[int, int], None]
 DIVERGENCE_BOUND = 1e6
 
 #: What is checked on every row k, in this order (the first one out of bounds is reported):
-#: the measurement y_k, the energy E(t_k), the estimates used in the command, the command c_k.
+#: the exact measurement y_k, the energy E(t_k), the estimates used in the command, the
+#: command c_k.
 CHECKED_QUANTITIES: tuple[str, ...] = (
     *layout.MEASUREMENT_FIELDS, 'energy', 'K_hat', 'M_hat', 'EI_hat', 'J_hat', 'Ih_hat',
     'D1_hat', 'D2_hat', 'D3_hat', 'u', 'gamma1', 'gamma2')
@@ -159,16 +178,34 @@ def run_scenario(scenario: Scenario, open_loop: bool = False,
     diagnostics, disturbance = raw['diagnostics'], raw['disturbance']
     energy, beam_energy = raw['energy'], raw['beam_energy']
     w_profile, phi_profile = raw['w_profile'], raw['phi_profile']
+    realism = scenario.realism
+    sensor = Sensor(realism.sensor) if realism.sensor.enabled else None
+    actuators = (Actuators(realism.actuator, scenario.plant.time_step)
+                 if realism.actuator.enabled else None)
+    measurement_true, applied = raw['measurement_true'], raw['applied']
+    events: dict[int, list] = {}
+    for scheduled in scenario.event_schedule():
+        events.setdefault(scheduled.period, []).append(scheduled)
+    next_event = min(events, default=-1)
 
     state = initial_state(gains)
     zero = np.zeros(3)
     report_every = max(1, count // 100)
     for k in range(count):
+        if k == next_event:
+            for scheduled in events.pop(k):
+                apply_event(plant, scheduled, scenario.disturbance)
+            next_event = min(events, default=-1)
         try:
             y = plant.measurement()
         except FloatingPointError:      # numpy scalars under np.errstate(over='raise')
             y = np.full(layout.MEASUREMENT_SIZE, math.inf)
-        measurement[k] = y
+        if sensor is None:
+            seen = y
+        else:
+            measurement_true[k] = y
+            seen = sensor.measure(y.tolist())
+        measurement[k] = seen
         estimates[k] = state
         disturbance[k] = plant.last_disturbance
         energy[k], beam_energy[k] = _energy(plant)
@@ -178,7 +215,7 @@ def run_scenario(scenario: Scenario, open_loop: bool = False,
         if open_loop:
             c = zero
         else:
-            c, new_state, diag = update(state, y, gains, period)
+            c, new_state, diag = update(state, seen, gains, period)
             command[k] = c
             diagnostics[k] = diag
         checked = [*y.tolist(), float(energy[k]), *state, *c]
@@ -189,19 +226,27 @@ def run_scenario(scenario: Scenario, open_loop: bool = False,
                            assemble_record(raw, scenario, plant.z, open_loop, rows=k + 1))
         if not open_loop:
             state = new_state
-        if k + 1 < count:
-            plant.advance(steps, c)
+        if actuators is None:
+            if k + 1 < count:
+                plant.advance(steps, c)
+        elif k + 1 < count:
+            applied[k] = actuators.advance(plant, steps, c)
+        else:
+            applied[k] = actuators.applied(c)
         if progress is not None and (k % report_every == 0 or k + 1 == count):
             progress(k, count - 1)
     return assemble_record(raw, scenario, plant.z, open_loop)
 
 
 def empty_arrays(count: int, every: int, nodes: int) -> dict[str, NDArray]:
-    """The raw per-row arrays a loop fills (command 0 and diagnostics NaN where not run)."""
+    """The raw per-row arrays a loop fills (command 0 and diagnostics NaN where not run;
+    ``measurement_true`` and ``applied`` only with the sensor model and the actuator model)."""
     n_profiles = (count - 1) // every + 1
     return {
         'measurement': np.empty((count, layout.MEASUREMENT_SIZE)),
+        'measurement_true': np.empty((count, layout.MEASUREMENT_SIZE)),
         'command': np.zeros((count, layout.COMMAND_SIZE)),
+        'applied': np.zeros((count, layout.COMMAND_SIZE)),
         'estimates': np.empty((count, 8)),
         'diagnostics': np.full((count, 4), np.nan),
         'disturbance': np.empty((count, 3)),
@@ -225,20 +270,29 @@ def assemble_record(raw: dict[str, NDArray], scenario: Scenario, z: NDArray,
     n_profiles = (count - 1) // every + 1
     measurement = raw['measurement'][:count]
     command = raw['command'][:count]
+    realism = scenario.realism
+    # without the sensor (actuator) model the exact measurement is the one given (the input
+    # applied is the command): copies, so the loops do no extra work per row
+    truth = raw['measurement_true'][:count] if realism.sensor.enabled else measurement.copy()
+    applied = raw['applied'][:count] if realism.actuator.enabled else command
     estimates = raw['estimates'][:count]
     diagnostics = raw['diagnostics'][:count]
     t = np.arange(count) * scenario.control_period
     return {
         't': t,
-        'theta': measurement[:, layout.HUB_ANGLE].copy(),
-        'theta_dot': measurement[:, layout.HUB_ANGLE_RATE].copy(),
-        'w_tip': measurement[:, layout.TIP_DEFLECTION].copy(),
-        'phi_tip': measurement[:, layout.TIP_ROTATION].copy(),
+        'theta': truth[:, layout.HUB_ANGLE].copy(),
+        'theta_dot': truth[:, layout.HUB_ANGLE_RATE].copy(),
+        'w_tip': truth[:, layout.TIP_DEFLECTION].copy(),
+        'phi_tip': truth[:, layout.TIP_ROTATION].copy(),
         'measurement': measurement,
+        'measurement_true': truth,
         'measurement_fields': np.array(layout.MEASUREMENT_FIELDS),
         'u': command[:, layout.TIP_FORCE].copy(),
         'gamma1': command[:, layout.HUB_TORQUE].copy(),
         'gamma2': command[:, layout.TIP_TORQUE].copy(),
+        'u_applied': applied[:, layout.TIP_FORCE].copy(),
+        'gamma1_applied': applied[:, layout.HUB_TORQUE].copy(),
+        'gamma2_applied': applied[:, layout.TIP_TORQUE].copy(),
         'K_hat': estimates[:, 0].copy(),
         'M_hat': estimates[:, 1].copy(),
         'EI_hat': estimates[:, 2].copy(),
@@ -254,6 +308,7 @@ def assemble_record(raw: dict[str, NDArray], scenario: Scenario, z: NDArray,
         't_profile': t[::every].copy(),
         'w_profile': raw['w_profile'][:n_profiles],
         'phi_profile': raw['phi_profile'][:n_profiles],
+        **event_arrays(scenario.event_schedule(), count),
         'open_loop': np.array(open_loop),
         'scenario_yaml': np.array(yaml.safe_dump(scenario.to_yaml_dict(), sort_keys=False)),
     }

@@ -20,6 +20,8 @@ import yaml
 from timo_controller_node.core import ControllerGains
 from timo_controller_node.core.gains import NODE_ONLY_KEYS as CONTROLLER_NODE_ONLY_KEYS
 from timo_sim_node.core import InitialState, PlantParameters
+from timo_sim_node.core.realism import KEYS as REALISM_KEYS
+from timo_sim_node.core.realism import Realism, ScheduledEvent
 from timo_sim_node.core.run import NODE_ONLY_KEYS, RunSettings
 
 PLANT_SECTION = 'timo_plant'
@@ -60,6 +62,8 @@ class Scenario:
     :param disturbance: ``'paper'`` (eqs. 61-62) or ``'zero'``.
     :param profile_decimation: profiles and energy recorded every this many control periods.
     :param disturbance_scale: factor on d1, d2, d3 (>= 0; 1.0: the named disturbance as is).
+    :param realism: actuator limits and lag, sensor model, events (plant-section keys of
+        :data:`timo_sim_node.core.realism.KEYS`; default: none, the paper's ideal loop).
     """
 
     plant: PlantParameters = PlantParameters()
@@ -72,9 +76,11 @@ class Scenario:
     disturbance: str = RunSettings.disturbance
     profile_decimation: int = RunSettings.profile_decimation
     disturbance_scale: float = RunSettings.disturbance_scale
+    realism: Realism = Realism()
 
     def __post_init__(self) -> None:
         _ = self.run  # validates (the rules live in timo_sim_node.core.run)
+        self.event_schedule()  # validates the events against the plant and the run
         if self.duration == 0:
             raise ValueError(f'duration = {self.duration!r} s (run until stopped) is for the ROS '
                              'nodes: a scenario run needs duration > 0')
@@ -103,10 +109,16 @@ class Scenario:
     def initial_state(self) -> InitialState:
         return self.run.initial_state(self.plant)
 
+    def event_schedule(self) -> list[ScheduledEvent]:
+        """The realism events by control instant, with the parameters after each."""
+        return self.realism.schedule(self.plant, self.disturbance_scale, self.control_period,
+                                     self.duration)
+
     def to_yaml_dict(self) -> dict[str, Any]:
         """The scenario in the params-file layout (what :func:`load_scenario` reads)."""
         plant = {f.name: getattr(self.plant, f.name) for f in dataclasses.fields(self.plant)}
         plant.update({key: getattr(self, key) for key in RUN_KEYS})
+        plant.update(self.realism.changed_values())     # only options that are on
         return {section_keys(PLANT_SECTION)[0]: {ROS_PARAMETERS: plant},
                 section_keys(CONTROLLER_SECTION)[0]: {ROS_PARAMETERS: self.gains.to_dict()}}
 
@@ -160,7 +172,8 @@ def scenario_from_dict(document: dict[str, Any], source: str = 'scenario') -> Sc
     gain_values = _section(document, CONTROLLER_SECTION, source)
     plant_fields = set(PlantParameters.field_names())
     gain_fields = {f.name for f in dataclasses.fields(ControllerGains)}
-    bad = set(plant_values) - plant_fields - set(RUN_KEYS) - set(NODE_ONLY_KEYS)
+    bad = (set(plant_values) - plant_fields - set(RUN_KEYS) - set(NODE_ONLY_KEYS)
+           - set(REALISM_KEYS))
     if bad:
         raise ValueError(f'{source}: unknown {PLANT_SECTION} parameters {sorted(bad)}')
     for key in NODE_ONLY_KEYS:          # the plant node's own settings; no effect offline
@@ -171,6 +184,8 @@ def scenario_from_dict(document: dict[str, Any], source: str = 'scenario') -> Sc
     for key in CONTROLLER_NODE_ONLY_KEYS:
         gain_values.pop(key, None)
     run = {key: plant_values.pop(key) for key in RUN_KEYS if key in plant_values}
+    realism = Realism.from_values({key: plant_values.pop(key) for key in REALISM_KEYS
+                                   if key in plant_values})
     for key in ('duration', 'control_period', 'initial_hub_angle', 'disturbance_scale'):
         if key in run and isinstance(run[key], int) and not isinstance(run[key], bool):
             run[key] = float(run[key])
@@ -178,7 +193,7 @@ def scenario_from_dict(document: dict[str, Any], source: str = 'scenario') -> Sc
                                and k not in ('segments',) else v
                                for k, v in plant_values.items()})
     gains = ControllerGains(**gain_values)
-    return Scenario(plant=plant, gains=gains, **run)
+    return Scenario(plant=plant, gains=gains, realism=realism, **run)
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
