@@ -69,7 +69,8 @@ def control_rate_topics() -> tuple[str, ...]:
     Profiles, energy and the marker (every profile_decimation periods) pass as they are."""
     from timo_msgs_py import topics
     return (topics.BOUNDARY_STATE, topics.COMMAND, topics.DISTURBANCE,
-            topics.CONTROLLER_STATE, topics.CLOCK)
+            topics.CONTROLLER_STATE, topics.CLOCK, topics.BOUNDARY_STATE_TRUE,
+            topics.APPLIED_COMMAND)
 
 
 #: ROS's topic of parameter changes (every node publishes there, whatever its namespace).

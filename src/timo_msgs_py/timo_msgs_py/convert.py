@@ -41,6 +41,11 @@ CONTROLLER_STATE_NAMES: list[str] = [
 ENERGY_NAMES: list[str] = ['total', 'beam', 'beam_kinetic', 'beam_rotary', 'bending', 'shear',
                            'tip_kinetic', 'tip_rotary', 'hub_kinetic']
 
+#: Names of the events entries (position = value): the parameters after the event, then the
+#: same parameters before it (``<name>_before``).
+EVENT_NAMES: list[str] = [*layout.EVENT_PARAMETERS,
+                          *(f'{name}_before' for name in layout.EVENT_PARAMETERS)]
+
 _BOUNDARY_NAMES = list(layout.BOUNDARY_QUANTITIES)
 
 #: CDR layouts of the loop's messages (position, velocity, effort counts as on the wire).
@@ -171,6 +176,12 @@ def command_from_cdr(data: bytes) -> tuple[list[float], int]:
     return list(effort), stamp
 
 
+def applied_command_to_cdr(applied: Sequence[float], stamp_ns: int) -> bytes:
+    """applied_command bytes of the (u, γ1, γ2) the actuators apply from ``stamp_ns`` on (the
+    command's layout)."""
+    return COMMAND.encode(stamp_ns, (), (), applied)
+
+
 def controller_state_to_cdr(estimates: Sequence[float], errors: Sequence[float],
                             stamp_ns: int) -> bytes:
     """controller_state bytes: estimates (K̂, M̂, EÎ, Ĵ, Îh, D̂1-3), then e, ζ1-3."""
@@ -247,6 +258,13 @@ def energy_to_msg(total: float, beam: float, parts: Sequence[float], stamp_ns: i
                   msg: JointState | None = None) -> JointState:
     """E, V_e (eq. 29) and the seven parts of E (J) as labelled positions."""
     return named_values_to_msg(ENERGY_NAMES, [total, beam, *parts], stamp_ns, 'position', msg)
+
+
+def events_to_msg(after: Sequence[float], before: Sequence[float], stamp_ns: int,
+                  msg: JointState | None = None) -> JointState:
+    """An event: ``layout.EVENT_PARAMETERS`` after it, then before it, as labelled positions
+    (names :data:`EVENT_NAMES`), stamped with its instant."""
+    return named_values_to_msg(EVENT_NAMES, [*after, *before], stamp_ns, 'position', msg)
 
 
 def node_names(prefix: str, z: Sequence[float]) -> list[str]:

@@ -41,3 +41,9 @@ TIP_FORCE, HUB_TORQUE, TIP_TORQUE = 0, 1, 2
 
 #: Disturbance vector order (d1, d2, d3): d1 acts with u, d2 with γ2, d3 with γ1 (eqs. 5-7).
 DISTURBANCE_FIELDS: tuple[str, ...] = ('tip_force', 'tip_torque', 'hub_torque')
+
+#: Plant parameters a realism event may change during a run (``events`` topic entries, in this
+#: order; the grid, the step and the hub clamp stay): see ``timo_sim_node.core.realism``.
+EVENT_PARAMETERS: tuple[str, ...] = (
+    'mass_per_length', 'tip_mass', 'bending_stiffness', 'rotary_inertia', 'tip_inertia',
+    'hub_inertia', 'shear_stiffness', 'disturbance_scale')

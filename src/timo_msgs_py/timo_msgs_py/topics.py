@@ -9,6 +9,9 @@ In the default namespace ``clock`` resolves to ``/clock`` and ``diagnostics`` to
 topic                    type                           rate                        QoS
 =======================  =============================  ==========================  ===========
 ``boundary_state``       sensor_msgs/JointState         every control period        CONTROL
+``boundary_state_true``  sensor_msgs/JointState         every period (sensor model) CONTROL
+``applied_command``      sensor_msgs/JointState         every period (actuators)    CONTROL
+``events``               sensor_msgs/JointState         at each event               TELEMETRY
 ``command``              sensor_msgs/JointState         one per boundary_state      CONTROL
 ``disturbance``          sensor_msgs/JointState         every control period        CONTROL
 ``controller_state``     sensor_msgs/JointState         one per boundary_state      CONTROL
@@ -19,6 +22,11 @@ topic                    type                           rate                    
 ``clock``                rosgraph_msgs/Clock            every control period        CLOCK
 ``diagnostics``          diagnostic_msgs/DiagnosticArray  1 Hz wall clock           DIAGNOSTICS
 =======================  =============================  ==========================  ===========
+
+``boundary_state_true`` (the exact measurement, for analysis: the controller never reads it),
+``applied_command`` (the input the actuators apply) and ``events`` (the plant's parameters
+after each event) carry the realism options of ``timo_sim_node.core.realism``; the plant
+publishes them only when those options are on.
 
 Services: ``reset`` (std_srvs/Trigger: back to the initial state, t = 0), ``pause``
 (std_srvs/SetBool: true pauses, false resumes).
@@ -40,6 +48,11 @@ BOUNDARY_STATE = 'boundary_state'
 COMMAND = 'command'
 # Plant telemetry.
 DISTURBANCE = 'disturbance'
+# Realism options (published only when on): the exact measurement behind a sensor model, the
+# input applied by the actuators, and the events that change the plant's parameters.
+BOUNDARY_STATE_TRUE = 'boundary_state_true'
+APPLIED_COMMAND = 'applied_command'
+EVENTS = 'events'
 DEFLECTION_PROFILE = 'deflection_profile'
 ROTATION_PROFILE = 'rotation_profile'
 ENERGY = 'energy'
@@ -86,6 +99,9 @@ def _types() -> dict[str, tuple[str, QoSProfile]]:
         BOUNDARY_STATE: ('sensor_msgs/msg/JointState', CONTROL_QOS),
         COMMAND: ('sensor_msgs/msg/JointState', CONTROL_QOS),
         DISTURBANCE: ('sensor_msgs/msg/JointState', CONTROL_QOS),
+        BOUNDARY_STATE_TRUE: ('sensor_msgs/msg/JointState', CONTROL_QOS),
+        APPLIED_COMMAND: ('sensor_msgs/msg/JointState', CONTROL_QOS),
+        EVENTS: ('sensor_msgs/msg/JointState', TELEMETRY_QOS),
         CONTROLLER_STATE: ('sensor_msgs/msg/JointState', CONTROL_QOS),
         DEFLECTION_PROFILE: ('sensor_msgs/msg/JointState', TELEMETRY_QOS),
         ROTATION_PROFILE: ('sensor_msgs/msg/JointState', TELEMETRY_QOS),
@@ -105,7 +121,8 @@ TOPICS: dict[str, tuple[str, QoSProfile]] = _types()
 PUBLISHED_BY: dict[str, tuple[str, ...]] = {
     BOUNDARY_STATE: ('plant',), DISTURBANCE: ('plant',), CLOCK: ('plant',),
     DEFLECTION_PROFILE: ('plant',), ROTATION_PROFILE: ('plant',), ENERGY: ('plant',),
-    LINK_MARKER: ('plant',),
+    LINK_MARKER: ('plant',), BOUNDARY_STATE_TRUE: ('plant',), APPLIED_COMMAND: ('plant',),
+    EVENTS: ('plant',),
     COMMAND: ('controller',), CONTROLLER_STATE: ('controller',),
     DIAGNOSTICS: ('plant', 'controller'),
 }
@@ -116,7 +133,12 @@ assert set(PUBLISHED_BY) == set(TOPICS)
 #: to in-process readers; ``link_marker`` and ``diagnostics`` are published as messages (rclpy
 #: serializes them) and reach every reader, in-process ones too, over DDS (a few a second).
 HANDED_OFF: tuple[str, ...] = (BOUNDARY_STATE, COMMAND, DISTURBANCE, CONTROLLER_STATE, CLOCK,
-                               DEFLECTION_PROFILE, ROTATION_PROFILE, ENERGY)
+                               DEFLECTION_PROFILE, ROTATION_PROFILE, ENERGY,
+                               BOUNDARY_STATE_TRUE, APPLIED_COMMAND)
+
+#: Topics published at irregular instants of simulation time (``events``): a reader that
+#: counts the samples missing from a periodic topic's stamps (the recorder) leaves them out.
+IRREGULAR: tuple[str, ...] = (EVENTS,)
 
 
 def in_process_topics(roles: tuple[str, ...] | list[str]) -> tuple[str, ...]:

@@ -206,7 +206,7 @@ class RecorderNode(Node):
                     _message_class(type_name), relative, self._arrival(cache), qos, raw=True,
                     event_callbacks=callbacks if watch_lost else None))
                 type_hash = _type_hash(self, resolved)
-                gap = None if wall else GapCounter()
+                gap = None if wall or relative in topics.IRREGULAR else GapCounter()
             # The channel records the type hash as rosbag2 does (topic_type_hash) where this
             # node has a subscription that knows it.
             self.bag.add_topic(resolved, type_name, topic_qos, type_hash=type_hash)

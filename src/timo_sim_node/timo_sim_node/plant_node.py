@@ -10,6 +10,16 @@ instant), ``clock``, and every ``profile_decimation`` periods ``deflection_profi
 Subscribes to ``command``.  Services ``reset`` (std_srvs/Trigger) and ``pause``
 (std_srvs/SetBool: true pauses, false resumes).
 
+Realism options (:mod:`timo_sim_node.core.realism`; every one off by default, and then the
+period does no extra work beyond a check): with a sensor model ``boundary_state`` carries the
+noisy, biased, quantised, delayed measurement and ``boundary_state_true`` the exact one; with
+actuator limits or lags the command reaches the plant saturated and lagged, and
+``applied_command`` carries the input applied over each period (from its stamp on); an event
+(``events``) changes the plant's parameters at its control instant, before that instant's
+measurement, is logged and published on ``events``.  The node calls the same objects as the
+one-process loop, in the same order, so the graph stays bit for bit equal to it; the noise is
+drawn from the seeded generator period by period as the offline loops draw it.
+
 Modes (parameter ``mode``, read-only):
 
 * ``lockstep`` (default): deterministic and as fast as the graph allows.  The node waits until
@@ -83,7 +93,8 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker
 
 from timo_msgs_py import convert, intra, runtime, topics
-from timo_sim_node.core import Plant, PlantParameters
+from timo_sim_node.core import Plant, PlantParameters, realism
+from timo_sim_node.core.realism import Actuators, Realism, Sensor
 from timo_sim_node.core.run import RunSettings
 from timo_sim_node.pacing import LatenessHistogram, Schedule
 
@@ -102,6 +113,24 @@ MAX_SEGMENTS = 10_000
 
 def _float_range(low: float, high: float) -> list[FloatingPointRange]:
     return [FloatingPointRange(from_value=low, to_value=high, step=0.0)]
+
+
+def _realism_parameters() -> dict[str, tuple[Any, str, list | None]]:
+    """The realism keys of :data:`timo_sim_node.core.realism.KEYS` with their ranges."""
+    out: dict[str, tuple[Any, str, list | None]] = {}
+    for name, (default, description) in realism.KEYS.items():
+        if name == realism.EVENTS:
+            value_range = None
+        elif name == realism.SENSOR_DELAY:
+            value_range = [IntegerRange(from_value=0, to_value=realism.MAX_DELAY, step=1)]
+        elif name == realism.NOISE_SEED:
+            value_range = [IntegerRange(from_value=0, to_value=2 ** 63 - 1, step=1)]
+        elif name in realism.BIAS_KEYS:
+            value_range = _float_range(-1e9, 1e9)
+        else:
+            value_range = _float_range(0.0, 1e9)
+        out[name] = (default, description, value_range)
+    return out
 
 
 #: name → (default, description, range); one block, in the order of the scenario YAML.
@@ -161,8 +190,12 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
                         '(disturbance, clock, profiles, energy, marker) before t = 0: 1 with '
                         'a recorder', [IntegerRange(from_value=0, to_value=1000, step=1)]),
     runtime.CPU_AFFINITY: ('', runtime.CPU_AFFINITY_DESCRIPTION, None),
+    # realism (timo_sim_node.core.realism): actuator limits and lags, the sensor model, events
+    **_realism_parameters(),
 }
 READ_ONLY = ('mode', 'busy_wait', runtime.CPU_AFFINITY)
+#: Parameters that take a string or a list of strings (a CPU list may also be an integer).
+DYNAMIC_TYPING = (runtime.CPU_AFFINITY, realism.EVENTS)
 PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
 RUN_FIELDS = tuple(f.name for f in fields(RunSettings) if f.name != 'time_step')
 
@@ -205,8 +238,9 @@ class NodeSettings:
 
 
 def build_configuration(values: dict[str, Any]
-                        ) -> tuple[PlantParameters, RunSettings, NodeSettings]:
-    """Validate a complete set of parameter values (raises ValueError naming the culprit).
+                        ) -> tuple[PlantParameters, RunSettings, NodeSettings, Realism]:
+    """Validate a complete set of parameter values (raises ValueError naming the culprit);
+    the events are checked against the plant and the run.
 
     Cheap for any accepted value: the grid is checked against :data:`MAX_SEGMENTS` first, and
     the stability bound is O(N) beyond small grids.
@@ -217,7 +251,9 @@ def build_configuration(values: dict[str, Any]
     plant = PlantParameters(**{k: values[k] for k in PLANT_FIELDS})
     run = RunSettings(time_step=plant.time_step, **{k: values[k] for k in RUN_FIELDS})
     node = NodeSettings(**{k: values[k] for k in fields_of(NodeSettings)})
-    return plant, run, node
+    options = Realism.from_values({k: values[k] for k in realism.KEYS})
+    options.schedule(plant, run.disturbance_scale, run.control_period, run.duration)
+    return plant, run, node, options
 
 
 def fields_of(cls: type) -> tuple[str, ...]:
@@ -232,19 +268,20 @@ class PlantNode(Node):
         for name, (default, description, value_range) in PARAMETERS.items():
             descriptor = ParameterDescriptor(description=description,
                                              read_only=name in READ_ONLY,
-                                             dynamic_typing=name == runtime.CPU_AFFINITY)
+                                             dynamic_typing=name in DYNAMIC_TYPING)
             if value_range and isinstance(value_range[0], FloatingPointRange):
                 descriptor.floating_point_range = value_range
             elif value_range:
                 descriptor.integer_range = value_range
             self.declare_parameter(name, default, descriptor)
         values = {name: self.get_parameter(name).value for name in PARAMETERS}
-        self.params, self.run, self.settings = build_configuration(values)
+        self.params, self.run, self.settings, self.realism = build_configuration(values)
         self._pending_values: dict[str, Any] = values
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.plant = Plant(self.params, self.run.initial_state(self.params),
                            self.run.disturbance_function())
+        self._new_realism()
         # Load the compiled kernel before t = 0: otherwise the first period pays for it.
         self.plant.warm_up()
         #: Exit status for runtime.run_nodes: 3 gave up on a silent controller, 4 diverged.
@@ -280,6 +317,13 @@ class PlantNode(Node):
         self._msg_marker = Marker()
         self._pub_state = intra.Publisher(self, JointState, topics.BOUNDARY_STATE,
                                           topics.CONTROL_QOS)
+        # realism: published only while those options are on
+        self._pub_true = intra.Publisher(self, JointState, topics.BOUNDARY_STATE_TRUE,
+                                         topics.CONTROL_QOS)
+        self._pub_applied = intra.Publisher(self, JointState, topics.APPLIED_COMMAND,
+                                            topics.CONTROL_QOS)
+        self._pub_events = self.create_publisher(JointState, topics.EVENTS,
+                                                 topics.TELEMETRY_QOS)
         self._pub_disturbance = intra.Publisher(self, JointState, topics.DISTURBANCE,
                                                 topics.CONTROL_QOS)
         self._pub_clock = intra.Publisher(self, Clock, topics.CLOCK, topics.CLOCK_QOS)
@@ -309,7 +353,9 @@ class PlantNode(Node):
             f'{self.params.time_step} s, Tc = {self.run.control_period} s, '
             + (f'{self.run.periods} periods ({self.run.duration} s)' if self.run.periods
                else 'until stopped (duration 0)')
-            + f', disturbance {self.run.disturbance!r}; waiting for a controller')
+            + f', disturbance {self.run.disturbance!r}'
+            + (f'; realism: {self._realism_summary()}' if self.realism.enabled else '')
+            + '; waiting for a controller')
 
     # --- parameters ------------------------------------------------------------------------
 
@@ -320,17 +366,59 @@ class PlantNode(Node):
             for p in parameters:
                 if p.name in PARAMETERS:
                     candidate[p.name] = p.value
-            _, _, settings = build_configuration(candidate)
+            _, _, settings, _ = build_configuration(candidate)
         except Exception as error:  # noqa: BLE001 - a bad value must never take the node down
             return SetParametersResult(successful=False, reason=str(error))
         self._pending_values = candidate
         self.settings = settings                 # pacing and time-outs apply at once
-        changed = [p.name for p in parameters if p.name in PLANT_FIELDS + RUN_FIELDS]
+        changed = [p.name for p in parameters
+                   if p.name in PLANT_FIELDS + RUN_FIELDS or p.name in realism.KEYS]
         if changed:
             self.get_logger().info(f'{", ".join(changed)} accepted: takes effect at reset')
         return SetParametersResult(successful=True)
 
     # --- one control period ----------------------------------------------------------------
+
+    def _new_realism(self) -> None:
+        """The run's sensor, actuators and events (None / empty when off), from t = 0."""
+        options = self.realism
+        self._sensor = Sensor(options.sensor) if options.sensor.enabled else None
+        self._actuators = (Actuators(options.actuator, self.params.time_step)
+                           if options.actuator.enabled else None)
+        self._events: dict[int, list] = {}
+        for scheduled in options.schedule(self.params, self.run.disturbance_scale,
+                                          self.run.control_period, self.run.duration):
+            self._events.setdefault(scheduled.period, []).append(scheduled)
+        self._next_event = min(self._events, default=-1)
+        self._events_applied = 0
+
+    def _realism_summary(self) -> str:
+        a, s = self.realism.actuator, self.realism.sensor
+        parts = []
+        if any(a.limits):
+            parts.append('limits (u, γ1, γ2) = ' + ', '.join(f'{b:g}' for b in a.limits))
+        if any(a.time_constants):
+            parts.append('lags τ = ' + ', '.join(f'{t:g}' for t in a.time_constants) + ' s')
+        if s.enabled:
+            parts.append(f'sensor model (noise seed {s.seed}, delay {s.delay} periods)')
+        if self.realism.events:
+            parts.append(f'{len(self.realism.events)} events')
+        return ', '.join(parts)
+
+    def _apply_events(self) -> None:
+        """Apply the events of this control instant (before its measurement), log them and
+        publish them on ``events`` (the parameters after, then before)."""
+        due = self._events.pop(self._period_index)
+        self._next_event = min(self._events, default=-1)
+        for scheduled in due:
+            realism.apply_event(self.plant, scheduled, self.run.disturbance)
+        self.params = self.plant.params
+        self._events_applied += len(due)
+        stamp = self._stamp()
+        self._pub_events.publish(convert.events_to_msg(due[-1].values(),
+                                                       due[0].values_before(), stamp))
+        self.get_logger().info(f'event at t = {self.plant.time:.6g} s: '
+                               + '; '.join(s.description() for s in due))
 
     def _layouts(self) -> tuple:
         """The CDR layouts of the two profiles on this grid (names w_z…, phi_z…)."""
@@ -355,6 +443,10 @@ class PlantNode(Node):
             self._diverge(magnitude)
             return
         self._pending_stamp = stamp
+        sensor = self._sensor
+        if sensor is not None:
+            self._pub_true.publish_bytes(convert.measurement_to_cdr(measurement, stamp))
+            measurement = sensor.measure(measurement)
         self._last_state_cdr = data = convert.measurement_to_cdr(measurement, stamp)
         self._published_at = time.monotonic()
         self._pub_state.publish_bytes(data)
@@ -395,8 +487,16 @@ class PlantNode(Node):
 
     def _integrate(self, command: list[float]) -> None:
         """Apply ``command`` over one control period and publish the next sample."""
-        self.plant.advance(self.run.steps_per_period, command)
+        actuators = self._actuators
+        if actuators is None:
+            self.plant.advance(self.run.steps_per_period, command)
+        else:
+            stamp = self._stamp()
+            applied = actuators.advance(self.plant, self.run.steps_per_period, command)
+            self._pub_applied.publish_bytes(convert.applied_command_to_cdr(applied, stamp))
         self._period_index += 1
+        if self._period_index == self._next_event:
+            self._apply_events()
         if self.run.periods and self._period_index >= self.run.periods:
             self._finished = True
         elif self._period_index % self._progress_every == 0:
@@ -480,7 +580,8 @@ class PlantNode(Node):
 
     def _telemetry_publishers(self) -> tuple:
         return (self._pub_disturbance, self._pub_clock, self._pub_deflection,
-                self._pub_rotation, self._pub_energy, self._pub_marker)
+                self._pub_rotation, self._pub_energy, self._pub_marker, self._pub_true,
+                self._pub_applied, self._pub_events)
 
     def _second_publisher(self) -> str | None:
         """The error text if another node publishes on boundary_state or command and stray
@@ -604,13 +705,14 @@ class PlantNode(Node):
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response
                   ) -> Trigger.Response:
         try:
-            self.params, self.run, self.settings = build_configuration(self._pending_values)
-            plant = Plant(self.params, self.run.initial_state(self.params),
-                          self.run.disturbance_function())
+            params, run, settings, options = build_configuration(self._pending_values)
+            plant = Plant(params, run.initial_state(params), run.disturbance_function())
         except Exception as error:  # noqa: BLE001 - validated on set; kept for safety
             response.success, response.message = False, str(error)
             return response
+        self.params, self.run, self.settings, self.realism = params, run, settings, options
         self.plant = plant
+        self._new_realism()
         self._profile_layouts = self._layouts()
         self._period_index = 0
         self._progress_every = self._progress_interval()
@@ -672,6 +774,13 @@ class PlantNode(Node):
             'controller_silent_s': f'{now - self._last_command_wall:.2f}',
         }
         values.update(self._counts)
+        actuators = self._actuators
+        if actuators is not None:
+            values['saturated_periods'] = actuators.saturated_periods
+            for name, count in zip(convert.COMMAND_NAMES, actuators.saturated, strict=True):
+                values[f'saturated_periods_{name}'] = count
+        if self.realism.events:
+            values['events_applied'] = self._events_applied
         if self.settings.mode == 'realtime':
             late = self.lateness.summary_us()
             stale = self._counts['stale_commands'] / max(self._period_index, 1)
