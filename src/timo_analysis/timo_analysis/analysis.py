@@ -67,6 +67,13 @@ BAG_ARRAY_NOTES: dict[str, str] = {
     'w_rate_profile': '(P, N+1) m/s, ω̇(z, t) (velocity of deflection_profile)',
     'phi_rate_profile': '(P, N+1) rad/s, φ̇(z, t) (velocity of rotation_profile)',
     'open_loop': '() bool, True when the bag has no command or only all-zero commands',
+    'measurement_true': '(K+1, 10) from boundary_state_true; a bag without it (no sensor '
+                        'model) gives a copy of measurement',
+    'u_applied': '(K+1,) N from applied_command (NaN in the last row: a graph applies no '
+                 'command after the last measurement); without it (no actuator model) a copy '
+                 'of u; likewise gamma1_applied, gamma2_applied',
+    'event_t': '(E,) s, stamps of the events topic (empty without events); event_values and '
+               'event_values_before (E, P) its two halves, event_parameters (P,) the names',
 }
 
 _JOINT_STATE = 'sensor_msgs/msg/JointState'
@@ -192,19 +199,39 @@ class Run:
             measurement[:, 0::2] = base.position
             measurement[:, 1::2] = base.velocity
             out['t'] = base.t.copy()
-            out['theta'] = measurement[:, layout.HUB_ANGLE].copy()
-            out['theta_dot'] = measurement[:, layout.HUB_ANGLE_RATE].copy()
-            out['w_tip'] = measurement[:, layout.TIP_DEFLECTION].copy()
-            out['phi_tip'] = measurement[:, layout.TIP_ROTATION].copy()
-            out['measurement'] = measurement
-            out['measurement_fields'] = np.array(layout.MEASUREMENT_FIELDS)
             stamps = base.stamp_ns
+            truth = js.get(twin_topics.BOUNDARY_STATE_TRUE)
+            if truth is not None and truth.position.shape[1] == n \
+                    and truth.velocity.shape[1] == n:
+                exact = np.empty((len(truth), 2 * n))
+                exact[:, 0::2] = truth.position
+                exact[:, 1::2] = truth.velocity
+                exact = _align(stamps, truth.stamp_ns, exact)
+            else:
+                exact = measurement.copy()
+            # θ, ω(l), φ(l): the exact values, as in a run record
+            out['theta'] = exact[:, layout.HUB_ANGLE].copy()
+            out['theta_dot'] = exact[:, layout.HUB_ANGLE_RATE].copy()
+            out['w_tip'] = exact[:, layout.TIP_DEFLECTION].copy()
+            out['phi_tip'] = exact[:, layout.TIP_ROTATION].copy()
+            out['measurement'] = measurement
+            out['measurement_true'] = exact
+            out['measurement_fields'] = np.array(layout.MEASUREMENT_FIELDS)
             command = js.get(twin_topics.COMMAND)
+            applied = js.get(twin_topics.APPLIED_COMMAND)
             if command is not None and command.effort.shape[1] == layout.COMMAND_SIZE:
                 c = _align(stamps, command.stamp_ns, command.effort)
                 out['u'] = c[:, layout.TIP_FORCE].copy()
                 out['gamma1'] = c[:, layout.HUB_TORQUE].copy()
                 out['gamma2'] = c[:, layout.TIP_TORQUE].copy()
+                if applied is None:
+                    for name in ('u', 'gamma1', 'gamma2'):
+                        out[f'{name}_applied'] = out[name].copy()
+            if applied is not None and applied.effort.shape[1] == layout.COMMAND_SIZE:
+                a = _align(stamps, applied.stamp_ns, applied.effort)
+                out['u_applied'] = a[:, layout.TIP_FORCE].copy()
+                out['gamma1_applied'] = a[:, layout.HUB_TORQUE].copy()
+                out['gamma2_applied'] = a[:, layout.TIP_TORQUE].copy()
             state = js.get(twin_topics.CONTROLLER_STATE)
             if state is not None and state.position.shape[1] == 12:
                 s = _align(stamps, state.stamp_ns, state.position)
@@ -240,8 +267,24 @@ class Run:
             out['t_profile'] = rotation.t.copy()
             out['phi_profile'] = rotation.position.copy()
             out['phi_rate_profile'] = rotation.velocity.copy()
+        out.update(self._events())
         out['open_loop'] = np.array(self.open_loop)
         return out
+
+    def _events(self) -> dict[str, NDArray]:
+        """The event arrays of a run record from the ``events`` topic (empty without it)."""
+        names = layout.EVENT_PARAMETERS
+        count = len(names)
+        events = self.joint_states.get(twin_topics.EVENTS)
+        if events is None or len(events) == 0 or events.position.shape[1] != 2 * count:
+            values = before = np.empty((0, count))
+            t = np.empty(0)
+        else:
+            t = events.t.copy()
+            values = events.position[:, :count].copy()
+            before = events.position[:, count:].copy()
+        return {'event_t': t, 'event_parameters': np.array(names), 'event_values': values,
+                'event_values_before': before}
 
 
 def _node_position(name: str) -> float:
@@ -488,6 +531,9 @@ def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
     The messages are those the plant and controller nodes publish, built with
     :mod:`timo_msgs_py.convert`: boundary_state, disturbance and clock every period;
     command and controller_state when ``controller`` (default: not ``record['open_loop']``);
+    boundary_state_true, applied_command and events when the record has them (an exact
+    measurement that differs from the given one, an applied input that differs from the
+    command, events), as the plant publishes them only with those options on;
     profiles, energy and link_marker at the rows of ``t_profile``; one diagnostics message
     per simulated second.  What a run record does not hold is written as zeros: the profile
     rates and the seven energy parts.  Stamps are ``round(t * 1e9)`` ns.
@@ -506,6 +552,16 @@ def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
     stamps = np.rint(t * 1e9).astype(np.int64)
     measurement = np.asarray(record['measurement'])
     command = np.column_stack([record['u'], record['gamma1'], record['gamma2']])
+    # what the plant publishes only with those options on
+    truth = np.asarray(record.get('measurement_true', measurement))
+    truth = None if np.array_equal(truth, measurement) else truth
+    applied = command
+    if 'u_applied' in record:
+        applied = np.column_stack([record['u_applied'], record['gamma1_applied'],
+                                   record['gamma2_applied']])
+    applied = None if np.array_equal(applied, command) else applied
+    event_t = np.rint(np.asarray(record.get('event_t', ())) * 1e9).astype(np.int64)
+    event_rows = {int(s): i for i, s in enumerate(event_t)}
     estimates = np.column_stack([record['K_hat'], record['M_hat'], record['EI_hat'],
                                  record['J_hat'], record['Ih_hat'], record['D_hat']])
     errors = np.column_stack([record['e'], record['zeta']])
@@ -524,6 +580,14 @@ def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
     with BagWriter(directory, namespace) as bag:
         next_diagnostics = 0
         for k, stamp in enumerate(stamps.tolist()):
+            e = event_rows.get(stamp)
+            if e is not None:
+                bag.write(T.EVENTS, js, convert.events_to_msg(
+                    record['event_values'][e].tolist(),
+                    record['event_values_before'][e].tolist(), stamp), stamp)
+            if truth is not None:
+                bag.write(T.BOUNDARY_STATE_TRUE, js,
+                          convert.measurement_to_msg(truth[k].tolist(), stamp), stamp)
             bag.write(T.BOUNDARY_STATE, js,
                       convert.measurement_to_msg(measurement[k].tolist(), stamp), stamp)
             bag.write(T.DISTURBANCE, js,
@@ -543,6 +607,9 @@ def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
                 bag.write(T.LINK_MARKER, kind(T.LINK_MARKER), convert.link_marker(
                     z.tolist(), record['w_profile'][p].tolist(), float(measurement[k, 0]),
                     stamp, frame_id), stamp)
+            if applied is not None:
+                bag.write(T.APPLIED_COMMAND, js, convert.command_to_msg(
+                    applied[k].tolist(), stamp, JointState()), stamp)
             if controller:
                 bag.write(T.COMMAND, js, convert.command_to_msg(command[k].tolist(), stamp,
                                                                 JointState()), stamp)
