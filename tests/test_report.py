@@ -200,6 +200,75 @@ def test_report_of_two_bags_has_both_loops(bags, tmp_path):
     assert len(row.split('|')) == 6
 
 
+# --- realism options, several runs side by side -------------------------------------------
+
+REALISM_RUNS = {
+    'paper': (),
+    'saturated': ('timo_plant.hub_torque_limit=1.0', 'timo_plant.tip_torque_limit=1.0',
+                  'timo_plant.tip_force_time_constant=0.005'),
+    'payload': ('timo_plant.events=t=1.0 tip_mass=3.0 tip_inertia=0.15',),
+    'noisy sensor': ('timo_plant.noise_hub_angle=1.0e-3', 'timo_plant.sensor_delay=2',
+                     'timo_plant.noise_tip_deflection=1.0e-3'),
+}
+
+
+@pytest.fixture(scope='module')
+def realism_bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp('realism')
+    records, bags = {}, {}
+    for index, (name, overrides) in enumerate(REALISM_RUNS.items()):
+        records[name] = run_scenario(load_scenario(overrides=OVERRIDES + overrides))
+        bags[name] = write_run_bag(root / f'run{index}', records[name])
+    return records, bags
+
+
+def test_bags_give_back_the_realism_arrays(realism_bags):
+    """The exact measurement, the applied inputs and the events of a run with realism
+    options come back from its bag bit for bit (and as copies / empty from a bag without)."""
+    records, bags = realism_bags
+    for name in REALISM_RUNS:
+        arrays = load_bag(bags[name]).arrays()
+        for key in ('measurement', 'measurement_true', 'w_tip', 'theta', 'u_applied',
+                    'gamma1_applied', 'gamma2_applied', 'event_t', 'event_parameters',
+                    'event_values', 'event_values_before'):
+            assert np.array_equal(arrays[key], records[name][key]), (name, key)
+    run = load_bag(bags['noisy sensor'])
+    assert 'boundary_state_true' in run and 'applied_command' not in run
+    assert 'events' in load_bag(bags['payload']).message_counts
+    assert 'boundary_state_true' not in load_bag(bags['paper'])
+
+
+def test_report_of_several_labelled_runs_marks_events_and_applied_inputs(realism_bags,
+                                                                          tmp_path):
+    """timo report with four bags and --label: one metrics column per run in the given
+    order, the applied inputs and the measured-vs-exact figures, the event marked."""
+    from timo_analysis.report import event_marks, label_runs
+    from timo_cli.cli import main
+
+    records, bags = realism_bags
+    out = tmp_path / 'report'
+    argv = ['report', *(str(bags[n]) for n in REALISM_RUNS), '--out', str(out)]
+    for name in REALISM_RUNS:
+        argv += ['--label', name]
+    assert main(argv) == 0
+    document = json.loads((out / 'metrics.json').read_text())
+    assert list(document['runs']) == list(REALISM_RUNS)
+    runs = document['runs']
+    assert runs['saturated']['gamma1_applied_peak_abs'] <= 1.0 < runs['saturated'][
+        'gamma1_peak_abs']
+    assert runs['paper']['gamma1_applied_peak_abs'] == runs['paper']['gamma1_peak_abs']
+    assert runs['payload']['events'] == 1 and runs['paper']['events'] == 0
+    table = (out / 'metrics.md').read_text()
+    assert '| metric | unit | paper | saturated | payload | noisy sensor |' in table
+    for name in ('applied_inputs.png', 'measured_vs_true.png', 'fig06_hub_angle.png',
+                 'fig12_K_M_Ih_hat.png'):
+        _check_png(out / name)
+    marks = event_marks(label_runs([records['payload']], labels=['payload']))
+    assert marks == [(1.0, 'tip_mass 2→3, tip_inertia 0.1→0.15')]
+    assert main(['report', str(bags['paper']), '--label', 'a', '--label', 'b', '--out',
+                 str(tmp_path / 'bad')]) == 2
+
+
 # --- Foxglove layout -----------------------------------------------------------------------
 
 def _topic_references(node, found):

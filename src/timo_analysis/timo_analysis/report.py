@@ -26,6 +26,13 @@ Metric definitions (also in :data:`METRIC_DOCS` and at the top of ``metrics.md``
 * **Energy** E and V_e on the samples where both a bag and an in-process run have them (the
   profile instants): initial, final, RMS of V_e over the late window.
 * **Estimates** K̂, M̂, EÎ, Ĵ, Îh at the last sample (closed loop only).
+* **Realism** (``timo_sim_node.core.realism``): the inputs the actuators applied (peak, late
+  RMS; the commanded ones without actuator limits), the number of events.  θ, ω(l), φ(l) are
+  always the exact values (``boundary_state_true`` with a sensor model), e is the controller's.
+
+Runs are labelled open / closed loop from their commands, or with the caller's labels (any
+number of runs side by side, in the given order); every time plot marks the runs' events (a
+dotted line and what changed).
 
 Samples that are not finite (a missing message in a bag) are left out of every statistic.
 """
@@ -78,6 +85,14 @@ METRIC_DOCS: dict[str, tuple[str, str]] = {
     'gamma2_peak_abs': ('N m', 'max |γ2|, whole run (grid-dependent, see SPEC.md)'),
     'gamma2_rms': ('N m', 'RMS γ2, whole run'),
     'gamma2_rms_late': ('N m', 'RMS γ2, late window'),
+    'u_applied_peak_abs': ('N', 'max |u applied by the actuator|, whole run (= u without '
+                           'actuator limits)'),
+    'u_applied_rms_late': ('N', 'RMS applied u, late window'),
+    'gamma1_applied_peak_abs': ('N m', 'max |applied γ1|, whole run'),
+    'gamma1_applied_rms_late': ('N m', 'RMS applied γ1, late window'),
+    'gamma2_applied_peak_abs': ('N m', 'max |applied γ2|, whole run'),
+    'gamma2_applied_rms_late': ('N m', 'RMS applied γ2, late window'),
+    'events': ('', 'events that changed the plant during the run'),
     'energy_initial': ('J', 'E at the first energy sample'),
     'energy_final': ('J', 'E at the last energy sample'),
     'beam_energy_rms_late': ('J', 'RMS V_e, late window (energy samples)'),
@@ -218,6 +233,10 @@ def metrics_from_arrays(arrays: Mapping[str, NDArray],
         m[f'{name}_peak_abs'] = _max_abs(x)
         m[f'{name}_rms'] = _rms(x)
         m[f'{name}_rms_late'] = _rms(x[late])
+        applied = np.asarray(arrays[f'{name}_applied']) if f'{name}_applied' in arrays else x
+        m[f'{name}_applied_peak_abs'] = _max_abs(applied)
+        m[f'{name}_applied_rms_late'] = _rms(applied[late])
+    m['events'] = int(np.asarray(arrays.get('event_t', ())).size)
 
     energy = _energy_samples(arrays)
     if energy is not None and energy[0].size:
@@ -251,15 +270,27 @@ class ReportRun:
 
 
 def label_runs(arrays_list: Sequence[Mapping[str, NDArray]],
-               names: Sequence[str] | None = None) -> list[ReportRun]:
+               names: Sequence[str] | None = None,
+               labels: Sequence[str] | None = None) -> list[ReportRun]:
     """Label runs 'open loop' / 'closed loop' from their commands (:func:`is_open_loop`).
 
     Two runs detected as the same kind keep that kind and get their source name added to the
-    label ('closed loop (bag_b)'), so nothing is mislabelled.
+    label ('closed loop (bag_b)'), so nothing is mislabelled.  With ``labels`` (one per run,
+    distinct) the runs keep those labels and their order.
     """
     names = list(names) if names is not None else [f'run {i + 1}' for i in
                                                     range(len(arrays_list))]
     roles = [is_open_loop(a) for a in arrays_list]
+    if labels is not None:
+        labels = [str(label) for label in labels]
+        if len(labels) != len(arrays_list):
+            raise ValueError(f'{len(labels)} labels for {len(arrays_list)} runs: give one label '
+                             'per run')
+        if len(set(labels)) != len(labels) or not all(label.strip() for label in labels):
+            raise ValueError(f'labels {labels} must be distinct and not empty')
+        return [ReportRun(label=label, arrays=arrays, open_loop=role, source=name, index=i)
+                for i, (arrays, role, name, label) in enumerate(
+                    zip(arrays_list, roles, names, labels, strict=True))]
     runs = []
     for index, (arrays, role, name) in enumerate(zip(arrays_list, roles, names, strict=True)):
         label = 'open loop' if role else 'closed loop'
@@ -315,9 +346,38 @@ def _surface(path: Path, title: str, arrays: Mapping[str, NDArray], key: str,
     return path
 
 
+def event_marks(runs: Sequence[ReportRun]) -> list[tuple[float, str]]:
+    """(t, what changed) of every event of the runs (``event_t``, ``event_values``), once
+    per distinct pair, in time order."""
+    marks = []
+    for run in runs:
+        a = run.arrays
+        times = np.asarray(a.get('event_t', ()), dtype=np.float64)
+        if times.size == 0:
+            continue
+        names = [str(n) for n in np.asarray(a['event_parameters'])]
+        after, before = np.asarray(a['event_values']), np.asarray(a['event_values_before'])
+        for t, new, old in zip(times, after, before, strict=True):
+            changes = [f'{n} {o:g}→{v:g}' for n, v, o in zip(names, new, old, strict=True)
+                       if v != o]
+            marks.append((float(t), ', '.join(changes) or 'event'))
+    return sorted(set(marks))
+
+
+def _mark_events(ax, events: Sequence[tuple[float, str]]) -> None:
+    from matplotlib.transforms import blended_transform_factory
+    where = blended_transform_factory(ax.transData, ax.transAxes)
+    for t, text in events:
+        ax.axvline(t, color='0.35', linestyle=':', linewidth=1.0)
+        ax.text(t, 0.98, f' {text}', transform=where, rotation=90, va='top', ha='right',
+                fontsize=7, color='0.25',
+                bbox={'facecolor': 'white', 'alpha': 0.75, 'edgecolor': 'none', 'pad': 1.0})
+
+
 def _lines(path: Path, title: str, ylabel: str,
            series: Sequence[tuple[NDArray, NDArray, str]],
-           reference: tuple[float, str] | None = None, logy: bool = False) -> Path:
+           reference: tuple[float, str] | None = None, logy: bool = False,
+           events: Sequence[tuple[float, str]] = ()) -> Path:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for t, y, label in series:
@@ -326,6 +386,7 @@ def _lines(path: Path, title: str, ylabel: str,
         ax.axhline(reference[0], color='k', linestyle='--', linewidth=0.8, label=reference[1])
     if logy:
         ax.set_yscale('log')
+    _mark_events(ax, events)
     ax.set_xlabel('t (s)')
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -341,9 +402,13 @@ def _lines(path: Path, title: str, ylabel: str,
 def make_figures(runs: Sequence[ReportRun], out: Path,
                  theta_desired: float | None = None) -> list[Path]:
     """Write the paper's figures 2-12 (those the runs have data for), the energy and the
-    tip deflection into ``out``; returns the paths."""
+    tip deflection into ``out``, with the applied inputs (``applied_inputs.png``) and the
+    measured against the exact boundary values (``measured_vs_true.png``) of runs that have
+    actuator or sensor models; the runs' events are marked on every time plot.  Returns the
+    paths."""
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
+    events = event_marks(runs)
     for kind in (True, False):
         same = [r for r in runs if r.open_loop == kind]
         for run in same:
@@ -365,7 +430,7 @@ def make_figures(runs: Sequence[ReportRun], out: Path,
     reference = None if theta_desired is None else (theta_desired, 'θd')
     written.append(_lines(out / 'fig06_hub_angle.png', 'Fig. 6: angular position θ(t)',
                           'θ (rad)', [(r.arrays['t'], r.arrays['theta'], r.label)
-                                      for r in runs], reference))
+                                      for r in runs], reference, events=events))
     closed = [r for r in runs if not r.open_loop]
     signals = [
         (7, 'u', 'Fig. 7: control input force u(t)', 'u (N)'),
@@ -376,8 +441,12 @@ def make_figures(runs: Sequence[ReportRun], out: Path,
     ]
     for number, key, title, ylabel in signals:
         series = [(r.arrays['t'], r.arrays[key], r.label) for r in closed if key in r.arrays]
+        # the input the actuators applied, where it differs from the command
+        series += [(r.arrays['t'], r.arrays[f'{key}_applied'], f'{r.label}, applied')
+                   for r in closed if _applied_differs(r.arrays, key)]
         if series:
-            written.append(_lines(out / f'fig{number:02d}_{key}.png', title, ylabel, series))
+            written.append(_lines(out / f'fig{number:02d}_{key}.png', title, ylabel, series,
+                                  events=events))
     series = []
     for r in closed:
         for key, name in (('K_hat', 'K̂ (N)'), ('M_hat', 'M̂ (kg)'), ('Ih_hat', 'Îh (kg m²)')):
@@ -386,7 +455,7 @@ def make_figures(runs: Sequence[ReportRun], out: Path,
                 series.append((r.arrays['t'], r.arrays[key], label))
     if series:
         written.append(_lines(out / 'fig12_K_M_Ih_hat.png', 'Fig. 12: estimates of K, M and Ih',
-                              'estimate (N, kg, kg m²)', series))
+                              'estimate (N, kg, kg m²)', series, events=events))
     series = []
     for r in runs:
         a = r.arrays
@@ -398,10 +467,82 @@ def make_figures(runs: Sequence[ReportRun], out: Path,
     if series:
         positive = all(np.all(np.asarray(y)[np.isfinite(y)] > 0) for _, y, _ in series)
         written.append(_lines(out / 'energy.png', 'Energy E(t) and beam energy V_e(t) (eq. 29)',
-                              'energy (J)', series, logy=positive))
+                              'energy (J)', series, logy=positive, events=events))
     written.append(_lines(out / 'tip_deflection.png', 'Tip deflection ω(l, t)', 'ω(l) (m)',
-                          [(r.arrays['t'], r.arrays['w_tip'], r.label) for r in runs]))
+                          [(r.arrays['t'], r.arrays['w_tip'], r.label) for r in runs],
+                          events=events))
+    actuated = [r for r in closed if any(_applied_differs(r.arrays, k)
+                                         for k in ('u', 'gamma1', 'gamma2'))]
+    if actuated:
+        written.append(_inputs(out / 'applied_inputs.png', closed, events))
+    sensed = [r for r in runs if 'measurement_true' in r.arrays and not np.array_equal(
+        r.arrays['measurement'], r.arrays['measurement_true'], equal_nan=True)]
+    if sensed:
+        written.append(_measured(out / 'measured_vs_true.png', sensed, events))
     return written
+
+
+def _applied_differs(arrays: Mapping[str, NDArray], key: str) -> bool:
+    """The run has the applied ``key`` and it is not the commanded one."""
+    applied = arrays.get(f'{key}_applied')
+    return applied is not None and key in arrays and not np.array_equal(
+        np.asarray(applied), np.asarray(arrays[key]), equal_nan=True)
+
+
+def _inputs(path: Path, runs: Sequence[ReportRun], events: Sequence[tuple[float, str]]
+            ) -> Path:
+    """u, γ1, γ2 applied at the plant (solid) and commanded (thin, where they differ)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
+    for ax, (key, name) in zip(axes, (('u', 'u (N)'), ('gamma1', 'γ1 (N m)'),
+                                      ('gamma2', 'γ2 (N m)')), strict=True):
+        for index, r in enumerate(runs):
+            a = r.arrays
+            color = f'C{index % 10}'
+            applied = a.get(f'{key}_applied', a.get(key))
+            if applied is None:
+                continue
+            ax.plot(a['t'], applied, color=color, linewidth=1.0, label=f'{r.label}, applied')
+            if _applied_differs(a, key):
+                ax.plot(a['t'], a[key], color=color, linewidth=0.5, alpha=0.45,
+                        label=f'{r.label}, commanded')
+        ax.set_ylabel(name)
+        ax.grid(True, alpha=0.3)
+        _mark_events(ax, events)
+    axes[0].set_title('Inputs at the plant: applied (actuator limits, lag) and commanded')
+    axes[0].legend(fontsize=7, loc='upper right')
+    axes[-1].set_xlabel('t (s)')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _measured(path: Path, runs: Sequence[ReportRun], events: Sequence[tuple[float, str]]
+              ) -> Path:
+    """θ and ω(l) as the controller was given them (sensor model) and exact."""
+    from timo_msgs_py import layout
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for ax, (column, name) in zip(axes, ((layout.HUB_ANGLE, 'θ (rad)'),
+                                         (layout.TIP_DEFLECTION, 'ω(l) (m)')), strict=True):
+        for index, r in enumerate(runs):
+            a = r.arrays
+            color = f'C{index % 10}'
+            ax.plot(a['t'], np.asarray(a['measurement'])[:, column], color=color,
+                    linewidth=0.5, alpha=0.5, label=f'{r.label}, measured')
+            ax.plot(a['t'], np.asarray(a['measurement_true'])[:, column], color=color,
+                    linewidth=1.0, label=f'{r.label}, exact')
+        ax.set_ylabel(name)
+        ax.grid(True, alpha=0.3)
+        _mark_events(ax, events)
+    axes[0].set_title('Boundary measurement: given to the controller and exact')
+    axes[0].legend(fontsize=7, loc='upper right')
+    axes[-1].set_xlabel('t (s)')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 # --- tables --------------------------------------------------------------------------------
@@ -456,9 +597,9 @@ class Report:
 
 def write_report(sources: Sequence[str | Path | Mapping[str, NDArray]],
                  out: str | Path | None = None, names: Sequence[str] | None = None,
-                 theta_desired: float | None = None, namespace: str | None = None
-                 ) -> Report:
-    """Write the figures and the metrics of one or two runs into ``out``.
+                 theta_desired: float | None = None, namespace: str | None = None,
+                 labels: Sequence[str] | None = None) -> Report:
+    """Write the figures and the metrics of one or more runs into ``out``, side by side.
 
     :param sources: bag directories, ``.mcap`` files, ``timo sim`` ``.npz`` files or arrays.
     :param out: output directory; default ``<first bag>/report`` (a directory bag) or
@@ -466,6 +607,8 @@ def write_report(sources: Sequence[str | Path | Mapping[str, NDArray]],
     :param names: source names for labels (default: the paths' names).
     :param theta_desired: θd for the open-loop e and the θ(t) reference; default: inferred
         from a closed-loop run (θ − e), else the paper's π/3.
+    :param labels: one label per source for the plots and tables (default: open / closed
+        loop from the commands, with the source's name where two are of one kind).
     """
     from timo_analysis.analysis import load_arrays
 
@@ -487,7 +630,7 @@ def write_report(sources: Sequence[str | Path | Mapping[str, NDArray]],
         out = first / 'report' if first.is_dir() else first.with_name(f'{first.stem}_report')
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = label_runs(arrays_list, names)
+    runs = label_runs(arrays_list, names, labels)
     for run in runs:
         run.source = source_names[run.index]
     if theta_desired is None:

@@ -1,4 +1,4 @@
-"""``timo report``: the paper's figures 2-12 and a metrics table from one or two twin bags."""
+"""``timo report``: the paper's figures 2-12 and a metrics table from twin bags, side by side."""
 from __future__ import annotations
 
 import argparse
@@ -7,15 +7,20 @@ import sys
 
 def add_report_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        'report', help="write the paper's figures 2-12 and metrics from one or two bags",
-        description='Read one or two twin bags (rosbag2 MCAP directories or .mcap files; a '
+        'report', help="write the paper's figures 2-12 and metrics from one or more bags",
+        description='Read one or more twin bags (rosbag2 MCAP directories or .mcap files; a '
         '`timo sim` .npz works too), tell open loop from closed loop by their commands (no '
-        'or all-zero commands = open loop), and write PNG figures (paper figs. 2-12, energy, '
-        'tip deflection) plus metrics.md and metrics.json. Metric definitions: '
+        'or all-zero commands = open loop) or label them with --label, and write PNG figures '
+        '(paper figs. 2-12, energy, tip deflection; applied inputs and measured vs exact '
+        'values of runs with actuator or sensor models; events marked) plus metrics.md and '
+        'metrics.json with one column per run. Metric definitions: '
         'timo_analysis.report (late window = [10 s, t_end] for runs of 19 s or more, else the '
         'second half; settling bands 2 %% of |e(0)| and 0.01 rad).')
     parser.add_argument('bags', nargs='+', metavar='BAG',
-                        help='one or two bags (e.g. an open-loop and a closed-loop run)')
+                        help='bags or .npz runs (e.g. the paper run and a saturated run)')
+    parser.add_argument('--label', dest='labels', action='append', default=None,
+                        metavar='TEXT', help='label of the next run, in the order of the '
+                        'bags (repeat once per bag; default: open / closed loop)')
     parser.add_argument('--out', metavar='DIR',
                         help='output directory (default: <first bag>/report)')
     parser.add_argument('--theta-desired', type=float, default=None, metavar='RAD',
@@ -27,14 +32,15 @@ def add_report_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if len(args.bags) > 2:
-        print('timo report: give one or two bags', file=sys.stderr)
+    if args.labels is not None and len(args.labels) != len(args.bags):
+        print(f'timo report: {len(args.labels)} --label for {len(args.bags)} bags: give one '
+              'per bag', file=sys.stderr)
         return 2
     from timo_analysis.report import write_report
 
     try:
         report = write_report(args.bags, out=args.out, theta_desired=args.theta_desired,
-                              namespace=args.namespace)
+                              namespace=args.namespace, labels=args.labels)
     except (OSError, ValueError, KeyError) as error:
         print(f'timo report: {error}', file=sys.stderr)
         return 1
