@@ -56,6 +56,33 @@ CASES = {
     'disturbance scaled by 0.5, rest shape': (
         ('timo_plant.disturbance_scale=0.5', 'timo_plant.initial_shape=rest',
          'timo_plant.duration=2.0'), False),
+    # realism options (timo_sim_node.core.realism): each alone, then all at once
+    'saturation (u at 2 N, γ1 and γ2 at 1 N m)': (
+        ('timo_plant.tip_force_limit=2.0', 'timo_plant.hub_torque_limit=1.0',
+         'timo_plant.tip_torque_limit=1.0', 'timo_plant.duration=2.0'), False),
+    'lags, Tc = 2 dt': (
+        ('timo_plant.tip_force_time_constant=0.003', 'timo_plant.hub_torque_time_constant=0.01',
+         'timo_plant.control_period=0.001', 'timo_controller.control_period=0.001',
+         'timo_plant.duration=2.0'), False),
+    'sensor noise, bias, quantisation, delay': (
+        ('timo_plant.noise_hub_angle=1.0e-4', 'timo_plant.noise_tip_slope_rate=0.05',
+         'timo_plant.noise_tip_rotation_rate=0.01', 'timo_plant.bias_tip_deflection=0.001',
+         'timo_plant.quantisation_hub_angle=0.0001', 'timo_plant.sensor_delay=2',
+         'timo_plant.noise_seed=5', 'timo_plant.duration=2.0'), False),
+    'events: payload, disturbance step, two at one instant': (
+        ('timo_plant.events=t=0.5 tip_mass=3.0 tip_inertia=0.15; t=1.0 '
+         'disturbance_scale=2.0; t=1.0 hub_inertia=1.2 shear_stiffness=2.5',
+         'timo_plant.duration=2.0'), False),
+    'every option, lag and limit on one input, Tc = 2 dt': (
+        ('timo_plant.hub_torque_limit=1.0', 'timo_plant.hub_torque_time_constant=0.004',
+         'timo_plant.tip_torque_limit=1.0', 'timo_plant.noise_tip_deflection=1.0e-4',
+         'timo_plant.quantisation_tip_rotation=1.0e-4', 'timo_plant.sensor_delay=1',
+         'timo_plant.events=t=0.6 tip_mass=2.5', 'timo_plant.control_period=0.001',
+         'timo_controller.control_period=0.001', 'timo_plant.duration=1.2'), False),
+    'every option, open loop': (
+        ('timo_plant.tip_force_limit=0.1', 'timo_plant.tip_force_time_constant=0.01',
+         'timo_plant.noise_hub_angle=1.0e-3', 'timo_plant.sensor_delay=3',
+         'timo_plant.events=t=0.5 disturbance_scale=3.0', 'timo_plant.duration=1.0'), True),
 }
 
 
@@ -171,6 +198,23 @@ def test_diverging_run_stops_with_the_same_reason_in_both_loops() -> None:
     assert a.time < 0.1 and not abs(a.value) <= DIVERGENCE_BOUND
     _assert_records_equal(a.record, b.record)
     assert a.record['t'].size == a.period + 1
+
+
+def test_an_event_that_diverges_stops_both_loops_at_the_same_row() -> None:
+    """A payload dropped to tip_mass = 0 at t = 0.5 s (with noise and saturation on) makes
+    the paper's loop diverge after the event: both loops stop at the same row with the same
+    reason and partial record, whose events are the one applied."""
+    scenario = load_scenario(overrides=(
+        'timo_plant.events=t=0.5 tip_mass=0.0', 'timo_plant.noise_tip_deflection=1.0e-4',
+        'timo_plant.tip_torque_limit=1.0', 'timo_plant.duration=2.0'))
+    with pytest.raises(Diverged) as python_error:
+        run_scenario(scenario)
+    with pytest.raises(Diverged) as compiled_error:
+        run_compiled(scenario)
+    a, b = python_error.value, compiled_error.value
+    assert a.reason == b.reason and a.period == b.period and a.time > 0.5
+    _assert_records_equal(a.record, b.record)
+    assert a.record['event_t'].tolist() == [0.5]
 
 
 def test_bad_gains_diverge_with_a_reason_not_an_overflow() -> None:

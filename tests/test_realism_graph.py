@@ -22,19 +22,22 @@ from timo_bringup.twin import start_container, stop_process
 from timo_msgs_py import convert, layout, topics
 from timo_offline.closed_loop import run_scenario
 from timo_offline.scenario import PAPER_SCENARIO, load_scenario, set_value
+from timo_recorder.record_node import read_report
 
 pytestmark = pytest.mark.ros
 
 DURATION = 0.5
 #: Every option on: bounds that bite (the paper's u_m, γ1m, γ2m), a lag on γ1, noise on four
-#: channels, a bias, a quantised hub angle, a delay of 3 periods, and two events.
+#: channels, a bias, a quantised hub angle, a delay of 3 periods, and three events at
+#: irregular instants (the recorder must not count gaps between them).
 ALL_ON = {
     'tip_force_limit': 20.0, 'hub_torque_limit': 1.0, 'tip_torque_limit': 1.0,
     'hub_torque_time_constant': 0.004,
     'noise_hub_angle': 1.0e-4, 'noise_tip_deflection': 1.0e-4, 'noise_tip_slope_rate': 0.05,
     'noise_tip_rotation_rate': 0.01, 'bias_tip_rotation': 0.002,
     'quantisation_hub_angle': 1.0e-4, 'sensor_delay': 3, 'noise_seed': 42,
-    'events': 't=0.2 tip_mass=3.0 tip_inertia=0.15; t=0.3 disturbance_scale=2.0',
+    'events': 't=0.2 tip_mass=3.0 tip_inertia=0.15; t=0.3 disturbance_scale=2.0; '
+              't=0.45 tip_mass=2.5',
 }
 #: The plant's topics beside boundary_state (which the probe's loop monitor reads).
 PLANT_TOPICS = [name for name, roles in topics.PUBLISHED_BY.items()
@@ -134,12 +137,15 @@ def test_every_option_on_over_the_graph_equals_the_in_process_loop(domain) -> No
     from sensor_msgs.msg import JointState
     events = [deserialize_message(data, JointState) for data in raw[topics.EVENTS]]
     assert [convert.nanoseconds_from_stamp(m.header.stamp) for m in events] == [
-        200_000_000, 300_000_000]
+        200_000_000, 300_000_000, 450_000_000]
     assert list(events[0].name) == convert.EVENT_NAMES
     assert np.array_equal(np.array([list(m.position) for m in events]), np.hstack(
         [reference['event_values'], reference['event_values_before']]))
     assert 'event at t = 0.2 s: tip_mass 2.0 -> 3.0, tip_inertia 0.1 -> 0.15' in log
-    # the container's bag (hand-off for the control-rate topics, DDS for the events)
+    # the container's bag (hand-off for the control-rate topics, DDS for the events): nothing
+    # lost, and no stamp gaps counted between the irregular events
+    report = read_report(bag)
+    assert report['drops'] == 0 and set(report['stamp_gaps'].values()) == {0}, report
     arrays = load_bag(bag).arrays()
     for name in ('measurement', 'measurement_true', 'u', 'gamma1', 'gamma2', 'K_hat', 'J_hat',
                  'D_hat', 'disturbance', 'w_profile', 'event_t', 'event_values',
@@ -150,7 +156,7 @@ def test_every_option_on_over_the_graph_equals_the_in_process_loop(domain) -> No
         assert np.isnan(arrays[name][-1])
     diagnostics = probe.last_diagnostics(topics.PLANT_NODE)
     assert diagnostics is not None and int(diagnostics[2]['saturated_periods']) > 0
-    assert int(diagnostics[2]['events_applied']) == 2
+    assert int(diagnostics[2]['events_applied']) == 3
 
 
 def test_options_given_as_zero_over_the_graph_equal_the_paper_loop(domain) -> None:

@@ -84,9 +84,7 @@ MAX_DELAY = 100_000
 #: Periods of noise drawn at a time (rows of one ``standard_normal((NOISE_BLOCK, 10))``).
 NOISE_BLOCK = 1000
 #: Plant parameters an event may change (the grid, the step and the clamp stay).
-EVENT_PARAMETERS: tuple[str, ...] = (
-    'mass_per_length', 'tip_mass', 'bending_stiffness', 'rotary_inertia', 'tip_inertia',
-    'hub_inertia', 'shear_stiffness', 'disturbance_scale')
+EVENT_PARAMETERS: tuple[str, ...] = layout.EVENT_PARAMETERS
 _PLANT_EVENT_PARAMETERS = EVENT_PARAMETERS[:-1]
 
 
@@ -202,7 +200,9 @@ class Event:
 
 def parse_events(value: str | Sequence[str]) -> tuple[Event, ...]:
     """Events from their text (module doc): ``'t=10.0 tip_mass=3.0; t=12.0 ...'`` or a list
-    of one such string per event ('' or [] for none), sorted by time (stable)."""
+    of one such string per event ('', [] or None for none), sorted by time (stable)."""
+    if value is None:                          # YAML's empty value
+        return ()
     if isinstance(value, str):
         parts = value.split(';')
     elif isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value):
