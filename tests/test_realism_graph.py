@@ -36,12 +36,12 @@ ALL_ON = {
     'noise_hub_angle': 1.0e-4, 'noise_tip_deflection': 1.0e-4, 'noise_tip_slope_rate': 0.05,
     'noise_tip_rotation_rate': 0.01, 'bias_tip_rotation': 0.002,
     'quantisation_hub_angle': 1.0e-4, 'sensor_delay': 3, 'noise_seed': 42,
-    'events': 't=0.2 tip_mass=3.0 tip_inertia=0.15; t=0.3 disturbance_scale=2.0; '
-              't=0.45 tip_mass=2.5',
+    # a list of events (the node takes a string or a list of strings)
+    'events': ['t=0.2 tip_mass=3.0 tip_inertia=0.15', 't=0.3 disturbance_scale=2.0',
+               't=0.45 tip_mass=2.5'],
 }
-#: The plant's topics beside boundary_state (which the probe's loop monitor reads).
-PLANT_TOPICS = [name for name, roles in topics.PUBLISHED_BY.items()
-                if roles == ('plant',) and name != topics.BOUNDARY_STATE]
+#: The plant's topics (the probe's loop monitor reads boundary_state too).
+PLANT_TOPICS = [name for name, roles in topics.PUBLISHED_BY.items() if roles == ('plant',)]
 
 
 @pytest.fixture()
@@ -65,8 +65,9 @@ def _scenario_file(tmp_path: Path, values: dict) -> Path:
 
 
 def _run_container(env, procs, tmp_path: Path, path: Path):
-    """The container (plant, controller, recorder) on ``path``; a probe hearing every plant
-    topic from t = 0.  Returns (probe, raw bytes by topic, bag directory)."""
+    """The container (plant, controller, recorder) on ``path``, run to its end; a probe
+    hearing every plant topic from t = 0.  Returns (probe, raw bytes by topic, bag directory,
+    the container's process and log)."""
     from sensor_msgs.msg import JointState
     probe = Probe()
     raw: dict[str, list[bytes]] = {name: [] for name in PLANT_TOPICS}
@@ -89,15 +90,23 @@ def _run_container(env, procs, tmp_path: Path, path: Path):
          'timo_controller': {'start_subscribers': 2},
          'timo_recorder': {'output': str(bag)}}, env, tmp_path)
     procs.append(proc)
+    _to_the_end(probe, log)
+    return probe, raw, bag, proc, log
+
+
+def _to_the_end(probe: Probe, log: Path) -> None:
     final = round(DURATION * 1e9)
     assert probe.spin_until(lambda: final in probe.commands and final in probe.measurements,
                             120.0), log.read_text()[-3000:]
     probe.spin(0.5)                         # the last telemetry after the final measurement
+
+
+def _stop(proc, log: Path) -> str:
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 0, log.read_text()[-3000:]
     text = log.read_text()
     assert 'Traceback' not in text and 'FATAL' not in text
-    return probe, raw, bag, text
+    return text
 
 
 def _stamped(data: list[bytes], decode) -> dict[int, list[float]]:
@@ -109,12 +118,15 @@ def _stamped(data: list[bytes], decode) -> dict[int, list[float]]:
 
 
 def test_every_option_on_over_the_graph_equals_the_in_process_loop(domain) -> None:
-    """With saturation, lag, noise, bias, quantisation, delay and two events: what the probe
-    hears on boundary_state, command, boundary_state_true, applied_command and events, and
-    the container's bag, equal the one-process loop of the same file bit for bit."""
+    """With saturation, lag, noise, bias, quantisation, delay and three events: what the
+    probe hears on boundary_state, command, boundary_state_true, applied_command and events,
+    and the container's bag, equal the one-process loop of the same file bit for bit; after
+    a reset the run repeats to the byte (the noise starts again from its seed); a bad event
+    or bound set at run time is refused with its reason."""
+    from std_srvs.srv import Trigger
     env, procs, tmp_path = domain
     path = _scenario_file(tmp_path, ALL_ON)
-    probe, raw, bag, log = _run_container(env, procs, tmp_path, path)
+    probe, raw, bag, proc, log_path = _run_container(env, procs, tmp_path, path)
     reference = run_scenario(load_scenario(path))
     count = reference['t'].size
     _, measurement, command = probe.arrays()
@@ -141,6 +153,26 @@ def test_every_option_on_over_the_graph_equals_the_in_process_loop(domain) -> No
     assert list(events[0].name) == convert.EVENT_NAMES
     assert np.array_equal(np.array([list(m.position) for m in events]), np.hstack(
         [reference['event_values'], reference['event_values_before']]))
+    diagnostics = probe.last_diagnostics(topics.PLANT_NODE)
+    assert diagnostics is not None and int(diagnostics[2]['saturated_periods']) > 0
+    assert int(diagnostics[2]['events_applied']) == 3
+    # reset: the same run again, byte for byte
+    first = {name: list(data) for name, data in raw.items()}
+    for data in raw.values():
+        data.clear()
+    probe.measurements.clear()
+    probe.commands.clear()
+    assert probe.call(Trigger, '/' + topics.RESET_SERVICE, Trigger.Request()).success
+    _to_the_end(probe, log_path)
+    for name in (topics.BOUNDARY_STATE, topics.BOUNDARY_STATE_TRUE, topics.APPLIED_COMMAND,
+                 topics.EVENTS, topics.DISTURBANCE, topics.ENERGY):
+        assert raw[name] == first[name], name
+    refused = probe.set_parameter(topics.PLANT_NODE, 'events', 't=0.3333 tip_mass=3.0')
+    assert not refused.successful and 'whole number' in refused.reason
+    refused = probe.set_parameter(topics.PLANT_NODE, 'hub_torque_limit', -1.0)
+    assert not refused.successful and 'hub_torque_limit' in refused.reason
+    assert probe.set_parameter(topics.PLANT_NODE, 'noise_seed', 43).successful
+    log = _stop(proc, log_path)
     assert 'event at t = 0.2 s: tip_mass 2.0 -> 3.0, tip_inertia 0.1 -> 0.15' in log
     # the container's bag (hand-off for the control-rate topics, DDS for the events): nothing
     # lost, and no stamp gaps counted between the irregular events
@@ -154,9 +186,6 @@ def test_every_option_on_over_the_graph_equals_the_in_process_loop(domain) -> No
     for name in ('u_applied', 'gamma1_applied', 'gamma2_applied'):
         assert np.array_equal(arrays[name][:-1], reference[name][:-1]), name
         assert np.isnan(arrays[name][-1])
-    diagnostics = probe.last_diagnostics(topics.PLANT_NODE)
-    assert diagnostics is not None and int(diagnostics[2]['saturated_periods']) > 0
-    assert int(diagnostics[2]['events_applied']) == 3
 
 
 def test_options_given_as_zero_over_the_graph_equal_the_paper_loop(domain) -> None:
@@ -167,7 +196,8 @@ def test_options_given_as_zero_over_the_graph_equal_the_paper_loop(domain) -> No
                   else 0.0) for name in ALL_ON}
     off['noise_seed'] = 7                          # a seed alone draws nothing
     path = _scenario_file(tmp_path, off)
-    probe, raw, _, _ = _run_container(env, procs, tmp_path, path)
+    probe, raw, _, proc, log = _run_container(env, procs, tmp_path, path)
+    _stop(proc, log)
     reference = run_scenario(load_scenario(overrides=(f'timo_plant.duration={DURATION}',)))
     _, measurement, command = probe.arrays()
     assert np.array_equal(measurement, reference['measurement'])
