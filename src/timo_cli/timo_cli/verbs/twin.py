@@ -84,6 +84,7 @@ def _run(args: argparse.Namespace) -> int:
     timeout = args.timeout or (None if endless else 60.0 + (
         20.0 if mode == 'lockstep' else 2.0) * scenario.duration)
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix='timo_twin_'))
+    log_dir.mkdir(parents=True, exist_ok=True)          # a new --log-dir (the overrides go there)
     progress = None if args.quiet else ProgressLine(f'timo twin ({args.layout}, {mode})')
     run = _composed if args.layout == 'composed' else _processes
     result = run(args, path, plant_params, ctrl_params, final_stamp, timeout, log_dir,

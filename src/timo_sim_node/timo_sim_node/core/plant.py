@@ -8,6 +8,7 @@ read it through :meth:`Plant.measurement`, so that they produce the same bits.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -20,9 +21,6 @@ from timo_sim_node.core.discretisation import lumped_masses, nodes
 from timo_sim_node.core.disturbances import Disturbance, resolve
 from timo_sim_node.core.parameters import PlantParameters
 
-#: Columns of an input row (u, γ1, γ2) in disturbance order (d1 goes with u, d2 with γ2, d3
-#: with γ1).
-_DISTURBANCE_ORDER = [layout.TIP_FORCE, layout.TIP_TORQUE, layout.HUB_TORQUE]
 _ZERO_COMMAND = np.zeros(3)
 
 
@@ -156,31 +154,35 @@ class Plant:
         self.step_index += n_steps
         self.last_disturbance = dist[-1].copy()
 
-    def advance_inputs(self, n_steps: int, inputs: NDArray[np.float64] | list[list[float]]
-                       ) -> None:
+    def advance_inputs(self, n_steps: int, inputs: Sequence[Sequence[float]]) -> None:
         """Integrate ``n_steps`` steps with inputs that vary within the call (an actuator lag).
 
-        :param inputs: (n_steps + 1, 3) applied (u, γ1, γ2) at t_k, ..., t_{k+n}, sampled at
+        :param inputs: n_steps + 1 rows (u, γ1, γ2) applied at t_k, ..., t_{k+n}, sampled at
             the step ends as the disturbance is; each step's two half kicks use the inputs at
             its two ends (with constant rows this is :meth:`advance`, up to the sign of zero).
         """
         if n_steps < 1:
             raise ValueError(f'n_steps = {n_steps} is out of range: must be >= 1')
-        inputs = np.asarray(inputs, dtype=np.float64)
-        if inputs.shape != (n_steps + 1, 3) or not np.all(np.isfinite(inputs)):
-            raise ValueError(f'inputs must be {n_steps + 1} rows of three finite numbers '
-                             '(u, γ1, γ2)')
+        if len(inputs) != n_steps + 1:
+            raise ValueError(f'inputs must be {n_steps + 1} rows (u, γ1, γ2), got {len(inputs)}')
         dt = self.params.time_step
         steps = self._steps.get(n_steps)
         if steps is None:
             steps = self._steps[n_steps] = np.arange(n_steps + 1)
         times = (self.step_index + steps) * dt
         dist = np.ascontiguousarray(self.disturbance(times), dtype=np.float64)
-        # the kernel adds the held command to each disturbance sample: a zero command and the
-        # inputs folded into the samples (d1 + u, d2 + γ2, d3 + γ1) give it varying inputs
-        forcing = dist + inputs[:, _DISTURBANCE_ORDER]
-        self._kernel(self.w, self.phi, self.v, self.phid, self.hub, _ZERO_COMMAND, forcing,
-                     self._acc)
+        # The kernel adds the held command to each disturbance sample: a zero command and the
+        # inputs folded into the samples (d1 + u, d2 + γ2, d3 + γ1) give it varying inputs.
+        # Plain floats: a few values a period, where numpy's per-call cost would dominate.
+        isfinite = math.isfinite
+        rows = []
+        for (d1, d2, d3), (u, g1, g2) in zip(dist.tolist(), inputs, strict=True):
+            if not (isfinite(u) and isfinite(g1) and isfinite(g2)):
+                raise ValueError(f'inputs = {(u, g1, g2)!r} must be three finite numbers '
+                                 '(u, γ1, γ2)')
+            rows.append((d1 + u, d2 + g2, d3 + g1))
+        self._kernel(self.w, self.phi, self.v, self.phid, self.hub, _ZERO_COMMAND,
+                     np.array(rows), self._acc)
         self.step_index += n_steps
         self.last_disturbance = dist[-1].copy()
 
