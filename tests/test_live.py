@@ -247,7 +247,7 @@ def test_a_client_sees_the_running_twin(domain) -> None:
     assert client.times == sorted(client.times)
     assert got[subs['/diagnostics']], 'no diagnostics forwarded'
     client.close()
-    assert 'serving 10 topics' in log.read_text()
+    assert f'serving {len(topics.TOPICS)} topics' in log.read_text()
 
 
 @pytest.mark.ros

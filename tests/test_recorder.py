@@ -203,6 +203,8 @@ def test_schemas_channels_statistics_and_metadata_follow_rosbag2(recorded) -> No
     assert info['files'][0]['message_count'] == summary.statistics.message_count
     for entry in info['topics_with_message_count']:
         meta = entry['topic_metadata']
+        if entry['message_count'] == 0 and meta['name'] not in by_topic:
+            continue        # a topic with no message (a realism option off) has no MCAP channel
         profiles, count, type_name = by_topic[meta['name']]
         assert meta['serialization_format'] == 'cdr'
         assert meta['type'] == type_name
@@ -224,7 +226,9 @@ def test_counts_equal_what_was_published_and_nothing_is_dropped(recorded) -> Non
     assert report['cache_drops'] == {name: 0 for name in topics.TOPICS}
     with open_bag(bag) as reader:
         summary = reader.summary()
-        assert {t: i.count for t, i in summary.topics.items()} == counts
+        # topics that got no message (the realism options are off) have no MCAP channel
+        assert {t: i.count for t, i in summary.topics.items()} == {
+            t: c for t, c in counts.items() if c}
         assert summary.has_summary and summary.duration_ns == round(DURATION * 1e9)
         times = [m.log_time_ns for m in reader.messages()]
         assert times == sorted(times) and len(times) == sum(counts.values())
