@@ -30,7 +30,7 @@ from timo_msgs_py import layout
 from timo_offline.batch_loop import run_compiled
 from timo_offline.closed_loop import run_scenario
 from timo_offline.scenario import CONFIG_DIR, load_scenario
-from timo_offline.sweep import load_sweep, run_sweep
+from timo_offline.sweep import load_sweep, points, run_sweep
 from timo_sim_node.core import Plant, PlantParameters
 from timo_sim_node.core.disturbances import paper_disturbance
 from timo_sim_node.core.realism import (
@@ -438,3 +438,8 @@ def test_timo_sweep_sweeps_a_noise_level(tmp_path: Path) -> None:
         assert row['status'] == 'ok'
         assert all(row[name] == value for name, value in metrics.items())
     assert rows[0]['tip_deflection_rms_late'] != rows[1]['tip_deflection_rms_late']
+    # a relative draw takes the base's realism value (a scenario file lists only those on)
+    path.write_text('base:\n  set: [timo_plant.noise_hub_angle=1.0e-3]\nrandom:\n'
+                    '  timo_plant.noise_hub_angle: {relative: 0.5}\nsamples: 4\n')
+    draws = [p.params['timo_plant.noise_hub_angle'] for p in points(load_sweep(path))]
+    assert all(0.5e-3 <= d <= 1.5e-3 for d in draws) and len(set(draws)) == 4

@@ -206,7 +206,9 @@ class LoopMonitor:
     of its own (``timo_monitor``) with raw, deep readers; with ``in_process=True`` it takes the
     bytes that this process's plant and controller publish (:mod:`timo_msgs_py.intra`) and
     decodes them only when asked.  ``plant_diagnostics`` holds the values of the plant's
-    latest diagnostics (lateness, stale commands, ...), over DDS only.
+    latest diagnostics (lateness, stale commands, ...), over DDS only.  ``exact`` maps stamps to
+    the plant's exact measurement (``boundary_state_true``, published only with a sensor model:
+    empty otherwise), so an outcome reports the arm's motion, not the sensor's.
     """
 
     def __init__(self, namespace: str | None = None, context=None,
@@ -222,11 +224,13 @@ class LoopMonitor:
         self._convert = convert
         self._measurements: dict[int, list[float]] = {}
         self._commands: dict[int, list[float]] = {}
+        self._exact: dict[int, list[float]] = {}
         self._duplicates = 0
         self._malformed = 0
         self.plant_diagnostics: dict[str, str] = {}
         self._raw = {topics.BOUNDARY_STATE: collections.deque(),
-                     topics.COMMAND: collections.deque()}
+                     topics.COMMAND: collections.deque(),
+                     topics.BOUNDARY_STATE_TRUE: collections.deque()}
         self._handles = []
         self._executor = None
         self.node = None
@@ -247,6 +251,9 @@ class LoopMonitor:
             JointState, topics.BOUNDARY_STATE, lambda data: states.append(data), qos, raw=True)
         self.command_subscription = self.node.create_subscription(
             JointState, topics.COMMAND, lambda data: commands.append(data), qos, raw=True)
+        exact = self._raw[topics.BOUNDARY_STATE_TRUE]
+        self.node.create_subscription(JointState, topics.BOUNDARY_STATE_TRUE,
+                                      lambda data: exact.append(data), qos, raw=True)
         self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics,
                                       topics.DIAGNOSTICS_QOS)
 
@@ -262,7 +269,8 @@ class LoopMonitor:
         convert = self._convert
         for name, into, decode in (
                 (topics.BOUNDARY_STATE, self._measurements, convert.measurement_from_cdr),
-                (topics.COMMAND, self._commands, convert.command_from_cdr)):
+                (topics.COMMAND, self._commands, convert.command_from_cdr),
+                (topics.BOUNDARY_STATE_TRUE, self._exact, convert.measurement_from_cdr)):
             items = self._raw[name]
             while items:
                 try:
@@ -270,10 +278,10 @@ class LoopMonitor:
                 except convert.MalformedMessage:
                     self._malformed += 1
                     continue
-                if stamp in into:
-                    self._duplicates += 1
-                else:
+                if stamp not in into:
                     into[stamp] = values
+                elif name != topics.BOUNDARY_STATE_TRUE:      # a re-send (never of the exact)
+                    self._duplicates += 1
 
     @property
     def duplicates(self) -> int:
@@ -295,6 +303,11 @@ class LoopMonitor:
     def commands(self) -> dict[int, list[float]]:
         self._decode()
         return self._commands
+
+    @property
+    def exact(self) -> dict[int, list[float]]:
+        self._decode()
+        return self._exact
 
     def latest_stamp(self) -> int:
         """The stamp of the latest command (-1 before the first): cheap, decodes one message."""
@@ -328,10 +341,16 @@ class LoopMonitor:
             executor.spin_once(timeout_sec=0.05)
         return condition()
 
-    def arrays(self):
-        """(t [s], measurement (K, 10), command (K, 3)) over the stamps seen on both."""
+    def arrays(self, exact: bool = False):
+        """(t [s], measurement (K, 10), command (K, 3)) over the stamps seen on both.
+
+        :param exact: the measurement from ``boundary_state_true`` where the plant published it
+            (a sensor model), else the one given to the controller.
+        """
         import numpy as np
         measurements, commands = self.measurements, self.commands
+        if exact and self.exact:
+            measurements = {s: self._exact.get(s, v) for s, v in measurements.items()}
         stamps = sorted(set(measurements) & set(commands))
         t = np.array(stamps, dtype=np.int64) * 1e-9
         return (t, np.array([measurements[s] for s in stamps]).reshape(-1, 10),

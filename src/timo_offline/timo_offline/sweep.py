@@ -59,6 +59,7 @@ from timo_offline.scenario import (
     CONTROLLER_SECTION,
     PAPER_SCENARIO,
     PLANT_SECTION,
+    REALISM_KEYS,
     Scenario,
     parse_override,
     scenario_from_dict,
@@ -155,6 +156,8 @@ def _key(text: Any, where: str) -> tuple[str, str]:
 def _base_value(document: dict[str, Any], key: str) -> Any:
     section, name = _key(key, 'random')
     scenario = scenario_from_dict(copy.deepcopy(document))
+    if section == PLANT_SECTION and name in REALISM_KEYS:   # a scenario lists only those on
+        return scenario.realism.values()[name]
     values = scenario.to_yaml_dict()
     for section_key, body in values.items():
         if section_key.endswith(section):

@@ -150,7 +150,8 @@ def _composed(args, path, plant_params, ctrl_params, final_stamp, timeout, log_d
     plant = next((n for n in state['nodes'] if hasattr(n, 'diagnostics_values')), None)
     diagnostics = plant.diagnostics_values() if plant is not None else {}
     monitor.destroy()
-    return {'exit_codes': {'container': code}, 'wall_s': wall, 'arrays': monitor.arrays(),
+    return {'exit_codes': {'container': code}, 'wall_s': wall,
+            'arrays': monitor.arrays(exact=True),
             'diagnostics': diagnostics, 'duplicates': monitor.duplicates,
             'diverged': getattr(plant, 'diverged', None)}
 
@@ -213,7 +214,7 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
             if role in procs:
                 codes[role] = stop_process(procs[role], timeout=60.0 if role == 'recorder'
                                            else 10.0)
-        arrays = monitor.arrays()
+        arrays = monitor.arrays(exact=True)
         diagnostics = dict(monitor.plant_diagnostics)
         monitor.destroy()
         rclpy.try_shutdown()
