@@ -317,13 +317,6 @@ class PlantNode(Node):
         self._msg_marker = Marker()
         self._pub_state = intra.Publisher(self, JointState, topics.BOUNDARY_STATE,
                                           topics.CONTROL_QOS)
-        # realism: published only while those options are on
-        self._pub_true = intra.Publisher(self, JointState, topics.BOUNDARY_STATE_TRUE,
-                                         topics.CONTROL_QOS)
-        self._pub_applied = intra.Publisher(self, JointState, topics.APPLIED_COMMAND,
-                                            topics.CONTROL_QOS)
-        self._pub_events = self.create_publisher(JointState, topics.EVENTS,
-                                                 topics.TELEMETRY_QOS)
         self._pub_disturbance = intra.Publisher(self, JointState, topics.DISTURBANCE,
                                                 topics.CONTROL_QOS)
         self._pub_clock = intra.Publisher(self, Clock, topics.CLOCK, topics.CLOCK_QOS)
@@ -340,6 +333,14 @@ class PlantNode(Node):
         self._sub_command = self.create_subscription(JointState, topics.COMMAND,
                                                      self._on_command, topics.CONTROL_QOS,
                                                      raw=True)
+        # realism: published only while those options are on (created after the loop's own
+        # endpoints, so that a tool discovering the plant sees those first, as before)
+        self._pub_true = intra.Publisher(self, JointState, topics.BOUNDARY_STATE_TRUE,
+                                         topics.CONTROL_QOS)
+        self._pub_applied = intra.Publisher(self, JointState, topics.APPLIED_COMMAND,
+                                            topics.CONTROL_QOS)
+        self._pub_events = self.create_publisher(JointState, topics.EVENTS,
+                                                 topics.TELEMETRY_QOS)
         self.create_service(Trigger, topics.RESET_SERVICE, self._on_reset)
         self.create_service(SetBool, topics.PAUSE_SERVICE, self._on_pause)
         self.create_timer(1.0, self._publish_diagnostics)

@@ -493,6 +493,8 @@ class Sensor:
         self._blocks = noise_blocks(model.seed) if model.noisy else None
         self._block: list[list[float]] = []
         self._block_end = 0
+        if self._blocks is not None:        # the first block now, not in the run's first period
+            self._noise(0)
         self._k = 0
         self._line: list[list[float]] = []
 
