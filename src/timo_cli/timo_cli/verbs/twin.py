@@ -208,6 +208,10 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
 
         monitor.spin_until(done, timeout if timeout is not None else float('inf'))
         wall = time.monotonic() - getattr(monitor, 'loop_start', start)
+        if final_stamp is not None and monitor.latest_stamp() >= final_stamp:
+            # the final command can be taken before the final measurement (two writers in
+            # two processes): wait a moment for that one too
+            monitor.spin_until(lambda: final_stamp in monitor.measurements, 2.0)
     finally:
         codes = {}
         for role in ('controller', 'plant', 'recorder', 'live'):
