@@ -512,7 +512,7 @@ def test_demo_refuses_a_domain_dds_has_not(domain, tmp_path, capsys, monkeypatch
     (('play', 'BAG', '--rate', '0'), '--rate 0'),
     (('play', 'BAG', '--namespace', '1abc'), 'Invalid namespace'),
     (('play', 'BAG', '--topics', '/nope'), 'not in the bag: /nope'),
-    (('report', 'BAG', 'BAG', 'BAG'), 'give one or two bags'),
+    (('report', 'BAG', 'BAG', '--label', 'one'), '1 --label for 2 bags: give one per bag'),
     (('report', 'BAG', '--out', 'FILE'), 'exists and is not a directory'),
     (('sim', '--out', '.'), 'is a directory, not a file name'),
     (('stability', '--estimates', '1,2,x'), 'must be 5 numbers'),

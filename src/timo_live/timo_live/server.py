@@ -29,8 +29,9 @@ plugin speak) in a :class:`foxglove.Context` of its own, so that two bridges in 
   queue of the same bound that is never thinned: a client that stops reading altogether is
   disconnected by the SDK once ``message_backlog_size`` of them wait (with the time at
   100 Hz of simulation time and the default 1024, after ~10 s of simulation time stalled;
-  the Foxglove app then reconnects), and its subscriptions end.  foxglove-sdk 0.30.3 does not count those drops (it discards the result of its
-  lossy send and logs "outbox for client ADDR full" at most once per 30 s); the server counts
+  the Foxglove app then reconnects), and its subscriptions end.  foxglove-sdk 0.30.3 does
+  not count the data drops (it discards the result of its lossy send and logs "outbox for
+  client ADDR full" at most once per 30 s); the server counts
   what it can see: messages sent towards each client's queue (per subscription, exact) and the
   SDK's "outbox full" reports per client address (:meth:`LiveServer.stats`).
 

@@ -32,7 +32,9 @@ import yaml
 from timo_controller_node.core import ControllerGains
 from timo_offline import params
 from timo_offline.params import ROS_PARAMETERS, ScenarioError
-from timo_sim_node.core import InitialState, PlantParameters
+from timo_sim_node.core import InitialState, PlantParameters, realism
+from timo_sim_node.core.realism import KEYS as REALISM_KEYS
+from timo_sim_node.core.realism import Realism, ScheduledEvent
 from timo_sim_node.core.run import NODE_ONLY_KEYS, RunSettings
 
 __all__ = ['PAPER_SCENARIO', 'Scenario', 'ScenarioError', 'load_scenario', 'node_overrides',
@@ -74,6 +76,8 @@ class Scenario:
     :param disturbance: ``'paper'`` (eqs. 61-62) or ``'zero'``.
     :param profile_decimation: profiles and energy recorded every this many control periods.
     :param disturbance_scale: factor on d1, d2, d3 (>= 0; 1.0: the named disturbance as is).
+    :param realism: actuator limits and lag, sensor model, events (plant-section keys of
+        :data:`timo_sim_node.core.realism.KEYS`; default: none, the paper's ideal loop).
     """
 
     plant: PlantParameters = PlantParameters()
@@ -86,9 +90,11 @@ class Scenario:
     disturbance: str = RunSettings.disturbance
     profile_decimation: int = RunSettings.profile_decimation
     disturbance_scale: float = RunSettings.disturbance_scale
+    realism: Realism = Realism()
 
     def __post_init__(self) -> None:
         _ = self.run  # validates (the rules live in timo_sim_node.core.run)
+        self.event_schedule()  # validates the events against the plant and the run
         if self.duration == 0:
             raise ValueError(f'duration = {self.duration!r} s (run until stopped) is for the ROS '
                              'nodes: a scenario run needs duration > 0')
@@ -117,10 +123,16 @@ class Scenario:
     def initial_state(self) -> InitialState:
         return self.run.initial_state(self.plant)
 
+    def event_schedule(self) -> list[ScheduledEvent]:
+        """The realism events by control instant, with the parameters after each."""
+        return self.realism.schedule(self.plant, self.disturbance_scale, self.control_period,
+                                     self.duration)
+
     def to_yaml_dict(self) -> dict[str, Any]:
         """The scenario in the params-file layout (what :func:`load_scenario` reads)."""
         plant = {f.name: getattr(self.plant, f.name) for f in dataclasses.fields(self.plant)}
         plant.update({key: getattr(self, key) for key in RUN_KEYS})
+        plant.update(self.realism.changed_values())     # only options that are on
         return {section_keys(PLANT_SECTION)[0]: {ROS_PARAMETERS: plant},
                 section_keys(CONTROLLER_SECTION)[0]: {ROS_PARAMETERS: self.gains.to_dict()}}
 
@@ -141,6 +153,24 @@ _RCLPY_DECLARATIONS = (params.boolean('use_sim_time'),
 
 def _declarations(*items: params.Declaration) -> tuple[params.Declaration, ...]:
     return _RCLPY_DECLARATIONS + items
+
+
+def _realism_declarations() -> tuple[params.Declaration, ...]:
+    """The realism keys (:data:`timo_sim_node.core.realism.KEYS`, declared last by the plant
+    node, ``timo_sim_node.plant_node._realism_parameters``) with the node's ranges."""
+    out = []
+    for name in REALISM_KEYS:
+        if name == realism.EVENTS:
+            out.append(params.dynamic(name))
+        elif name == realism.SENSOR_DELAY:
+            out.append(params.integer(name, 0, realism.MAX_DELAY))
+        elif name == realism.NOISE_SEED:
+            out.append(params.integer(name, 0, 2 ** 63 - 1))
+        elif name in realism.BIAS_KEYS:
+            out.append(params.double(name, -1e9, 1e9))
+        else:
+            out.append(params.double(name, 0.0, 1e9))
+    return tuple(out)
 
 
 #: The plant node's parameters in its declaration order, with the type of each default and
@@ -164,6 +194,7 @@ PLANT_DECLARATIONS = _declarations(
     params.string('frame_id'), params.double('divergence_bound', 1.0, 1e300),
     params.integer('start_subscribers', 1, 1000),
     params.integer('start_listeners', 0, 1000), params.dynamic('cpu_affinity'),
+    *_realism_declarations(),
 )
 
 _POSITIVE = (0.0, math.inf)
@@ -304,16 +335,22 @@ def _scenario(merged: _Values, source: str) -> Scenario:
     _core(lambda: RunSettings(time_step=plant.time_step, **run), plant_values, plant_where,
           source)
     _check_plant_node_settings(plant_values, plant_where, source)
+    options = _core(lambda: Realism.from_values({key: plant_values[key] for key in REALISM_KEYS
+                                                 if key in plant_values}),
+                    plant_values, plant_where, source)
     params.check_declared(CONTROLLER_DECLARATIONS, gain_values, gain_where)
     gains = {k: tuple(v) if isinstance(v, list) else v for k, v in gain_values.items()
              if k in GAIN_FIELDS}
     controller = _core(lambda: ControllerGains(**gains), gain_values, gain_where, source)
     _check_controller_node_settings(gain_values, gain_where, source)
     try:
-        return Scenario(plant=plant, gains=controller, **run)
+        return Scenario(plant=plant, gains=controller, realism=options, **run)
     except ValueError as error:
-        place = (gain_where.get('control_period') or plant_where.get('control_period')
-                 or source)
+        if str(error).startswith(realism.EVENTS):     # an event outside the run or the plant
+            place = plant_where.get(realism.EVENTS, source)
+        else:
+            place = (gain_where.get('control_period') or plant_where.get('control_period')
+                     or source)
         raise ScenarioError(f'{place}: {error}') from None
 
 

@@ -1,4 +1,4 @@
-"""``timo report``: the paper's figures 2-12 and a metrics table from one or two twin bags."""
+"""``timo report``: the paper's figures 2-12 and a metrics table from twin bags, side by side."""
 from __future__ import annotations
 
 import argparse
@@ -7,15 +7,20 @@ import sys
 
 def add_report_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        'report', help="write the paper's figures 2-12 and metrics from one or two bags",
-        description='Read one or two twin bags (rosbag2 MCAP directories or .mcap files; a '
+        'report', help="write the paper's figures 2-12 and metrics from one or more bags",
+        description='Read one or more twin bags (rosbag2 MCAP directories or .mcap files; a '
         '`timo sim` .npz works too), tell open loop from closed loop by their commands (no '
-        'or all-zero commands = open loop), and write PNG figures (paper figs. 2-12, energy, '
-        'tip deflection) plus metrics.md and metrics.json. Metric definitions: '
+        'or all-zero commands = open loop) or label them with --label, and write PNG figures '
+        '(paper figs. 2-12, energy, tip deflection; applied inputs and measured vs exact '
+        'values of runs with actuator or sensor models; events marked) plus metrics.md and '
+        'metrics.json with one column per run. Metric definitions: '
         'timo_analysis.report (late window = [10 s, t_end] for runs of 19 s or more, else the '
         'second half; settling bands 2 %% of |e(0)| and 0.01 rad).')
     parser.add_argument('bags', nargs='+', metavar='BAG',
-                        help='one or two bags (e.g. an open-loop and a closed-loop run)')
+                        help='bags or .npz runs (e.g. the paper run and a saturated run)')
+    parser.add_argument('--label', dest='labels', action='append', default=None,
+                        metavar='TEXT', help='label of the next run, in the order of the '
+                        'bags (repeat once per bag; default: open / closed loop)')
     parser.add_argument('--out', metavar='DIR',
                         help='output directory (default: <first bag>/report)')
     parser.add_argument('--theta-desired', type=float, default=None, metavar='RAD',
@@ -30,8 +35,9 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from timo_cli.cli import UsageError
-    if len(args.bags) > 2:
-        raise UsageError('give one or two bags')
+    if args.labels is not None and len(args.labels) != len(args.bags):
+        raise UsageError(f'{len(args.labels)} --label for {len(args.bags)} bags: give one per '
+                         'bag')
     if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
         raise UsageError(f'--out {args.out}: exists and is not a directory')
     if args.namespace is not None:
@@ -42,7 +48,7 @@ def _run(args: argparse.Namespace) -> int:
     # a bag that fails its checks, or is no twin run, ends here with one line
     # (timo_recorder.bag_reader.BagError, exit status 1)
     report = write_report(args.bags, out=args.out, theta_desired=args.theta_desired,
-                          namespace=args.namespace)
+                          namespace=args.namespace, labels=args.labels)
     for run in report.runs:
         for warning in (run.input.warnings if run.input is not None else ()):
             print(f'timo report: WARNING: {run.label} ({run.source}) is incomplete: {warning}',

@@ -158,7 +158,8 @@ def _composed(args, path, plant_params, ctrl_params, final_stamp, timeout, log_d
     plant = next((n for n in state['nodes'] if hasattr(n, 'diagnostics_values')), None)
     diagnostics = plant.diagnostics_values() if plant is not None else {}
     monitor.destroy()
-    return {'exit_codes': {'container': code}, 'wall_s': wall, 'arrays': monitor.arrays(),
+    return {'exit_codes': {'container': code}, 'wall_s': wall,
+            'arrays': monitor.arrays(exact=True),
             'diagnostics': diagnostics, 'duplicates': monitor.duplicates,
             'diverged': getattr(plant, 'diverged', None)}
 
@@ -219,13 +220,17 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
 
         monitor.spin_until(done, timeout if timeout is not None else float('inf'))
         wall = time.monotonic() - getattr(monitor, 'loop_start', start)
+        if final_stamp is not None and monitor.latest_stamp() >= final_stamp:
+            # the final command can be taken before the final measurement (two writers in
+            # two processes): wait a moment for that one too
+            monitor.spin_until(lambda: final_stamp in monitor.measurements, 2.0)
     finally:
         codes = {}
         for role in ('controller', 'plant', 'recorder', 'live'):
             if role in procs:
                 codes[role] = stop_process(procs[role], timeout=60.0 if role == 'recorder'
                                            else 10.0)
-        arrays = monitor.arrays()
+        arrays = monitor.arrays(exact=True)
         diagnostics = dict(monitor.plant_diagnostics)
         monitor.destroy()
         rclpy.try_shutdown()

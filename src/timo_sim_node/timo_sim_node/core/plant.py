@@ -8,6 +8,7 @@ read it through :meth:`Plant.measurement`, so that they produce the same bits.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -19,6 +20,8 @@ from timo_sim_node.core import kernel, reference
 from timo_sim_node.core.discretisation import lumped_masses, nodes
 from timo_sim_node.core.disturbances import Disturbance, resolve
 from timo_sim_node.core.parameters import PlantParameters
+
+_ZERO_COMMAND = np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -150,6 +153,59 @@ class Plant:
         self._kernel(self.w, self.phi, self.v, self.phid, self.hub, command, dist, self._acc)
         self.step_index += n_steps
         self.last_disturbance = dist[-1].copy()
+
+    def advance_inputs(self, n_steps: int, inputs: Sequence[Sequence[float]]) -> None:
+        """Integrate ``n_steps`` steps with inputs that vary within the call (an actuator lag).
+
+        :param inputs: n_steps + 1 rows (u, γ1, γ2) applied at t_k, ..., t_{k+n}, sampled at
+            the step ends as the disturbance is; each step's two half kicks use the inputs at
+            its two ends (with constant rows this is :meth:`advance`, up to the sign of zero).
+        """
+        if n_steps < 1:
+            raise ValueError(f'n_steps = {n_steps} is out of range: must be >= 1')
+        if len(inputs) != n_steps + 1:
+            raise ValueError(f'inputs must be {n_steps + 1} rows (u, γ1, γ2), got {len(inputs)}')
+        dt = self.params.time_step
+        steps = self._steps.get(n_steps)
+        if steps is None:
+            steps = self._steps[n_steps] = np.arange(n_steps + 1)
+        times = (self.step_index + steps) * dt
+        dist = np.ascontiguousarray(self.disturbance(times), dtype=np.float64)
+        # The kernel adds the held command to each disturbance sample: a zero command and the
+        # inputs folded into the samples (d1 + u, d2 + γ2, d3 + γ1) give it varying inputs.
+        # Plain floats: a few values a period, where numpy's per-call cost would dominate.
+        isfinite = math.isfinite
+        rows = []
+        for (d1, d2, d3), (u, g1, g2) in zip(dist.tolist(), inputs, strict=True):
+            if not (isfinite(u) and isfinite(g1) and isfinite(g2)):
+                raise ValueError(f'inputs = {(u, g1, g2)!r} must be three finite numbers '
+                                 '(u, γ1, γ2)')
+            rows.append((d1 + u, d2 + g2, d3 + g1))
+        self._kernel(self.w, self.phi, self.v, self.phid, self.hub, _ZERO_COMMAND,
+                     np.array(rows), self._acc)
+        self.step_index += n_steps
+        self.last_disturbance = dist[-1].copy()
+
+    def set_parameters(self, params: PlantParameters) -> None:
+        """Change the physical parameters now, at fixed state (positions and velocities): an
+        event such as a payload picked up (a jump ΔM of the tip mass changes E by
+        ½ ΔM ẏ(l)²).  The grid, the step and the clamp must stay as they are."""
+        for name in ('segments', 'length', 'time_step', 'hub_clamped'):
+            if getattr(params, name) != getattr(self.params, name):
+                raise ValueError(f'{name} cannot change during a run ('
+                                 f'{getattr(self.params, name)!r} -> {getattr(params, name)!r})')
+        m, j = lumped_masses(params)
+        self.params = params
+        self._inv_m = 1.0 / m
+        self._inv_j = 1.0 / j
+        self._inv_hub = 1.0 / params.hub_inertia
+
+    def set_disturbance(self, disturbance: str | Disturbance) -> None:
+        """Change the disturbance from now on; :attr:`last_disturbance` becomes its value at
+        the current time (the steps from now sample the new one)."""
+        self.disturbance = resolve(disturbance)
+        self.last_disturbance = np.ascontiguousarray(self.disturbance(
+            np.array([self.step_index * self.params.time_step])), dtype=np.float64)[0].copy()
 
     def _kernel(self, w, phi, v, phid, hub, command, dist, acc) -> None:
         """The backend's ``advance`` on these state arrays, with this plant's constants."""
