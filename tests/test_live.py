@@ -256,9 +256,11 @@ def test_parameters_and_services_from_a_client(domain) -> None:
     the client changes the node's parameter (read back over ROS) and the subscribed client
     sees it; a refused gain (k1 = -1) comes back as a status with the node's reason and the
     gain stays; a change made over ROS reaches the client; pause stops the loop and resume
-    restarts it; reset takes the plant back to t = 0."""
+    restarts it; reset takes the plant back to t = 0.  The bridge runs at normal priority
+    here: at its default SCHED_IDLE a busy machine (another job on both cores) starved it past
+    its 10 s service time-out; what is tested is the protocol, not the priority."""
     env, procs, tmp_path = domain
-    _, _, url = start_bridge(env, tmp_path, procs)
+    _, log, url = start_bridge(env, tmp_path, procs, cpu_priority='normal')
     probe = Probe()
     client = connect(url)
     launch_twin(probe, env, tmp_path, procs, readers=3, duration=30.0)
@@ -403,6 +405,25 @@ def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
     assert rss_growth < 20.0, (rss_growth, sent)
     assert int(status['slow-client reports (outbox full)']) >= 1, status
     client.close()
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize('stop_signal', [signal.SIGINT, signal.SIGTERM])
+def test_the_bridge_stops_cleanly_on_a_signal_while_forwarding(domain, stop_signal) -> None:
+    """SIGINT or SIGTERM reaching live_bridge while it forwards everything (max_rate 0, so the
+    signal lands in a subscription callback as often as not) ends it with status 0, its
+    report, and no FATAL or traceback in its log (rclpy's own handlers raised
+    KeyboardInterrupt inside the callback: "[FATAL] Exception in 'subscriptions' callback")."""
+    env, procs, tmp_path = domain
+    bridge, log, url = start_bridge(env, tmp_path, procs, max_rate=0.0, cpu_priority='normal')
+    probe = Probe()
+    launch_twin(probe, env, tmp_path, procs, readers=3, duration=60.0)
+    assert probe.spin_until(lambda: probe.latest_stamp() > 0.3e9, 60.0)
+    bridge.send_signal(stop_signal)
+    assert bridge.wait(timeout=20.0) == 0
+    text = log.read_text()
+    assert 'LIVE_REPORT' in text, text
+    assert 'FATAL' not in text and 'Traceback' not in text, text
 
 
 # --- timo play --live -------------------------------------------------------------------------

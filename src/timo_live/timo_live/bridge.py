@@ -686,7 +686,7 @@ def main(args=None) -> int:
     from timo_msgs_py import runtime
     from timo_recorder import cpu_priority
 
-    runtime.init(args)
+    runtime.init(args, signals='flag')
     bridge = None
     try:
         try:
