@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from energy_support import advance_with_work
 
 from timo_msgs_py import layout
 from timo_sim_node.core import (
@@ -25,11 +26,6 @@ from timo_sim_node.core.disturbances import from_function
 
 PAPER = PlantParameters()
 ZERO = np.zeros(3)
-
-
-def _tip_displacement(plant: Plant) -> float:
-    """y(l) = ω(l) + l θ."""
-    return float(plant.w[-1] + plant.params.length * plant.hub[0])
 
 
 @pytest.mark.parametrize('params', [
@@ -76,14 +72,7 @@ def _power_balance_residual(dt: float) -> tuple[float, float]:
     for _ in range(steps):
         t = plant.time
         command = np.array([0.5 * math.sin(3.0 * t), 0.3 * math.cos(2.0 * t), 0.2 * math.sin(t)])
-        d_start = plant.last_disturbance.copy()
-        before = (_tip_displacement(plant), float(plant.phi[-1]), float(plant.hub[0]))
-        plant.advance(1, command)
-        d_mean = 0.5 * (d_start + plant.last_disturbance)
-        after = (_tip_displacement(plant), float(plant.phi[-1]), float(plant.hub[0]))
-        step_work = ((command[0] + d_mean[0]) * (after[0] - before[0])
-                     + (command[2] + d_mean[1]) * (after[1] - before[1])
-                     + (command[1] + d_mean[2]) * (after[2] - before[2]))
+        step_work = advance_with_work(plant, command)
         work += step_work
         total += abs(step_work)
         residual = max(residual, abs(plant.energy().total - e0 - work))

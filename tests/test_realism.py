@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from energy_support import advance_with_work
 
 from timo_controller_node.core import initial_state, update
 from timo_msgs_py import layout
@@ -322,10 +323,6 @@ def test_a_disturbance_step_acts_from_its_instant() -> None:
                                atol=0)
 
 
-def _tip_displacement(plant: Plant) -> float:
-    return float(plant.w[-1] + plant.z[-1] * plant.hub[0])
-
-
 def test_the_energy_balance_holds_across_an_event() -> None:
     """Inputs, the paper's disturbances and a payload event at t = 1 s: the energy E_k − E_0
     equals the work of inputs and disturbances (SPEC.md's power balance, summed step by step)
@@ -355,14 +352,7 @@ def test_the_energy_balance_holds_across_an_event() -> None:
                 jump_sum += jump
             t = plant.time
             command = np.array([0.5 * math.sin(3 * t), 0.3 * math.cos(2 * t), 0.2 * math.sin(t)])
-            d_start = plant.last_disturbance.copy()
-            before = (_tip_displacement(plant), float(plant.phi[-1]), float(plant.hub[0]))
-            plant.advance(1, command)
-            d_mean = 0.5 * (d_start + plant.last_disturbance)
-            after = (_tip_displacement(plant), float(plant.phi[-1]), float(plant.hub[0]))
-            step_work = ((command[0] + d_mean[0]) * (after[0] - before[0])
-                         + (command[2] + d_mean[1]) * (after[1] - before[1])
-                         + (command[1] + d_mean[2]) * (after[2] - before[2]))
+            step_work = advance_with_work(plant, command)
             work += step_work
             total += abs(step_work)
             worst = max(worst, abs(plant.energy().total - e0 - work - jump_sum))

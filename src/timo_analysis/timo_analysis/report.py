@@ -521,9 +521,18 @@ def _inputs(path: Path, runs: Sequence[ReportRun], events: Sequence[tuple[float,
                 ax.plot(a['t'], a[key], color=color, linewidth=0.5, alpha=0.45,
                         label=f'{r.label}, commanded')
         ax.set_ylabel(name)
+    return _save_stacked(plt, fig, axes, 'Inputs at the plant: applied (actuator limits, lag) '
+                         'and commanded', events, path)
+
+
+def _save_stacked(plt, fig, axes, title: str, events: Sequence[tuple[float, str]],
+                  path: Path) -> Path:
+    """Grid and event marks on each of ``axes`` (stacked over t), title and legend on the top
+    one; the figure saved to ``path`` and closed."""
+    for ax in axes:
         ax.grid(True, alpha=0.3)
         _mark_events(ax, events)
-    axes[0].set_title('Inputs at the plant: applied (actuator limits, lag) and commanded')
+    axes[0].set_title(title)
     axes[0].legend(fontsize=7, loc='upper right')
     axes[-1].set_xlabel('t (s)')
     fig.tight_layout()
@@ -548,15 +557,8 @@ def _measured(path: Path, runs: Sequence[ReportRun], events: Sequence[tuple[floa
             ax.plot(a['t'], np.asarray(a['measurement_true'])[:, column], color=color,
                     linewidth=1.0, label=f'{r.label}, exact')
         ax.set_ylabel(name)
-        ax.grid(True, alpha=0.3)
-        _mark_events(ax, events)
-    axes[0].set_title('Boundary measurement: given to the controller and exact')
-    axes[0].legend(fontsize=7, loc='upper right')
-    axes[-1].set_xlabel('t (s)')
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_stacked(plt, fig, axes, 'Boundary measurement: given to the controller and '
+                         'exact', events, path)
 
 
 # --- tables --------------------------------------------------------------------------------
