@@ -100,9 +100,11 @@ def test_a_failing_disk_ends_the_recording_with_a_finished_bag(context, tmp_path
 
     class FullDisk(bag_writer.BackgroundFile):
         def _write_all(self, data: bytes) -> None:
-            if self._written + len(data) > 40_000:
+            # as a real disk: what fits is written, then ENOSPC
+            room = max(0, 40_000 - self._written)
+            super()._write_all(data[:room])
+            if len(data) > room:
                 raise OSError(errno.ENOSPC, 'No space left on device')
-            super()._write_all(data)
     monkeypatch.setattr(bag_writer, 'BackgroundFile', FullDisk)
     report, _ = _record(context, tmp_path, 3000, chunk_size=8192, writer_period=0.002)
     assert report['error'] and 'No space left on device' in report['error']

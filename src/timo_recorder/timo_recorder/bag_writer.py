@@ -336,6 +336,11 @@ def _make_reserve(path: Path) -> None:
     os.close(fd)
 
 
+#: Bytes queued before :class:`BackgroundFile` wakes its I/O thread (else it looks every
+#: 0.1 s): each wake-up costs the encoding thread GIL hand-overs.
+IO_WAKE_BYTES = 1 << 20
+
+
 class BackgroundFile:
     """A file-like object for foxglove-sdk's writer whose bytes reach the disk in a thread of
     its own: ``write`` only queues them, so a slow or stalled disk never blocks the caller.
@@ -345,6 +350,11 @@ class BackgroundFile:
     losses are counted per topic).  A write error (a full disk) is kept in :attr:`error`;
     what was written before stays in the file.  ``write`` runs in the encoding thread and
     ``_drain`` in the I/O thread: each counts only its own bytes.
+
+    The I/O thread wakes once :data:`IO_WAKE_BYTES` are queued (or every 0.1 s) and writes
+    all that is queued at once.  Woken on every write (a chunk, ~10 kB), it traded the GIL
+    with the composed loop: the in-process paper run took 143-151 µs a lock-step period with
+    the recorder, 100-116 µs waking it per MiB, 68-78 µs without a recorder (2026-12-16).
     """
 
     def __init__(self, path: Path, overwrite: bool = False) -> None:
@@ -372,7 +382,8 @@ class BackgroundFile:
         self._queue.append(bytes(data))
         self._queued += size
         self._position += size
-        self._wake.set()
+        if self._queued - self._written >= IO_WAKE_BYTES:
+            self._wake.set()
         return size
 
     def seek(self, offset: int, whence: int = 0) -> int:
@@ -393,7 +404,8 @@ class BackgroundFile:
             self._wake.wait(0.1)
             self._wake.clear()
             while self._queue:
-                data = self._queue.popleft()
+                parts = [self._queue.popleft() for _ in range(len(self._queue))]
+                data = parts[0] if len(parts) == 1 else b''.join(parts)
                 if self.error is None:
                     try:
                         self._write_all(data)
