@@ -138,3 +138,18 @@ def init_rclpy(domain_id: int) -> None:
 
 def shutdown_rclpy() -> None:
     rclpy.try_shutdown()
+
+
+def graph_domain(tmp_path: Path, stop_timeout: float):
+    """The body of a test's ``domain`` fixture: a fresh DDS domain with rclpy initialised in
+    it; yields (environment for processes, list to append started processes to, tmp_path),
+    then stops every process in the list and shuts rclpy down."""
+    from timo_bringup.twin import stop_process
+
+    domain_id = next_domain_id()
+    init_rclpy(domain_id)
+    procs: list = []
+    yield graph_env(domain_id), procs, tmp_path
+    for proc in procs:
+        stop_process(proc, timeout=stop_timeout)
+    shutdown_rclpy()

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from graph_support import Probe, graph_env, init_rclpy, next_domain_id, shutdown_rclpy, wait_for
+from graph_support import Probe, graph_domain, wait_for
 
 from timo_analysis.analysis import load_bag
 from timo_bringup.twin import (
@@ -32,13 +32,7 @@ pytestmark = pytest.mark.ros
 
 @pytest.fixture()
 def domain(tmp_path: Path):
-    domain_id = next_domain_id()
-    init_rclpy(domain_id)
-    procs: list = []
-    yield graph_env(domain_id), procs, tmp_path
-    for proc in procs:
-        stop_process(proc, timeout=10.0)
-    shutdown_rclpy()
+    yield from graph_domain(tmp_path, stop_timeout=10.0)
 
 
 def _final(probe: Probe, duration: float, timeout: float) -> None:

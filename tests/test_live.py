@@ -21,13 +21,13 @@ import time
 from pathlib import Path
 
 import pytest
-from graph_support import Probe, graph_env, init_rclpy, next_domain_id, shutdown_rclpy
+from graph_support import Probe, graph_domain
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
-from timo_bringup.twin import start_node, stop_process
+from timo_bringup.twin import start_node
 from timo_live.probe_client import ProbeClient
 from timo_live.server import LiveServer, service_definitions
 from timo_msgs_py import convert, topics
@@ -40,13 +40,7 @@ URL = re.compile(r'Foxglove live view: (ws://\S+)')
 
 @pytest.fixture()
 def domain(tmp_path: Path):
-    domain_id = next_domain_id()
-    init_rclpy(domain_id)
-    procs: list[subprocess.Popen] = []
-    yield graph_env(domain_id), procs, tmp_path
-    for proc in procs:
-        stop_process(proc, timeout=5.0)
-    shutdown_rclpy()
+    yield from graph_domain(tmp_path, stop_timeout=5.0)
 
 
 def _state(stamp_ns: int) -> JointState:

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from graph_support import Probe, graph_env, init_rclpy, next_domain_id, shutdown_rclpy
+from graph_support import Probe, graph_domain
 
 from timo_analysis.analysis import load_bag
-from timo_bringup.twin import start_container, stop_process
+from timo_bringup.twin import start_container
 from timo_msgs_py import convert, layout, topics
 from timo_offline.closed_loop import run_scenario
 from timo_offline.scenario import PAPER_SCENARIO, load_scenario, set_value
@@ -46,13 +46,7 @@ PLANT_TOPICS = [name for name, roles in topics.PUBLISHED_BY.items() if roles == 
 
 @pytest.fixture()
 def domain(tmp_path: Path):
-    domain_id = next_domain_id()
-    init_rclpy(domain_id)
-    procs: list = []
-    yield graph_env(domain_id), procs, tmp_path
-    for proc in procs:
-        stop_process(proc, timeout=10.0)
-    shutdown_rclpy()
+    yield from graph_domain(tmp_path, stop_timeout=10.0)
 
 
 def _scenario_file(tmp_path: Path, values: dict) -> Path:

@@ -16,13 +16,13 @@ from pathlib import Path
 
 import pytest
 import yaml
-from graph_support import graph_env, init_rclpy, next_domain_id, shutdown_rclpy
+from graph_support import graph_domain
 from rclpy import create_node, spin_once
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from timo_bringup.twin import start_node, stop_process
+from timo_bringup.twin import start_node
 from timo_msgs_py import convert, topics
 from timo_offline.scenario import PAPER_SCENARIO
 from timo_recorder.replay import Bag, parse_offered_qos, qos_from_offered
@@ -203,13 +203,7 @@ class Listener:
 
 @pytest.fixture()
 def domain(tmp_path: Path):
-    domain_id = next_domain_id()
-    init_rclpy(domain_id)
-    procs: list[subprocess.Popen] = []
-    yield graph_env(domain_id), procs, tmp_path
-    for proc in procs:
-        stop_process(proc, timeout=5.0)
-    shutdown_rclpy()
+    yield from graph_domain(tmp_path, stop_timeout=5.0)
 
 
 def _play(env, procs, *args, listener: Listener | None = None,
