@@ -9,22 +9,29 @@ def _first_line(error: Exception) -> str:
     return str(error).splitlines()[0].rstrip(':')
 
 
+def _validated(validate, name: str, text: str, what: str) -> str:
+    """``name`` (the ROS name made from the user's ``text``) if rcl's ``validate`` takes it,
+    else a UsageError with rcl's reason."""
+    from rclpy.exceptions import NameValidationException
+
+    from timo_cli.cli import UsageError
+    try:
+        validate(name)
+    except NameValidationException as error:
+        raise UsageError(f'{what} {text!r}: {_first_line(error)}') from None
+    return name
+
+
 def checked_topic(text: str, what: str = 'topic') -> str:
     """The fully qualified name of a topic given as ``text`` (a leading ``/`` is added, as
     ``ros2 topic`` does for names without a namespace).
 
     :raises timo_cli.cli.UsageError: not a valid ROS topic name (rcl's reason).
     """
-    from rclpy.exceptions import NameValidationException
     from rclpy.validate_full_topic_name import validate_full_topic_name
 
-    from timo_cli.cli import UsageError
-    name = text if text.startswith('/') else '/' + text
-    try:
-        validate_full_topic_name(name)
-    except NameValidationException as error:
-        raise UsageError(f'{what} {text!r}: {_first_line(error)}') from None
-    return name
+    return _validated(validate_full_topic_name, text if text.startswith('/') else '/' + text,
+                      text, what)
 
 
 def checked_namespace(text: str, what: str = 'namespace') -> str:
@@ -32,16 +39,10 @@ def checked_namespace(text: str, what: str = 'namespace') -> str:
 
     :raises timo_cli.cli.UsageError: not a valid ROS namespace (rcl's reason).
     """
-    from rclpy.exceptions import NameValidationException
     from rclpy.validate_namespace import validate_namespace
 
-    from timo_cli.cli import UsageError
-    name = '/' + text.strip('/') if text.strip('/') else '/'
-    try:
-        validate_namespace(name)
-    except NameValidationException as error:
-        raise UsageError(f'{what} {text!r}: {_first_line(error)}') from None
-    return name
+    return _validated(validate_namespace, '/' + text.strip('/') if text.strip('/') else '/',
+                      text, what)
 
 
 def checked_output_file(text: str, option: str = '--out') -> None:

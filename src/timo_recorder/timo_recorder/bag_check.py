@@ -449,12 +449,8 @@ class _Walker:
             if op == Opcode.HEADER:
                 header: Header = _parse(Header, body)
                 check.profile, check.library = header.profile, header.library
-            elif op == Opcode.SCHEMA:
-                schema = _parse(Schema, body)
-                check.schemas.setdefault(schema.id, schema)
-            elif op == Opcode.CHANNEL:
-                channel = _parse(Channel, body)
-                check.channels.setdefault(channel.id, channel)
+            elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+                self._define(op, body)
             elif op == Opcode.CHUNK:
                 self._chunk(pos, end - pos, body)
             elif op == Opcode.MESSAGE_INDEX:
@@ -471,6 +467,15 @@ class _Walker:
         except (ValueError, struct.error) as error:
             check.problem(f'the {_RECORD_NAMES.get(op, "private")} record at byte {pos} does '
                           f'not parse ({error})')
+
+    def _define(self, op: int, body: memoryview) -> None:
+        """Keep the first schema or channel record of each id (in or between chunks)."""
+        if op == Opcode.SCHEMA:
+            schema = _parse(Schema, body)
+            self.check.schemas.setdefault(schema.id, schema)
+        else:
+            channel = _parse(Channel, body)
+            self.check.channels.setdefault(channel.id, channel)
 
     def _attachment(self, pos: int, body: memoryview) -> None:
         stored, = struct.unpack_from('<I', body, len(body) - 4)
@@ -500,12 +505,8 @@ class _Walker:
                         counts[cid] = counts.get(cid, 0) + 1
                         first = log_time if first is None else min(first, log_time)
                         last = log_time if last is None else max(last, log_time)
-                    elif op == Opcode.SCHEMA:
-                        schema = _parse(Schema, inner)
-                        check.schemas.setdefault(schema.id, schema)
-                    elif op == Opcode.CHANNEL:
-                        channel = _parse(Channel, inner)
-                        check.channels.setdefault(channel.id, channel)
+                    elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+                        self._define(op, inner)
             except (ValueError, struct.error) as error:
                 raise _ChunkDamage(f'the records inside do not parse ({error})') from None
         except _ChunkDamage as damage:
