@@ -157,19 +157,16 @@ def _declarations(*items: params.Declaration) -> tuple[params.Declaration, ...]:
 
 def _realism_declarations() -> tuple[params.Declaration, ...]:
     """The realism keys (:data:`timo_sim_node.core.realism.KEYS`, declared last by the plant
-    node, ``timo_sim_node.plant_node._realism_parameters``) with the node's ranges."""
+    node) with the ranges of :func:`timo_sim_node.core.realism.declared_range`."""
     out = []
     for name in REALISM_KEYS:
-        if name == realism.EVENTS:
+        declared = realism.declared_range(name)
+        if declared is None:
             out.append(params.dynamic(name))
-        elif name == realism.SENSOR_DELAY:
-            out.append(params.integer(name, 0, realism.MAX_DELAY))
-        elif name == realism.NOISE_SEED:
-            out.append(params.integer(name, 0, 2 ** 63 - 1))
-        elif name in realism.BIAS_KEYS:
-            out.append(params.double(name, -1e9, 1e9))
+        elif declared[0] is int:
+            out.append(params.integer(name, declared[1], declared[2]))
         else:
-            out.append(params.double(name, 0.0, 1e9))
+            out.append(params.double(name, declared[1], declared[2]))
     return tuple(out)
 
 

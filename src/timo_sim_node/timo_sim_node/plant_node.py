@@ -119,16 +119,13 @@ def _realism_parameters() -> dict[str, tuple[Any, str, list | None]]:
     """The realism keys of :data:`timo_sim_node.core.realism.KEYS` with their ranges."""
     out: dict[str, tuple[Any, str, list | None]] = {}
     for name, (default, description) in realism.KEYS.items():
-        if name == realism.EVENTS:
+        declared = realism.declared_range(name)
+        if declared is None:
             value_range = None
-        elif name == realism.SENSOR_DELAY:
-            value_range = [IntegerRange(from_value=0, to_value=realism.MAX_DELAY, step=1)]
-        elif name == realism.NOISE_SEED:
-            value_range = [IntegerRange(from_value=0, to_value=2 ** 63 - 1, step=1)]
-        elif name in realism.BIAS_KEYS:
-            value_range = _float_range(-1e9, 1e9)
+        elif declared[0] is int:
+            value_range = [IntegerRange(from_value=declared[1], to_value=declared[2], step=1)]
         else:
-            value_range = _float_range(0.0, 1e9)
+            value_range = _float_range(declared[1], declared[2])
         out[name] = (default, description, value_range)
     return out
 

@@ -117,6 +117,21 @@ def _key_docs() -> dict[str, tuple[Any, str]]:
 KEYS: dict[str, tuple[Any, str]] = _key_docs()
 
 
+def declared_range(name: str) -> tuple[type, Any, Any] | None:
+    """The range the plant node declares for realism key ``name``: (int or float, low, high),
+    or None (``events``: a string or a list of strings).  One table for the node's
+    descriptors and the scenario loader's copy of them."""
+    if name == EVENTS:
+        return None
+    if name == SENSOR_DELAY:
+        return int, 0, MAX_DELAY
+    if name == NOISE_SEED:
+        return int, 0, 2 ** 63 - 1
+    if name in BIAS_KEYS:
+        return float, -1e9, 1e9
+    return float, 0.0, 1e9
+
+
 def _floats(values: Sequence[Any], keys: Sequence[str], non_negative: bool
             ) -> tuple[float, ...]:
     out = []
