@@ -14,6 +14,7 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 import rclpy  # noqa: E402
+import rclpy.executors  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue  # noqa: E402
 from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
@@ -153,3 +154,66 @@ def graph_domain(tmp_path: Path, stop_timeout: float):
     for proc in procs:
         stop_process(proc, timeout=stop_timeout)
     shutdown_rclpy()
+
+
+def process_state(pid: int) -> str:
+    """The state letter of a process (``/proc/PID/stat``): 'T' stopped, 'R' running, ..."""
+    text = Path(f'/proc/{pid}/stat').read_text()
+    return text[text.rindex(')') + 2]
+
+
+def stop_proven(proc, timeout: float = 10.0) -> None:
+    """SIGSTOP ``proc`` and return once the kernel shows it stopped: from then on it runs no
+    instruction, whatever the machine's load, until :func:`resume`."""
+    import signal
+    proc.send_signal(signal.SIGSTOP)
+    assert wait_for(lambda: process_state(proc.pid) == 'T', timeout, 0.005), \
+        f'process {proc.pid} did not stop'
+
+
+def resume(proc) -> None:
+    import signal
+    proc.send_signal(signal.SIGCONT)
+
+
+class TimeProbe:
+    """This test process's view of a running twin that takes no part in the loop: the latest
+    ``clock`` stamp (best effort, so it never counts as a reader the plant waits for or
+    repairs) and the plant's latest diagnostics values.  rclpy must be initialised."""
+
+    def __init__(self, namespace: str | None = None) -> None:
+        self.node = rclpy.create_node('timo_time_probe', namespace=namespace or '',
+                                      start_parameter_services=False)
+        self.latest = -1
+        self.plant: dict[str, str] = {}
+        from rosgraph_msgs.msg import Clock
+        self.node.create_subscription(Clock, topics.CLOCK, self._on_clock, topics.CLOCK_QOS)
+        self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_status,
+                                      topics.DIAGNOSTICS_QOS)
+        self._executor = rclpy.executors.SingleThreadedExecutor()
+        self._executor.add_node(self.node)
+
+    def _on_clock(self, msg) -> None:
+        stamp = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+        self.latest = max(self.latest, stamp)
+
+    def _on_status(self, msg) -> None:
+        for status in msg.status:
+            if status.name == topics.PLANT_NODE:
+                self.plant = {kv.key: kv.value for kv in status.values}
+
+    def spin_until(self, condition, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            self._executor.spin_once(timeout_sec=0.01)
+        return condition()
+
+    def wait_for_stamp(self, stamp_ns: int, timeout: float) -> bool:
+        """True once the clock reached ``stamp_ns``."""
+        return self.spin_until(lambda: self.latest >= stamp_ns, timeout)
+
+    def destroy(self) -> None:
+        self._executor.shutdown()
+        self.node.destroy_node()

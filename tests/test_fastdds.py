@@ -1,6 +1,7 @@
 """timo_msgs_py.fastdds: the Fast DDS profile every twin process starts with, and when the
 user's own configuration wins.  (What the sizing buys is shown end to end with real processes
-in tests/test_recorder.py: a recorder stopped for 0.4 s loses nothing, with a negative control.)"""
+in tests/test_recorder.py: a recorder stopped while the loop runs 300 periods on loses
+nothing, with a negative control.)"""
 from __future__ import annotations
 
 import fcntl
@@ -17,13 +18,14 @@ NS = '{http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles}'
 
 
 def test_profile_sizes_shared_memory_and_keeps_udp() -> None:
-    root = ElementTree.fromstring(fastdds.profiles_xml(1 << 20, 4096))
+    root = ElementTree.fromstring(fastdds.profiles_xml(1 << 20, 4096, 7000))
     transports = {d.find(f'{NS}transport_id').text: d
                   for d in root.iter(f'{NS}transport_descriptor')}
     shm = transports['timo_shm']
     assert shm.find(f'{NS}type').text == 'SHM'
     assert int(shm.find(f'{NS}segment_size').text) == 1 << 20
     assert int(shm.find(f'{NS}port_queue_capacity').text) == 4096
+    assert int(shm.find(f'{NS}healthy_check_timeout_ms').text) == 7000
     assert transports['timo_udpv4'].find(f'{NS}type').text == 'UDPv4'
     participant = root.find(f'{NS}participant')
     assert participant.get('is_default_profile') == 'true'
@@ -35,6 +37,7 @@ def test_profile_sizes_shared_memory_and_keeps_udp() -> None:
 @pytest.mark.parametrize('name, value, message', [
     ('segment_bytes', 1000, 'segment_bytes = 1000 must be at least 65536'),
     ('port_queue_capacity', 0, 'port_queue_capacity = 0 must be at least 1'),
+    ('healthy_check_timeout_ms', 0, 'healthy_check_timeout_ms = 0 must be at least 1'),
 ])
 def test_bad_sizes_are_named(name, value, message) -> None:
     with pytest.raises(ValueError, match=message):

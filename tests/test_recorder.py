@@ -14,12 +14,22 @@ import struct
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-from graph_support import graph_env, next_domain_id, wait_for_text
+from graph_support import (
+    TimeProbe,
+    graph_env,
+    init_rclpy,
+    next_domain_id,
+    resume,
+    shutdown_rclpy,
+    stop_proven,
+    wait_for_text,
+)
 
 from timo_bringup.twin import start_node, stop_process
 from timo_msgs_py import convert, topics
@@ -30,6 +40,7 @@ from timo_recorder.record_node import read_report
 
 DURATION = 0.5
 PERIODS = 1000
+TC_NS = 500_000
 #: A namespace of this test process: DDS domains are shared with whatever else runs on the
 #: host, a namespace keeps foreign endpoints from matching (and from counting as the plant's
 #: start_subscribers).
@@ -69,19 +80,39 @@ def _report(bag: Path) -> dict:
     return read_report(bag)
 
 
+@dataclass
+class Twin:
+    """What a ``during`` hook of :func:`_recorded_run` acts on: the three processes, the
+    plant's log and a :class:`graph_support.TimeProbe` of the run (clock, plant status)."""
+
+    plant: subprocess.Popen
+    controller: subprocess.Popen
+    recorder: subprocess.Popen
+    plant_log: Path
+    probe: TimeProbe
+
+
 def _recorded_run(tmp: Path, bag: Path, duration: float, during=None,
                   run_timeout: float = 60.0, stop_timeout: float = 20.0,
                   environment: dict | None = None, recorder_params: dict | None = None) -> dict:
     """Record a lock-step run of ``duration`` s into ``bag`` (recorder first, then the twin);
-    ``during(plant_log, plant, recorder)`` runs while it goes; ``environment``: variables
-    to set (a value) or remove (None) for all three processes.  ``recorder_params``: more recorder
-    parameters.  Returns the recorder's report."""
-    env = graph_env(next_domain_id())
+    ``during(twin)`` runs while it goes (a :class:`Twin`; this process then joins the graph
+    with a probe that takes no part in the loop); ``environment``: variables to set (a value)
+    or remove (None) for all three processes.  ``recorder_params``: more recorder parameters.
+    Returns the recorder's report, once the plant said the run finished (or, when ``during``
+    stopped the plant, once it is gone)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    domain = next_domain_id()
+    env = graph_env(domain)
     for name, value in (environment or {}).items():
         if value is None:
             env.pop(name, None)
         else:
             env[name] = value
+    probe = None
+    if during is not None:               # there from t = 0, taking no part in the loop
+        init_rclpy(domain)
+        probe = TimeProbe(NS)
     recorder = _start_recorder(bag, env, tmp / 'recorder.log', **(recorder_params or {}))
     # a recorder of only some topics does not listen to all the telemetry: t = 0 waits for
     # its boundary_state reader only
@@ -89,14 +120,18 @@ def _recorded_run(tmp: Path, bag: Path, duration: float, during=None,
     controller, plant, plant_log = _start_twin(tmp, env, duration, listeners)
     try:
         if during is not None:
-            during(plant_log, plant, recorder)
-        assert wait_for_text(plant_log, 'run finished', run_timeout, plant), \
-            plant_log.read_text()
+            during(Twin(plant, controller, recorder, plant_log, probe))
+        assert wait_for_text(plant_log, 'run finished', run_timeout, plant) \
+            or plant.poll() is not None, plant_log.read_text()
         recorder.send_signal(signal.SIGINT)
         assert recorder.wait(timeout=stop_timeout) == 0
     finally:
         for proc in (recorder, controller, plant):
+            resume(proc)
             stop_process(proc, timeout=5.0)
+        if probe is not None:
+            probe.destroy()
+            shutdown_rclpy()
     return _report(bag)
 
 
@@ -108,10 +143,10 @@ def recorded(tmp_path_factory):
     return bag, _recorded_run(tmp, bag, DURATION)
 
 
-def _reference():
+def _reference(duration: float = DURATION):
     from timo_offline.closed_loop import run_scenario
     from timo_offline.scenario import load_scenario
-    record = run_scenario(load_scenario(overrides=(f'timo_plant.duration={DURATION}',)))
+    record = run_scenario(load_scenario(overrides=(f'timo_plant.duration={duration}',)))
     return record['measurement'], np.column_stack([record['u'], record['gamma1'],
                                                    record['gamma2']])
 
@@ -222,6 +257,10 @@ def test_counts_equal_what_was_published_and_nothing_is_dropped(recorded) -> Non
         assert counts[f'{NS}/{name}'] == PERIODS // 20 + 1, name          # profile_decimation 20
     assert counts[f'{NS}/diagnostics'] >= 1
     assert report['drops'] == 0 and report['lost_events'] == 0
+    assert report['complete'] is True and report['completeness']['span'] == 'finished'
+    check = report['completeness']
+    assert check['expected']['boundary_state'] == check['expected']['command'] == PERIODS + 1
+    assert check['expected']['energy'] == PERIODS // 20 + 1
     assert report['stamp_gaps'] == {name: 0 for name in topics.TOPICS}
     assert report['cache_drops'] == {name: 0 for name in topics.TOPICS}
     with open_bag(bag) as reader:
@@ -303,88 +342,136 @@ def test_sigkill_leaves_readable_chunks_and_repair_completes_the_file(tmp_path) 
     assert stamps == [k * 500_000 for k in range(len(stamps))]     # a gap-free prefix
 
 
-@pytest.mark.ros
-def test_a_starved_recorder_loses_nothing_reliable_and_counts_clock_gaps(tmp_path) -> None:
-    """Two CPU hogs at normal priority, pinned for 0.4 s to the one CPU the recorder is pinned
-    to (``cpu_affinity``), starve the SCHED_IDLE recorder in the middle of a 3 s run.  (Hogs on
-    every CPU were not enough: with the recorder's 16384-deep shared-memory port a few slices
-    of CPU let it keep up, longest pause 0.03-0.04 s in two runs, one of them a clean-clone
-    CI run.)  The reliable topics are complete (the writers' CONTROL_QOS histories, 0.5 s
-    deep, repair what it missed; with depth 100 ~200 samples per topic were lost); what the
-    best-effort clock lost is counted exactly: received + stamp gaps = every period, and the
-    report's drops are the gaps."""
-    bag = tmp_path / 'starved'
-    cpu = min(os.sched_getaffinity(0))
-    hog = (f'import os, time\nos.sched_setaffinity(0, {{{cpu}}})\n'
-           'end = time.monotonic() + 0.4\nwhile time.monotonic() < end:\n    pass\n')
-
-    def starve(plant_log: Path, plant: subprocess.Popen, _recorder) -> None:
-        assert wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
-        time.sleep(0.3)
-        hogs = [subprocess.Popen([sys.executable, '-c', hog]) for _ in range(2)]
-        for proc in hogs:
-            proc.wait(timeout=60)
-
-    report = _recorded_run(tmp_path, bag, 3.0, during=starve, run_timeout=120.0,
-                           stop_timeout=60.0, recorder_params={'cpu_affinity': str(cpu)})
-    counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
-    periods = 6001
-    gaps = report['stamp_gaps']
-    pause = report['longest_pause_s']
-    assert pause > 0.15, f'the hogs did not starve the recorder (longest pause {pause:.3f} s)'
-    for name in ('boundary_state', 'command', 'clock'):
-        assert counts[name] + gaps[name] == periods, (name, counts[name], gaps[name])
-    assert report['drops'] == sum(gaps.values())
-    for name in ('boundary_state', 'command', 'disturbance', 'controller_state'):
-        assert counts[name] == periods, name
-    for name in ('deflection_profile', 'rotation_profile', 'energy', 'link_marker'):
-        assert counts[name] == periods // 20 + 1, name
+def _stamps(bag: Path, name: str) -> list[int]:
     with open_bag(bag) as reader:
-        stamps = [m.log_time_ns for m in reader.messages(topics=[f'{NS}/command'])]
-    assert len(stamps) == counts['command'] and stamps == sorted(set(stamps))
-    assert stamps[0] == 0 and stamps[-1] == 3_000_000_000       # the gaps are inside the run
+        return [m.log_time_ns for m in reader.messages(topics=[f'{NS}/{name}'])]
 
 
-def _stopped_recorder_run(tmp: Path, environment: dict | None = None) -> tuple[dict, float]:
-    """A 3 s lock-step run whose recorder is stopped (SIGSTOP) for 0.4 s from 0.3 s after t = 0:
-    (the recorder's report, the longest pause between two received commands in s)."""
-    tmp.mkdir(parents=True, exist_ok=True)
-    bag = tmp / 'stopped'
-
-    def stop(plant_log: Path, plant: subprocess.Popen, recorder: subprocess.Popen) -> None:
-        assert wait_for_text(plant_log, 'starting the run', 60.0, plant), plant_log.read_text()
-        time.sleep(0.3)
-        recorder.send_signal(signal.SIGSTOP)
-        time.sleep(0.4)
-        recorder.send_signal(signal.SIGCONT)
-
-    report = _recorded_run(tmp, bag, 3.0, during=stop, run_timeout=120.0, stop_timeout=60.0,
-                           environment=environment)
-    return report, report['longest_pause_s']
+def _stall_recorder(periods: int):
+    """A ``during`` hook: once the recorder holds the first 100 periods, stop it (proven
+    stopped), let the loop run ``periods`` periods on (read off its clock), resume it."""
+    def stall(twin: Twin) -> None:
+        assert twin.probe.wait_for_stamp(100 * TC_NS, 60.0)
+        stop_proven(twin.recorder)
+        stopped_at = twin.probe.latest
+        assert twin.probe.wait_for_stamp(stopped_at + periods * TC_NS, 60.0), \
+            twin.plant_log.read_text()
+        resume(twin.recorder)
+    return stall
 
 
 @pytest.mark.ros
 def test_a_stopped_recorder_loses_no_clock_with_the_twins_fast_dds_sizing(tmp_path) -> None:
-    """timo_msgs_py.fastdds: with the twin's shared-memory segment and port queue, a recorder
-    stopped for 0.4 s (about 900 periods, 4,500 messages) finds all of them waiting, the
-    best-effort /clock included: no drop.  Negative control, Fast DDS's built-in sizing
-    (FASTDDS_BUILTIN_TRANSPORTS=DEFAULT, which the twin leaves to the user): the same stop
-    loses clock messages (its 512-descriptor port queue, 512 KiB segment)."""
-    report, pause = _stopped_recorder_run(tmp_path / 'twin')
-    assert pause > 0.3, f'the recorder was not stopped (longest pause {pause:.3f} s)'
+    """timo_msgs_py.fastdds: with the twin's shared-memory segment, port queue and health
+    check, a recorder stopped (SIGSTOP, proven in /proc) while the loop runs 300 periods on
+    (about 1,700 messages: read off the loop's clock, not the wall's, so a slow machine makes
+    the stall longer, never shorter) finds all of them waiting, the best-effort /clock
+    included: no drop, every period once, the bag complete against the plant's span.
+    Negative control, Fast DDS's built-in sizing (FASTDDS_BUILTIN_TRANSPORTS=DEFAULT, which
+    the twin leaves to the user): the same stall overflows its 512-descriptor port queue
+    (after ~90 periods) and loses clock messages, counted.  (The reliable topics are repaired
+    from the writers' histories, 1000 deep, in both.)"""
+    report = _recorded_run(tmp_path / 'twin', tmp_path / 'twin' / 'stopped', 1.0,
+                           during=_stall_recorder(300), run_timeout=120.0, stop_timeout=60.0)
     assert report['drops'] == 0, report
-    with open_bag(tmp_path / 'twin' / 'stopped') as reader:   # every period once (a slow
-        for name in ('boundary_state', 'command', 'disturbance', 'controller_state',  # start
-                     'clock'):                                 # may add re-sends)
-            stamps = {m.log_time_ns for m in reader.messages(topics=[f'{NS}/{name}'])}
-            assert len(stamps) == 6001, (name, len(stamps))
+    assert report['complete'] is True, report['completeness']
+    for name in ('boundary_state', 'command', 'disturbance', 'controller_state', 'clock'):
+        assert _stamps(tmp_path / 'twin' / 'stopped', name) == [
+            k * TC_NS for k in range(2001)], name
 
     # (this test process names the twin's profile for its children: not for these)
-    report, pause = _stopped_recorder_run(tmp_path / 'builtin',
-                                          {'FASTDDS_BUILTIN_TRANSPORTS': 'DEFAULT',
-                                           'FASTRTPS_DEFAULT_PROFILES_FILE': None})
-    assert pause > 0.3, f'the recorder was not stopped (longest pause {pause:.3f} s)'
+    report = _recorded_run(tmp_path / 'builtin', tmp_path / 'builtin' / 'stopped', 1.0,
+                           during=_stall_recorder(300), run_timeout=120.0, stop_timeout=60.0,
+                           environment={'FASTDDS_BUILTIN_TRANSPORTS': 'DEFAULT',
+                                        'FASTRTPS_DEFAULT_PROFILES_FILE': None})
     assert report['stamp_gaps']['clock'] > 100, report
+    assert report['completeness']['missing']['clock'] == report['stamp_gaps']['clock']
+    assert report['complete'] is False
+    for name in ('boundary_state', 'command', 'disturbance', 'controller_state'):
+        assert report['completeness']['missing'][name] == 0, name
+
+
+@pytest.mark.ros
+def test_a_recorder_that_falls_behind_for_good_says_what_it_lost(tmp_path) -> None:
+    """The recorder is stopped (SIGSTOP, proven) after the first 100 periods of a 3 s run and
+    stays stopped until plant and controller are gone: 5,900 periods, about 35,000 messages,
+    more than its shared-memory port queue (16384) and the writers' histories hold.  When
+    it runs again it writes what reached it, and its report does not call the bag whole:
+    either the plant's final status reached it and the missing counts add up with what it
+    holds to every period of the run, or the span is stale and it says so, with the most
+    that may be missing from the run's planned length.  `timo report`'s input check calls it
+    incomplete with those numbers."""
+    from timo_analysis.analysis import load_bag
+
+    bag = tmp_path / 'behind'
+
+    def fall_behind(twin: Twin) -> None:
+        assert twin.probe.wait_for_stamp(100 * TC_NS, 60.0)
+        stop_proven(twin.recorder)
+        assert wait_for_text(twin.plant_log, 'run finished', 120.0, twin.plant), \
+            twin.plant_log.read_text()
+        for proc in (twin.controller, twin.plant):
+            stop_process(proc, timeout=30.0)      # they wait for its acks at most 2 s
+        resume(twin.recorder)
+
+    report = _recorded_run(tmp_path, bag, 3.0, during=fall_behind, stop_timeout=60.0)
+    periods = 6001
+    check = report['completeness']
+    counts = {topic.rsplit('/', 1)[1]: count for topic, count in report['counts'].items()}
+    assert report['complete'] is not True, check
+    assert counts['boundary_state'] < periods
+    if check['span'] == 'finished':
+        assert report['complete'] is False
+        for name in ('boundary_state', 'command', 'clock', 'disturbance'):
+            assert counts[name] + check['missing'][name] == periods, name
+    else:
+        assert check['span'] == 'stale'
+        assert 'stopped reaching the recorder' in check['reason']
+        for name in ('boundary_state', 'command', 'clock', 'disturbance'):
+            assert counts[name] + check['missing_at_most'][name] == periods, name
+    stamps = _stamps(bag, 'boundary_state')
+    assert stamps == sorted(set(stamps))                         # each stamp once
+    verdict = load_bag(bag).input_check()
+    assert not verdict.complete
+    assert any(w.startswith('the recorder: ') for w in verdict.warnings), verdict.warnings
+
+
+@pytest.mark.ros
+def test_a_lock_step_bag_holds_each_stamp_once_when_the_controller_is_slow(tmp_path) -> None:
+    """The controller is stopped (SIGSTOP, proven) mid-run until the plant has re-sent the
+    pending measurement twice (its own count, in its status), then resumed: it answers the
+    measurement and each re-send (its cached command), so both topics carry repeated stamps
+    on the wire.  The bag holds every period once, equal to the in-process loop bit for bit;
+    the recorder counts the repeats, and its counts, the MCAP summary and metadata.yaml all
+    say periods + 1."""
+    bag = tmp_path / 'slow'
+
+    def slow_controller(twin: Twin) -> None:
+        assert twin.probe.wait_for_stamp(100 * TC_NS, 60.0)
+        stop_proven(twin.controller)
+        assert twin.probe.spin_until(lambda: int(twin.probe.plant.get('resends', 0)) >= 2,
+                                     60.0), twin.probe.plant
+        resume(twin.controller)
+
+    duration, periods = 2.0, 4000       # the stop comes long before the end of the run
+    report = _recorded_run(tmp_path, bag, duration, during=slow_controller)
+    assert report['resends']['boundary_state'] >= 2, report['resends']
+    assert report['resends']['command'] >= 2, report['resends']
+    assert report['complete'] is True and report['drops'] == 0, report
+    reference_measurement, _ = _reference(duration)
+    with open_bag(bag) as reader:
+        summary = {topic.rsplit('/', 1)[1]: info.count
+                   for topic, info in reader.summary().topics.items()}
+        measurements = [convert.measurement_from_cdr(m.data)[0]
+                        for m in reader.messages(topics=[f'{NS}/boundary_state'])]
+    assert np.array_equal(np.array(measurements), reference_measurement)
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    in_metadata = {t['topic_metadata']['name'].rsplit('/', 1)[1]: t['message_count']
+                   for t in info['topics_with_message_count']}
+    for name in ('boundary_state', 'command', 'controller_state', 'disturbance', 'clock'):
+        assert _stamps(bag, name) == [k * TC_NS for k in range(periods + 1)], name
+        assert summary[name] == in_metadata[name] == periods + 1, name
+        assert report['counts'][f'{NS}/{name}'] == periods + 1, name
 
 
 def _thread_policies(pid: int) -> set[int]:
@@ -399,14 +486,15 @@ def _thread_policies(pid: int) -> set[int]:
 
 @pytest.mark.ros
 @pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='SCHED_IDLE is Linux only')
-def test_cpu_priority_idle_by_default_normal_on_request_bad_value_named(tmp_path) -> None:
-    """Every thread of a running recorder (DDS's included) is SCHED_IDLE by default and
-    SCHED_OTHER with cpu_priority:=normal; a value out of the choices is refused by name."""
+def test_cpu_priority_normal_by_default_idle_on_request_bad_value_named(tmp_path) -> None:
+    """Every thread of a running recorder (DDS's included) is SCHED_OTHER by default and
+    SCHED_IDLE with cpu_priority:=idle; a value out of the choices is refused by name."""
     env = graph_env(next_domain_id())
     seen = {}
     for value in ('idle', 'normal'):
         log = tmp_path / f'{value}.log'
-        recorder = _start_recorder(tmp_path / value, env, log, cpu_priority=value)
+        params = {'cpu_priority': value} if value == 'idle' else {}
+        recorder = _start_recorder(tmp_path / value, env, log, **params)
         try:
             seen[value] = _thread_policies(recorder.pid)
             assert len(os.listdir(f'/proc/{recorder.pid}/task')) > 3      # rmw/DDS threads

@@ -46,7 +46,9 @@ What is trusted
 anything else raises :class:`~timo_recorder.bag_reader.BagError`, pointing at
 ``timo bag repair``.  A whole bag may still be incomplete: :meth:`Run.input_check` says so
 (:class:`InputCheck`), from the recorder's own counts in ``metadata.yaml``'s ``custom_data``
-(``timo_recorder.stamp_gaps``, ``timo_recorder.messages_lost_events``), from what
+(``timo_recorder.stamp_gaps``, ``timo_recorder.messages_lost_events``), from the recorder's
+check of the bag against the span the plant announced (``timo_recorder.completeness``: what
+it missed after its last sample included, or that the span is unknown), from what
 ``timo bag repair`` dropped (``timo_recorder.repair``), and from the bag itself: each
 JointState topic and ``clock`` against the samples its stamps span (the control period from
 ``boundary_state``, the profile period from each profile topic), over the span of
@@ -68,6 +70,7 @@ from numpy.typing import NDArray
 from timo_msgs_py import layout
 from timo_msgs_py import topics as twin_topics
 from timo_recorder.bag_reader import BagError, open_bag
+from timo_recorder.completeness import COMPLETENESS_KEY
 
 #: Notes on the arrays of :meth:`Run.arrays` that differ from an in-process run's.
 BAG_ARRAY_NOTES: dict[str, str] = {
@@ -635,6 +638,15 @@ def input_check(run: Run) -> InputCheck:
                 source.append(f'{reported[name]} counted by the recorder')
             of = f' of {expected[name]}' if name in expected else ''
             warnings.append(f'{name}: {count}{of} samples missing ({", ".join(source)})')
+    span = _custom_json(custom, COMPLETENESS_KEY)
+    if isinstance(span, dict):
+        for name, count in (span.get('missing') or {}).items():
+            if isinstance(count, int) and count > missing.get(name, 0):
+                missing[name] = count
+                if name in (span.get('expected') or {}):
+                    expected[name] = int(span['expected'][name])
+        if span.get('complete') is not True and span.get('reason'):
+            warnings.append(f"the recorder: {span['reason']}")
     lost = custom.get(LOST_EVENTS_KEY, '0')
     if lost.isdigit() and int(lost) > 0:
         warnings.append(f'the recorder reported {lost} lost-message events')

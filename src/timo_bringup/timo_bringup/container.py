@@ -145,9 +145,10 @@ def run(roles: Sequence[str], args: list[str] | None = None, until=None,
 
 
 def shutdown(nodes: list) -> int:
-    """Destroy the loop's nodes first (nothing more is published), then let each recorder take
-    what DDS still holds (on an executor of its own) and close its bag; returns the first
-    non-zero exit code of a node."""
+    """Let the readers of the loop's nodes in other processes acknowledge the end of the run
+    (:func:`timo_msgs_py.runtime.flush_publishers`), destroy the loop's nodes (nothing more is
+    published), then let each recorder take what DDS still holds (on an executor of its own)
+    and close its bag; returns the first non-zero exit code of a node."""
     from timo_msgs_py import runtime
 
     code = 0
@@ -155,9 +156,12 @@ def shutdown(nodes: list) -> int:
         code = code or int(getattr(node, 'exit_code', 0) or 0)
     recorders = [node for node in nodes if hasattr(node, 'finish')]
     bridges = [node for node in nodes if hasattr(node, 'timo_close')]
-    for node in nodes:
-        if node not in recorders and node not in bridges:
-            node.destroy_node()
+    loop = [node for node in nodes if node not in recorders and node not in bridges]
+    if loop and loop[0].context.ok():
+        runtime.stopping(loop)               # the plant's final status
+        runtime.flush_publishers(loop)       # readers in other processes get the run's end
+    for node in loop:
+        node.destroy_node()
     for node in bridges:
         node.timo_close()
     for node in recorders:

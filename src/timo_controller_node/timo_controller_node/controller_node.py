@@ -33,8 +33,10 @@ Parameters (section ``timo_controller: ros__parameters:`` of ``paper_scenario.ya
 
 Start (``start_subscribers``, read only, default 1)
     The first measurement is answered only once ``command`` has that many matched
-    subscribers, so that a recorder or monitor started with the loop hears every command; a
-    lock-step plant re-sends the unanswered measurement.
+    subscribers, so that a recorder or monitor started with the loop hears every command.
+    Until then the latest measurement is held, and answered as soon as they are matched
+    (checked on every measurement and every 20 ms): the plant does not have to re-send it,
+    so a recorder started first sees each stamp once.
 
 Open loop (``open_loop``, read only, default false)
     Every measurement is answered with u = γ1 = γ2 = 0 and the estimates stay at their initial
@@ -192,7 +194,7 @@ class ControllerNode(Node):
             'start_subscribers', 1, ParameterDescriptor(
                 description='matched command subscribers (the plant, plus recorders or '
                 'monitors) to wait for before answering the first measurement; until then '
-                'measurements are left unanswered (a lock-step plant re-sends them)',
+                'the latest measurement is held and answered once they are matched',
                 read_only=True,
                 integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)])).value
         self._start_listeners = self.declare_parameter(
@@ -201,6 +203,8 @@ class ControllerNode(Node):
                 'before answering the first measurement', read_only=True,
                 integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)])).value
         self._ready = False
+        #: The latest measurement that came before the start condition held (its CDR bytes).
+        self._held: bytes | None = None
         self._open_loop = self.declare_parameter(
             'open_loop', False, ParameterDescriptor(
                 description='answer every measurement with u = γ1 = γ2 = 0 and leave the '
@@ -289,11 +293,12 @@ class ControllerNode(Node):
             self.get_logger().warning(f'refused measurement: {exc}', throttle_duration_sec=5.0)
             return
         if not self._ready:
-            if (self._command_pub.get_subscription_count() < self._start_subscribers
-                    or self._state_pub.get_subscription_count() < self._start_listeners):
+            if not self._start_condition():
                 self._deferred += 1
+                self._held = data
                 return
             self._ready = True
+            self._held = None
         last = self._last_stamp_ns
         if last is not None:
             if stamp_ns == last:
@@ -329,6 +334,17 @@ class ControllerNode(Node):
         self._last_stamp_ns = stamp_ns
         self._answered += 1
 
+    def _start_condition(self) -> bool:
+        """``start_subscribers`` readers of ``command`` and ``start_listeners`` of
+        ``controller_state`` are matched."""
+        return (self._command_pub.get_subscription_count() >= self._start_subscribers
+                and self._state_pub.get_subscription_count() >= self._start_listeners)
+
+    def _answer_held(self) -> None:
+        """Answer the measurement held before the start condition, once it holds."""
+        if self._held is not None and self._start_condition():
+            self._on_measurement(self._held)
+
     def _reset_estimates(self, last_ns: int) -> None:
         self._state = initial_state(self._gains)
         self._resets += 1
@@ -341,6 +357,7 @@ class ControllerNode(Node):
         messages (module docstring), ends this node (status 5)."""
         if self._stopped:
             return
+        self._answer_held()
         for topic in (topics.BOUNDARY_STATE, topics.COMMAND):
             name = self.resolve_topic_name(topic)
             if self.count_publishers(name) > 1:

@@ -39,8 +39,10 @@ Diagnostics: a ``timo_live`` status on ``diagnostics`` every ``diagnostics_perio
 the same counts in the log at the end (``live_bridge`` also prints them as one JSON line
 ``LIVE_REPORT {...}``).
 
-CPU priority (parameter ``cpu_priority``, default ``idle`` when run alone, as the recorder):
-the bridge process only uses CPU time the plant and the controller leave over.
+CPU priority (parameter ``cpu_priority``, default ``idle`` when run alone): the bridge
+process only uses CPU time the plant and the controller leave over.  (The recorder's default
+is ``normal``: a bag must keep up under load; a view that skips frames under load is still
+the newest state, thinned.)
 """
 from __future__ import annotations
 

@@ -12,6 +12,18 @@ tests/test_recorder.py shows the same on the twin, with a negative control):
 * the reader's port queue (512 descriptors) holds what every writer sent it: about 0.05 s of
   the recorder's input (five messages per period).
 
+* and, on a loaded machine, a third, in wall time: Fast DDS's shared-memory watchdog wakes
+  once a second and declares a port dead when one of its listeners has not moved for
+  ``healthy_check_timeout_ms`` (default 1000); the port's queued messages are then released
+  and pushes to it fail until the reader regenerates it (``SharedMemGlobal.hpp``,
+  ``Watchdog::run``).  Seen here: a recorder stopped while the loop ran 500 periods lost every
+  clock of them, because on a busy machine (load 6) those 500 periods took 3.7 s; stopped for
+  0.3 s it lost none.  A slow loop makes a long stall out of a few periods, so the twin raises
+  it to :data:`SHM_HEALTHY_CHECK_TIMEOUT_MS`: the queue, not the watchdog, bounds what a
+  stalled reader can miss.  (The price: a killed reader's queue holds its buffers of the
+  writer's segment that much longer; its 16384 descriptors of the twin's few-hundred-byte
+  messages are about 5 MB of the 8 MiB segment.)
+
 A reliable topic gets what overflowed repaired later from the writer's history, a best-effort
 one (``/clock``) loses it for good: the SCHED_IDLE recorder lost 406 clock messages in one of
 six lock-step runs of bench/recorder.py with these defaults.  :func:`configure` gives every
@@ -55,6 +67,9 @@ from pathlib import Path
 SHM_SEGMENT_BYTES = 8 * 1024 * 1024
 #: Descriptors in each twin participant's shared-memory port queue (Fast DDS default: 512).
 SHM_PORT_QUEUE_CAPACITY = 16384
+#: Time (ms) a port's listener may stand still before Fast DDS declares the port dead
+#: (default 1000; see the module docstring).
+SHM_HEALTHY_CHECK_TIMEOUT_MS = 10_000
 #: Environment variables that mean the user configured Fast DDS: then it is left alone.
 USER_SETTINGS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE',
                  'FASTDDS_BUILTIN_TRANSPORTS')
@@ -71,13 +86,18 @@ _PORT = re.compile(r'^fastrtps_port\d{1,5}$')
 
 
 def profiles_xml(segment_bytes: int = SHM_SEGMENT_BYTES,
-                 port_queue_capacity: int = SHM_PORT_QUEUE_CAPACITY) -> str:
+                 port_queue_capacity: int = SHM_PORT_QUEUE_CAPACITY,
+                 healthy_check_timeout_ms: int = SHM_HEALTHY_CHECK_TIMEOUT_MS) -> str:
     """The Fast DDS XML: a default participant profile with a shared-memory transport of
-    ``segment_bytes`` and ``port_queue_capacity`` and a default UDPv4 transport."""
+    ``segment_bytes``, ``port_queue_capacity`` and ``healthy_check_timeout_ms``, and a default
+    UDPv4 transport."""
     if segment_bytes < 65536:
         raise ValueError(f'segment_bytes = {segment_bytes} must be at least 65536')
     if port_queue_capacity < 1:
         raise ValueError(f'port_queue_capacity = {port_queue_capacity} must be at least 1')
+    if healthy_check_timeout_ms < 1:
+        raise ValueError(f'healthy_check_timeout_ms = {healthy_check_timeout_ms} must be at '
+                         'least 1')
     return f'''<?xml version="1.0" encoding="UTF-8"?>
 <!-- Written by timo_msgs_py.fastdds: the twin's shared-memory sizing (see its docstring). -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -87,6 +107,7 @@ def profiles_xml(segment_bytes: int = SHM_SEGMENT_BYTES,
       <type>SHM</type>
       <segment_size>{segment_bytes}</segment_size>
       <port_queue_capacity>{port_queue_capacity}</port_queue_capacity>
+      <healthy_check_timeout_ms>{healthy_check_timeout_ms}</healthy_check_timeout_ms>
     </transport_descriptor>
     <transport_descriptor>
       <transport_id>timo_udpv4</transport_id>
@@ -241,4 +262,5 @@ def configure(environ: MutableMapping[str, str] | None = None) -> str:
         return f'Fast DDS profile left to the user ({reason})' + _zombie_note()
     environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(profiles_file())
     return (f'Fast DDS shared memory: segment {SHM_SEGMENT_BYTES // 1024 // 1024} MiB, '
-            f'port queue {SHM_PORT_QUEUE_CAPACITY}' + _zombie_note())
+            f'port queue {SHM_PORT_QUEUE_CAPACITY}, health check '
+            f'{SHM_HEALTHY_CHECK_TIMEOUT_MS / 1000:g} s' + _zombie_note())

@@ -314,6 +314,43 @@ def spin(nodes: Node | Iterable[Node], kind: str | None = None,
             executor.shutdown()
 
 
+#: Longest wait at shutdown for the readers of a node's reliable publishers to acknowledge
+#: what was published (:func:`flush_publishers`), s.
+FLUSH_TIMEOUT_S = 2.0
+
+
+def stopping(nodes: Iterable[Node]) -> None:
+    """Call each node's ``on_stop()`` (if it has one) before the nodes are flushed and
+    destroyed: the plant publishes its final status there."""
+    for node in nodes:
+        on_stop = getattr(node, 'on_stop', None)
+        if on_stop is not None:
+            on_stop()
+
+
+def flush_publishers(nodes: Iterable[Node], timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+    """Wait until every reliable reader of the nodes' publishers has acknowledged all that
+    was published, at most ``timeout_s`` in all (a second signal cuts it short): a reader that
+    fell behind (a recorder starved of CPU) then gets the end of the run, the plant's final
+    status included, before the writers and their histories are gone.  Readers that keep up
+    have acknowledged already, so this costs nothing then.  Best-effort publishers (``clock``)
+    return at once.  True if everything was acknowledged."""
+    from rclpy.duration import Duration
+
+    deadline = time.monotonic() + timeout_s
+    for node in nodes:
+        for publisher in list(node.publishers):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or signals_received >= 2:
+                return False
+            try:
+                if not publisher.wait_for_all_acked(Duration(nanoseconds=int(remaining * 1e9))):
+                    return False
+            except Exception:  # noqa: BLE001 - a publisher already destroyed, a context gone
+                continue
+    return True
+
+
 def run_nodes(build: Callable[[], list[Node]], args: list[str] | None = None,
               name: str = 'timo') -> int:
     """The ``main`` of a twin executable: :func:`init`, ``build()`` the nodes, :func:`spin`
@@ -338,6 +375,9 @@ def run_nodes(build: Callable[[], list[Node]], args: list[str] | None = None,
         rclpy.logging.get_logger(name).error(f'invalid parameters: {error}')
         code = 2
     finally:
+        if nodes and rclpy.ok():
+            stopping(nodes)
+            flush_publishers(nodes)
         for node in reversed(nodes):
             code = code or int(getattr(node, 'exit_code', 0) or 0)
             node.destroy_node()

@@ -141,6 +141,33 @@ HANDED_OFF: tuple[str, ...] = (BOUNDARY_STATE, COMMAND, DISTURBANCE, CONTROLLER_
 IRREGULAR: tuple[str, ...] = (EVENTS,)
 
 
+#: How often the periodic twin topics carry a sample, in simulation time: ``'control'`` every
+#: control period (t = 0, Tc, 2 Tc, ...), ``'profile'`` every ``profile_decimation`` periods.
+#: ``events`` (irregular) and ``diagnostics`` (wall clock) have none.
+CADENCE: dict[str, str] = {
+    BOUNDARY_STATE: 'control', COMMAND: 'control', DISTURBANCE: 'control',
+    CONTROLLER_STATE: 'control', CLOCK: 'control', BOUNDARY_STATE_TRUE: 'control',
+    APPLIED_COMMAND: 'control',
+    DEFLECTION_PROFILE: 'profile', ROTATION_PROFILE: 'profile', ENERGY: 'profile',
+    LINK_MARKER: 'profile',
+}
+
+#: The run's span, announced by the plant in every ``diagnostics`` status (values of these
+#: keys): which run since start-up (each ``reset`` begins the next), the control period (ns),
+#: the profile decimation, and per plant topic the samples it published in this run
+#: (:func:`published_key`), so that a reader knows what it should hold, including the samples
+#: after the last one it got.  The plant publishes a status when a run starts, when it ends,
+#: before a reset and once a second.
+RUN_INDEX_KEY = 'run_index'
+CONTROL_PERIOD_KEY = 'control_period_ns'
+PROFILE_DECIMATION_KEY = 'profile_decimation'
+
+
+def published_key(topic: str) -> str:
+    """The diagnostics key of the plant's count of ``topic`` samples in the current run."""
+    return f'published_{topic}'
+
+
 def in_process_topics(roles: tuple[str, ...] | list[str]) -> tuple[str, ...]:
     """The twin topics (relative names) that an in-process reader gets completely through the
     hand-off when the nodes of ``roles`` run in its process: every publisher of the topic is

@@ -267,18 +267,31 @@ class GapCounter:
 
     The period is the smallest positive step between consecutive stamps; a step of k periods
     means k - 1 missing samples.  Repeated stamps (re-sends) are not gaps, and a step back (a
-    reset of the plant to t = 0) starts the count again from there.
+    reset of the plant to t = 0) starts the count again from there.  :attr:`segments` holds
+    ``[first, last, unique stamps]`` of each stretch between two steps back (a run of the
+    plant: what :mod:`timo_recorder.completeness` checks against the plant's span).
     """
+
+    #: Segments kept: the oldest are merged away beyond this (a plant reset in a loop).
+    MAX_SEGMENTS = 1000
 
     def __init__(self) -> None:
         self._last: int | None = None
         self._steps: dict[int, int] = {}
+        self.segments: list[list[int]] = []
 
     def add(self, stamp: int) -> None:
         last = self._last
         if last is not None and stamp > last:
             step = stamp - last
             self._steps[step] = self._steps.get(step, 0) + 1
+            segment = self.segments[-1]
+            segment[1] = stamp
+            segment[2] += 1
+        elif last is None or stamp < last:
+            self.segments.append([stamp, stamp, 1])
+            if len(self.segments) > self.MAX_SEGMENTS:
+                del self.segments[0]
         self._last = stamp
 
     def missing(self) -> int:

@@ -1,4 +1,5 @@
-"""The recorder's CPU priority: a background process that never takes a core from the loop.
+"""The recorder's CPU priority: ``normal`` (the default) or ``idle``, a background process that
+never takes a core from the loop.
 
 On two cores, a recorder at normal priority slows the lock-step loop by 1.3-1.5x although
 the machine is not saturated (bench/recorder.py): the scheduler places the recorder's
@@ -6,7 +7,9 @@ threads where the plant's or the controller's thread is about to run, and the lo
 period is a chain of hand-offs, waits.  Under ``SCHED_IDLE`` (Linux) the recorder runs only
 on a CPU that nothing else wants, and a waking loop thread preempts it at once.  Nothing is
 lost while the loop leaves CPU time over (it uses about one of two cores here): the readers
-are reliable with deep histories, and drops would be counted and reported.
+are reliable with deep histories, and drops would be counted and reported.  But under CPU
+contention (two hogs on two cores) an idle recorder gets no CPU at all: 368 of 38,001
+periods recorded.  Hence ``normal`` by default (it kept up there), ``idle`` on request.
 """
 from __future__ import annotations
 

@@ -40,10 +40,32 @@ metadata.yaml's ``custom_data`` (``timo_recorder.report``, JSON).  A second sign
 once (the file is still finished).  SIGKILL leaves the chunks already written (closed every
 ``chunk_size`` bytes or ``chunk_interval`` s): ``timo bag repair BAG``.
 
-CPU priority (parameter ``cpu_priority``, default ``idle``; alone only): the recorder puts
-all its threads under ``SCHED_IDLE`` (:mod:`timo_recorder.cpu_priority`), so it only uses CPU
-time the plant and the controller leave over.  In the container it shares the process's
-priority (a SCHED_IDLE thread holding the GIL would stall the loop).
+CPU priority (parameter ``cpu_priority``, default ``normal``; alone only): ``idle`` puts all
+its threads under ``SCHED_IDLE`` (:mod:`timo_recorder.cpu_priority`), so that it only uses
+CPU time the plant and the controller leave over: cheaper for the loop on a quiet machine,
+but under CPU contention (two hogs on two cores) such a recorder got no CPU at all, and the
+bag held 368 of 38,001 periods.  At ``normal`` it kept up in both layouts under the same
+hogs (the loop slows with the machine, and so does what the recorder must take).  In the
+container it shares the process's priority (a SCHED_IDLE thread holding the GIL would stall
+the loop).
+
+Each stamp once: a lock-step plant re-sends a measurement that is not answered within its
+``resend_interval`` (and the controller answers a re-send with its cached command), and a
+DDS publication goes to every matched reader, so a re-send also reaches a recorder that has
+the stamp already.  Only the reader can tell a re-send from a sample, so the recorder keeps
+the first message of a stamp on each topic and counts the repeats (``resends`` per topic in
+the report): a lock-step bag holds every period once, whatever the transport did.
+
+Is the bag the run?  The plant announces its run's span in every status (``diagnostics``:
+per periodic topic the samples published in this run, :mod:`timo_recorder.completeness`);
+the recorder listens to the plant's statuses whatever it records, checks its bag against
+the latest at the end (``complete`` and ``completeness`` in the report, the key
+``timo_recorder.completeness`` of custom_data) and logs an error with the numbers when
+samples are missing, those after its last sample included (what a recorder that fell behind
+never heard of).  The nodes, at shutdown, wait (at most
+:data:`timo_msgs_py.runtime.FLUSH_TIMEOUT_S`) until their reliable readers acknowledged the
+end of the run, so a recorder that lags gets the tail and the final status before the
+writers are gone.
 
 Losses, counted per topic: messages the full cache refused (``cache_drops``), plus samples
 missing from the stamp sequence of every periodic topic (``stamp_gaps``: every topic but
@@ -66,6 +88,7 @@ from rclpy.node import Node
 
 from timo_recorder import cpu_priority
 from timo_recorder.bag_writer import BagWriter, GapCounter
+from timo_recorder.completeness import COMPLETENESS_KEY, RunSpans, Segment
 
 NODE_NAME = 'timo_recorder'
 READER_DEPTH = 100_000
@@ -144,7 +167,7 @@ class RecorderNode(Node):
         self.drain_timeout = float(self.declare_parameter('drain_timeout', 5.0).value)
         depth = int(self.declare_parameter('depth', READER_DEPTH).value)
         self.cpu_priority = cpu_priority.check(
-            str(self.declare_parameter('cpu_priority', 'idle').value))
+            str(self.declare_parameter('cpu_priority', 'normal').value))
         self.cpu_affinity = runtime.declare_cpu_affinity(self)
         selected = topic_selection(self.declare_parameter('topics', '', ParameterDescriptor(
             description="the twin topics to record, relative names ('boundary_state command' "
@@ -173,6 +196,10 @@ class RecorderNode(Node):
         self._tapped: list[int | None] = []     # intra.published() at subscription, or None
         self._gaps: list[GapCounter | None] = []
         self._wall_stamped: list[bool] = []
+        #: Per channel: the stamp of the last message written (None before the first), and
+        #: how many messages repeated it (re-sends: written once).
+        self._last_stamp: list[int | None] = []
+        self.resends: list[int] = []
         self._sim_now = 0                     # the latest simulation stamp written
         self._last_arrival = time.monotonic()
         self._first_arrival = False
@@ -191,11 +218,11 @@ class RecorderNode(Node):
             resolved = self.resolve_topic_name(relative)
             cache = TopicCache(cache_depth)
             wall = relative in WALL_STAMPED_TOPICS
+            gap = None if wall or relative in topics.IRREGULAR else GapCounter()
             if relative in tapped:
                 self._tapped.append(intra.published(resolved, self.context))
                 self._intra.append(intra.subscribe(resolved, cache.items.append, self.context))
                 type_hash = ''
-                gap = None              # the hand-off misses nothing: losses are cache drops
             else:
                 self._tapped.append(None)
                 qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
@@ -207,7 +234,6 @@ class RecorderNode(Node):
                     _message_class(type_name), relative, self._arrival(cache), qos, raw=True,
                     event_callbacks=callbacks if watch_lost else None))
                 type_hash = _type_hash(self, resolved)
-                gap = None if wall or relative in topics.IRREGULAR else GapCounter()
             # The channel records the type hash as rosbag2 does (topic_type_hash) where this
             # node has a subscription that knows it.
             self.bag.add_topic(resolved, type_name, topic_qos, type_hash=type_hash)
@@ -215,6 +241,14 @@ class RecorderNode(Node):
             self._caches.append(cache)
             self._wall_stamped.append(wall)
             self._gaps.append(gap)
+            self._last_stamp.append(None)
+            self.resends.append(0)
+        # The plant's statuses announce the run's span (timo_recorder.completeness): heard
+        # whatever topics are recorded, so the bag can say what it misses after its last sample.
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.spans = RunSpans()
+        self._status_subscription = self.create_subscription(
+            DiagnosticArray, topics.DIAGNOSTICS, self._on_status, topics.DIAGNOSTICS_QOS)
         self.error: str | None = None
         self._channels = self._encoders()
         self._timer = self.create_timer(self.writer_period, self._write_cached)
@@ -246,6 +280,12 @@ class RecorderNode(Node):
     def last_message(self) -> float:
         """Monotonic time of the last message received over DDS."""
         return self._last_arrival
+
+    def _on_status(self, message) -> None:
+        from timo_msgs_py import topics
+        for status in message.status:
+            if status.name == topics.PLANT_NODE:
+                self.spans.observe({kv.key: kv.value for kv in status.values})
 
     def _on_lost(self, topic: str, info) -> None:
         lost = int(getattr(info, 'total_count_change', 1) or 1)
@@ -289,9 +329,11 @@ class RecorderNode(Node):
                 count = len(items) if not budget else min(len(items), budget)
                 pop = items.popleft
                 first = last = self._sim_now
+                written = count
                 if stamped:
                     add = gap.add if gap is not None else None
                     first = None
+                    previous = self._last_stamp[k]
                     for _ in range(count):
                         data = pop()
                         try:                       # little-endian CDR (encapsulation 00 01)
@@ -300,18 +342,26 @@ class RecorderNode(Node):
                             sec, nanosec = -1, 0
                         if sec >= 0:
                             last = sec * 1_000_000_000 + nanosec
+                            if last == previous:   # a re-send of the stamp just written
+                                written -= 1
+                                continue
+                            previous = last
                         log(data, last, None)
                         if first is None:
                             first = last
                         if add is not None:
                             add(last)
+                    self._last_stamp[k] = previous
+                    self.resends[k] += count - written
                     if last > self._sim_now:
                         self._sim_now = last
+                    if first is None:
+                        first = last
                 else:
                     for _ in range(count):
                         log(pop(), last, None)
                 cache.written += count
-                bag.account(k, count, min(first, last), last)
+                bag.account(k, written, min(first, last), last)
             bag.tick()
         except (OSError, RuntimeError) as error:
             self._fail(error)
@@ -360,22 +410,30 @@ class RecorderNode(Node):
         from timo_msgs_py import intra
         # keyed by relative name (the twin's topic names), as the counts are by full name
         relative = [topic.rsplit('/', 1)[-1] for topic in self._topics]
-        gaps = {name: (0 if gap is None else gap.missing())
-                for name, gap in zip(relative, self._gaps, strict=True)}
+        # a topic taken through the hand-off misses nothing but what its cache drops (its
+        # stamps' gaps are those drops, counted once, as cache drops)
+        gaps = {name: (0 if gap is None or base is not None else gap.missing())
+                for name, gap, base in zip(relative, self._gaps, self._tapped, strict=True)}
         cache_drops = {}
         for name, topic, cache, base in zip(relative, self._topics, self._caches, self._tapped,
                                             strict=True):
             given = cache.given if base is None else intra.published(topic, self.context) - base
             cache_drops[name] = cache.dropped(given)
         counts = self.bag.counts()
+        resends = dict(zip(relative, self.resends, strict=True))
+        completeness = self.spans.check({
+            name: [Segment(*segment) for segment in gap.segments]
+            for name, gap in zip(relative, self._gaps, strict=True) if gap is not None})
         report = {'output': str(self.bag.directory), 'file': str(self.bag.path),
                   'message_count': self.bag.message_count, 'counts': counts,
                   'lost_events': self.lost_events, 'lost_by_topic': dict(self.lost_by_topic),
-                  'stamp_gaps': gaps, 'cache_drops': cache_drops,
+                  'stamp_gaps': gaps, 'cache_drops': cache_drops, 'resends': resends,
                   'drops': self.lost_events + sum(gaps.values()) + sum(cache_drops.values()),
                   'in_process_topics': len(self._intra), 'error': self.error,
-                  'longest_pause_s': round(self.longest_pause_s, 6)}
+                  'longest_pause_s': round(self.longest_pause_s, 6),
+                  'complete': completeness['complete'], 'completeness': completeness}
         self.bag.custom_data.update({
+            COMPLETENESS_KEY: json.dumps(completeness, sort_keys=True),
             'timo_recorder.messages_lost_events': str(self.lost_events),
             'timo_recorder.stamp_gaps': json.dumps(gaps, sort_keys=True),
             'timo_recorder.cache_drops': json.dumps(cache_drops, sort_keys=True),
@@ -417,6 +475,11 @@ class RecorderNode(Node):
             f"drops: {report['drops']}"
             + (' (' + ', '.join(f'{t} {n}' for t, n in losses.items() if n)
                + ')' if report['drops'] else ''))
+        if completeness['complete'] is False:
+            log.error(f"{completeness['reason']}: the recorder fell behind the run and lost "
+                      'them (the report in metadata.yaml has the numbers)')
+        elif completeness['complete'] is None:
+            log.warning(completeness['reason'])
         if self.error:
             log.error(report['error'])
         return report

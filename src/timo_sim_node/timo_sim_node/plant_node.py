@@ -26,8 +26,10 @@ Modes (parameter ``mode``, read-only):
   a controller is matched on both topics, publishes the measurement of t_0 and integrates the
   next control period only when the command stamped with that instant arrives; commands with
   another stamp are counted as late and ignored.  If no answer comes within
-  ``resend_interval`` the measurement is sent again (a controller answers a re-send with its
-  cached command, so re-sends never change the numbers); after ``controller_timeout`` of
+  ``resend_interval`` the measurement is sent again, once per ``resend_interval`` of silence
+  (a controller answers a re-send with its cached command, so re-sends never change the
+  numbers; a reader that already has the stamp gets it twice, which the recorder and the live
+  bridge keep once, counted); after ``controller_timeout`` of
   silence the node reports the controller as silent (log error, diagnostics ERROR) and keeps
   waiting, so that a restarted controller resumes the loop; after ``give_up_timeout`` (if > 0)
   it exits with status 3 and a clear message.
@@ -286,17 +288,20 @@ class PlantNode(Node):
         self.exit_code = 0
         self.diverged: str | None = None
         self._period_index = 0
+        self._run_index = 0               # runs since start-up: each reset begins the next
         self._progress_every = self._progress_interval()
         self._pending_stamp = -1          # stamp (ns) of the measurement awaiting its answer
         self._started = False
         self._finished = False
         self._paused = False
+        self._stopped = False             # on_stop: the node is going away
         self._counts = dict(answered=0, refused_commands=0, late_commands=0, stale_commands=0,
                             duplicate_commands=0, stray_commands=0, resends=0,
                             fallback_periods=0, controller_silences=0)
         self._conflict_mark: int | None = None
         #: stamp → answers still expected to re-sends of it (lock-step)
         self._resent: dict[int, int] = {}
+        self._resent_at = 0.0              # monotonic time of the latest re-send
         self._last_command_wall = time.monotonic()
         self._silent_reported = False
         self._fallback_warned = False
@@ -525,8 +530,29 @@ class PlantNode(Node):
         self._last_command_wall = time.monotonic()
         self.get_logger().info('controller matched: starting the run')
         self._publish_sample()
+        self._publish_diagnostics()            # the run's span, from its first sample
         if self.settings.mode == 'realtime' and not self._finished:
             self._schedule.start(time.monotonic(), self._interval())
+
+    def published_counts(self) -> dict[str, int]:
+        """Samples of this run on each periodic plant topic (:data:`topics.CADENCE`), derived
+        from the period index: the measurement of every instant from t = 0 to the latest
+        (not one that diverged), the profiles of every ``profile_decimation``-th of them, an
+        applied input per integrated period (actuators), an exact measurement per measurement
+        (sensor model).  What a recorder checks its bag against (:func:`topics.published_key`
+        in ``diagnostics``)."""
+        done = self._period_index
+        samples = 0 if not self._started else done + (0 if self.diverged else 1)
+        profiles = 0 if not samples else (samples - 1) // self.run.profile_decimation + 1
+        counts = {topics.BOUNDARY_STATE: samples, topics.DISTURBANCE: samples,
+                  topics.CLOCK: samples}
+        counts.update(dict.fromkeys((topics.DEFLECTION_PROFILE, topics.ROTATION_PROFILE,
+                                     topics.ENERGY, topics.LINK_MARKER), profiles))
+        if self._sensor is not None:
+            counts[topics.BOUNDARY_STATE_TRUE] = samples
+        if self._actuators is not None:
+            counts[topics.APPLIED_COMMAND] = done
+        return counts
 
     def _interval(self) -> float:
         return self.run.control_period / self.settings.real_time_factor
@@ -629,8 +655,12 @@ class PlantNode(Node):
         silent = now - self._last_command_wall
         if self.settings.mode == 'realtime':
             return
-        if silent > self.settings.resend_interval and self._controller_present():
-            # re-send (same stamp): the controller answers a re-send with its cached command
+        interval = self.settings.resend_interval
+        if (silent > interval and now - self._resent_at > interval
+                and self._controller_present()):
+            # re-send (same stamp), once per interval of silence: the controller answers a
+            # re-send with its cached command
+            self._resent_at = now
             self._counts['resends'] += 1
             self._resent[self._pending_stamp] = self._resent.get(self._pending_stamp, 0) + 1
             if len(self._resent) > 64:                     # only the recent ones matter
@@ -709,6 +739,9 @@ class PlantNode(Node):
         except Exception as error:  # noqa: BLE001 - validated on set; kept for safety
             response.success, response.message = False, str(error)
             return response
+        if self._started:
+            self._publish_diagnostics()        # the span of the run that ends here
+            self._run_index += 1
         self.params, self.run, self.settings, self.realism = params, run, settings, options
         self.plant = plant
         self._new_realism()
@@ -722,6 +755,7 @@ class PlantNode(Node):
         self._schedule.stop()
         if self._started:
             self._publish_sample()
+            self._publish_diagnostics()        # the span of the new run
             if self.settings.mode == 'realtime' and not self._paused:
                 self._schedule.start(time.monotonic(), self._interval())
         response.success = True
@@ -751,6 +785,13 @@ class PlantNode(Node):
         self.get_logger().info(response.message)
         return response
 
+    def on_stop(self) -> None:
+        """The node is being stopped (:func:`timo_msgs_py.runtime.stopping`): a final status
+        with ``stopped`` true, so that a recorder knows the span of a run that had not finished
+        is final."""
+        self._stopped = True
+        self._publish_diagnostics()
+
     def diagnostics_values(self) -> dict[str, Any]:
         now = time.monotonic()
         mark_time, mark_steps = self._rate_mark
@@ -769,10 +810,16 @@ class PlantNode(Node):
             'started': self._started,
             'finished': self._finished,
             'paused': self._paused,
+            'stopped': self._stopped,
             'diverged': self.diverged or '',
             'controller_silent_s': f'{now - self._last_command_wall:.2f}',
         }
         values.update(self._counts)
+        values[topics.RUN_INDEX_KEY] = self._run_index
+        values[topics.CONTROL_PERIOD_KEY] = round(self.run.control_period * 1e9)
+        values[topics.PROFILE_DECIMATION_KEY] = self.run.profile_decimation
+        for topic, count in self.published_counts().items():
+            values[topics.published_key(topic)] = count
         actuators = self._actuators
         if actuators is not None:
             values['saturated_periods'] = actuators.saturated_periods

@@ -24,8 +24,9 @@ def add_record_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--chunk-interval', type=float, metavar='S',
                         help='close a chunk after this many wall seconds (default 1)')
     parser.add_argument('--cpu-priority', choices=('idle', 'normal'),
-                        help='idle (default): SCHED_IDLE, the recorder only takes CPU time the '
-                        'twin leaves over; normal: the default scheduling')
+                        help='normal (default): the default scheduling; idle: SCHED_IDLE, the '
+                        'recorder only takes CPU time the twin leaves over (cheaper on a quiet '
+                        'machine, starved under load: the bag then says it is incomplete)')
     parser.add_argument('--topics', nargs='+', metavar='NAME',
                         help='record only these twin topics (relative names, e.g. '
                         'boundary_state command; default: all, as ros2 bag record -a)')
