@@ -24,11 +24,13 @@ Robustness: a chunk is closed when it holds ``chunk_size`` bytes or has been ope
 
 Time stamps: ``log_time`` is the message's own stamp where it has one (a first field
 ``std_msgs/Header`` or ``builtin_interfaces/Time``: simulation time in the twin), decoded
-cheaply from the CDR bytes by :func:`cdr_stamp_ns`; ``publish_time`` equals ``log_time``
-(foxglove-sdk's writer).
+cheaply from the CDR bytes by :func:`cdr_stamp_ns` (a batch at once: :func:`cdr_stamps`);
+``publish_time`` equals ``log_time``.
 
-The file is written by foxglove-sdk's MCAP writer (:class:`BagWriter`);
-:func:`timo_recorder.repair.repair` uses the ``mcap`` package's reader and writer.
+The file is framed by :mod:`timo_recorder.mcap_chunks` (:class:`BagWriter`: the twin's
+fixed-layout messages appended as the bytes they are, a batch a call, in the layout of the
+``mcap`` package's writer); :func:`timo_recorder.repair.repair` uses the ``mcap`` package's
+reader and writer.
 """
 from __future__ import annotations
 
@@ -37,11 +39,12 @@ import os
 import re
 import struct
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 from mcap import __version__ as MCAP_VERSION
 
@@ -54,8 +57,10 @@ __all__ = [
 ROSBAG2_METADATA_VERSION = 9
 ROS_DISTRO = 'jazzy'
 SEPARATOR = '=' * 80
-WRITER_VERSION = '0.1.0'
-LIBRARY = f'timo_recorder {WRITER_VERSION} (rosbag2 jazzy layout; mcap python {MCAP_VERSION})'
+WRITER_VERSION = '0.2.0'
+#: The header's library string (the framing is the mcap package's layout, see mcap_chunks).
+LIBRARY = (f'timo_recorder {WRITER_VERSION} (rosbag2 jazzy layout; mcap python {MCAP_VERSION} '
+           'layout)')
 
 #: rmw's "infinite" duration (RMW_DURATION_INFINITE) as {sec, nsec}.
 INFINITE_NS = 0x7FFF_FFFF_FFFF_FFFF
@@ -184,6 +189,45 @@ def cdr_stamp_ns(data: bytes) -> int | None:
     return sec * 1_000_000_000 + nanosec
 
 
+_STAMP_FIELDS = np.dtype([('sec', '<i4'), ('nanosec', '<u4')])
+
+
+def fixed_rows(messages: Sequence[bytes]) -> np.ndarray | None:
+    """The messages as the rows of one ``(n, size)`` uint8 array (one copy, by ``b''.join``)
+    if they all have one size of at least a stamp's 12 bytes; else None."""
+    count = len(messages)
+    if not count:
+        return None
+    size = len(messages[0])
+    if size < 12 or (count > 1 and len(set(map(len, messages))) != 1):
+        return None
+    return np.frombuffer(b''.join(messages), dtype=np.uint8).reshape(count, size)
+
+
+def cdr_stamps(rows: np.ndarray) -> np.ndarray | None:
+    """:func:`cdr_stamp_ns` of every row of :func:`fixed_rows` at once (int64 ns), or None
+    unless every row is little-endian CDR with a stamp (``sec`` >= 0)."""
+    if not np.all(rows[:, 1] & 1):
+        return None
+    fields = np.ndarray((rows.shape[0],), dtype=_STAMP_FIELDS, buffer=rows.data, offset=4,
+                        strides=(rows.shape[1],))
+    sec = fields['sec'].astype(np.int64)
+    if sec.size and sec.min() < 0:
+        return None
+    return sec * 1_000_000_000 + fields['nanosec']
+
+
+def first_of_each_stamp(stamps: np.ndarray, previous: int | None) -> np.ndarray:
+    """A mask of the messages to keep: each one whose stamp differs from the one before it
+    (``previous``: the stamp before the first; None: none), i.e. the first message of each
+    run of one stamp (a re-send repeats the stamp it re-sends)."""
+    keep = np.empty(stamps.shape[0], dtype=bool)
+    if keep.size:
+        keep[0] = previous is None or int(stamps[0]) != previous
+        np.not_equal(stamps[1:], stamps[:-1], out=keep[1:])
+    return keep
+
+
 # --- QoS -----------------------------------------------------------------------------------------
 
 _POLICY_FIELDS = ('history', 'reliability', 'durability', 'liveliness')
@@ -294,6 +338,39 @@ class GapCounter:
                 del self.segments[0]
         self._last = stamp
 
+    def add_many(self, stamps: np.ndarray) -> None:
+        """:meth:`add` of each stamp in order, in a few numpy calls (a batch of the writer)."""
+        count = len(stamps)
+        if count <= 4:
+            for stamp in np.asarray(stamps).tolist():
+                self.add(stamp)
+            return
+        stamps = np.asarray(stamps, dtype=np.int64)
+        last = self._last
+        step = np.empty(count, dtype=np.int64)          # stamp - the stamp before it
+        step[1:] = stamps[1:] - stamps[:-1]
+        step[0] = -1 if last is None else int(stamps[0]) - last   # None: a segment begins
+        up = step > 0
+        if up.any():
+            values, counts = np.unique(step[up], return_counts=True)
+            steps = self._steps
+            for value, n in zip(values.tolist(), counts.tolist(), strict=True):
+                steps[value] = steps.get(value, 0) + n
+        rises = np.cumsum(up).tolist()                  # rises[i]: steps up in stamps[:i + 1]
+        starts = np.flatnonzero(step < 0).tolist()      # where a segment begins
+        ends = starts[1:] + [count] if starts else []
+        if not starts or starts[0] > 0:                 # the current segment goes on
+            end = starts[0] if starts else count
+            segment = self.segments[-1]
+            segment[1] = int(stamps[end - 1])
+            segment[2] += rises[end - 1]
+        for start, end in zip(starts, ends, strict=True):
+            self.segments.append([int(stamps[start]), int(stamps[end - 1]),
+                                  1 + rises[end - 1] - rises[start]])
+        if len(self.segments) > self.MAX_SEGMENTS:
+            del self.segments[:len(self.segments) - self.MAX_SEGMENTS]
+        self._last = int(stamps[-1])
+
     def missing(self) -> int:
         if not self._steps:
             return 0
@@ -311,8 +388,22 @@ class _Channel:
     qos_text: str
     type_hash: str
     stamped: bool
-    handle: Any = None
-    count: int = 0
+    definition: str = ''
+    count: int = 0                     # messages written (the last sequence number)
+    last_stamp: int | None = None      # the stamp of the last stamped message taken
+    mcap_id: int = 0                   # its MCAP channel id, once it has a message (0: none)
+
+
+@dataclass
+class StampedBatch:
+    """What :meth:`BagWriter.write_stamped` did with a batch of one channel."""
+
+    written: int                       # messages written
+    repeats: int                       # messages whose stamp repeated the one before (dropped)
+    #: the stamps written (int64 ns, in order; messages without a readable stamp left out)
+    stamps: np.ndarray
+    #: the stamp of the batch's last message with one (None: none had one)
+    last: int | None
 
 
 def bag_paths(bag: str | Path) -> tuple[Path, Path]:
@@ -352,17 +443,54 @@ def _make_reserve(path: Path) -> None:
 #: Bytes queued before :class:`BackgroundFile` wakes its I/O thread (else it looks every
 #: 0.1 s): each wake-up costs the encoding thread GIL hand-overs.
 IO_WAKE_BYTES = 1 << 20
+#: Where a background bag's chunks are sealed (CRC32, zstd, message indexes): in the I/O
+#: thread (True), whose C calls let go of the GIL, or in the writer's thread (False).
+SEAL_IN_IO_THREAD = True
+
+
+def _open(path: Path, overwrite: bool) -> int:
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+    return os.open(path, flags, 0o644)
+
+
+def _write_all(fd: int, data) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+class DirectFile:
+    """The bag's file written in the caller's thread (a bag written by a tool or a test)."""
+
+    pending_bytes = 0
+    error = None
+
+    def __init__(self, path: Path, overwrite: bool = False) -> None:
+        self._fd = _open(path, overwrite)
+
+    def write(self, data) -> None:
+        _write_all(self._fd, data)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
 
 
 class BackgroundFile:
-    """A file-like object for foxglove-sdk's writer whose bytes reach the disk in a thread of
-    its own: ``write`` only queues them, so a slow or stalled disk never blocks the caller.
+    """The bag's file whose bytes reach the disk in a thread of its own: :meth:`write` and
+    :meth:`submit` only queue, so a slow or stalled disk never blocks the caller.
+
+    What is queued: the file's bytes, or (with a :class:`~.mcap_chunks.Sealer`) closed chunks
+    and the file's end, which the I/O thread seals into bytes (CRC32, zstd, message indexes)
+    before it writes them: zlib and zstandard let go of the GIL while they work, so the chunk's
+    compression costs the other core, not the caller's thread.
 
     The queue is bounded by the caller: :attr:`pending_bytes` says how much is not on disk
     yet (the recorder stops encoding above its limit and lets its message caches fill, where
     losses are counted per topic).  A write error (a full disk) is kept in :attr:`error`;
-    what was written before stays in the file.  ``write`` runs in the encoding thread and
-    ``_drain`` in the I/O thread: each counts only its own bytes.
+    what was written before stays in the file.  ``write``/``submit`` run in the caller's thread
+    and ``_drain`` in the I/O thread: each counts only its own bytes.
 
     The I/O thread wakes once :data:`IO_WAKE_BYTES` are queued (or every 0.1 s) and writes
     all that is queued at once.  Woken on every write (a chunk, ~10 kB), it traded the GIL
@@ -370,15 +498,15 @@ class BackgroundFile:
     the recorder, 100-116 µs waking it per MiB, 68-78 µs without a recorder (2026-12-16).
     """
 
-    def __init__(self, path: Path, overwrite: bool = False) -> None:
+    def __init__(self, path: Path, overwrite: bool = False, sealer=None) -> None:
         import collections
         import threading
-        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
-        self._fd = os.open(path, flags, 0o644)
+        self._fd = _open(path, overwrite)
+        self._sealer = sealer
         self._queue: collections.deque = collections.deque()
-        self._queued = 0                 # bytes queued (encoding thread)
+        self._queued = 0                 # bytes queued (caller's thread)
+        self._done = 0                   # of them, written or dropped after an error (I/O)
         self._written = 0                # bytes on disk (I/O thread)
-        self._position = 0
         self.error: OSError | None = None
         self._wake = threading.Event()
         self._closing = False
@@ -387,52 +515,49 @@ class BackgroundFile:
 
     @property
     def pending_bytes(self) -> int:
-        """Bytes handed over and not yet written."""
-        return self._queued - self._written
+        """Bytes handed over and not yet written (a chunk counts its uncompressed bytes)."""
+        return self._queued - self._done
 
     def write(self, data) -> int:
-        size = len(data)
-        self._queue.append(bytes(data))
+        """Queue the file's next bytes."""
+        return self.submit(bytes(data))
+
+    def submit(self, item) -> int:
+        """Queue bytes, or (with a sealer) a chunk job or the file's end."""
+        from timo_recorder.mcap_chunks import ChunkJob
+        size = len(item.data) if isinstance(item, ChunkJob) else (
+            len(item) if isinstance(item, (bytes, bytearray)) else 0)
+        self._queue.append((item, size))
         self._queued += size
-        self._position += size
-        if self._queued - self._written >= IO_WAKE_BYTES:
+        if self._queued - self._done >= IO_WAKE_BYTES:
             self._wake.set()
         return size
 
-    def seek(self, offset: int, whence: int = 0) -> int:
-        # foxglove-sdk with disable_seeking asks only where it is, or to stay there
-        if (whence == os.SEEK_CUR and offset == 0) or (
-                whence == os.SEEK_SET and offset == self._position):
-            return self._position
-        raise OSError(f'BackgroundFile cannot seek to {offset} ({whence})')
-
-    def tell(self) -> int:
-        return self._position
-
-    def flush(self) -> None:
-        pass
-
     def _drain(self) -> None:
+        emit = self._sealer.emit if self._sealer is not None else None
         while True:
             self._wake.wait(0.1)
             self._wake.clear()
             while self._queue:
-                parts = [self._queue.popleft() for _ in range(len(self._queue))]
-                data = parts[0] if len(parts) == 1 else b''.join(parts)
+                items = [self._queue.popleft() for _ in range(len(self._queue))]
+                size = sum(s for _, s in items)
                 if self.error is None:
                     try:
-                        self._write_all(data)
+                        parts = [emit(item) if emit is not None else item for item, _ in items]
+                        data = parts[0] if len(parts) == 1 else b''.join(parts)
+                        try:
+                            self._write_all(data)
+                        finally:
+                            self._written += len(data)
                     except OSError as error:
                         self.error = error
-                self._written += len(data)
+                self._done += size
             if self._closing and not self._queue:
                 return
 
     def _write_all(self, data: bytes) -> None:
         """Put ``data`` on the disk (the I/O thread; ``os.write`` lets go of the GIL)."""
-        view = memoryview(data)
-        while view:
-            view = view[os.write(self._fd, view):]
+        _write_all(self._fd, data)
 
     def close(self) -> None:
         """Write what is queued, fsync, close; raise the write error if there was one."""
@@ -461,75 +586,90 @@ class BagWriter:
         with BagWriter('bags/run1') as bag:
             ch = bag.add_topic('/boundary_state', 'sensor_msgs/msg/JointState', qos)
             bag.write(ch, cdr_bytes)                  # log_time: the message's stamp
+            bag.write_stamped(ch, [cdr_bytes, ...])   # a batch: the recorder's way
         print(bag.counts())
 
-    The MCAP file is written by foxglove-sdk's writer (Rust: about 1 µs a message from Python
-    against 4 µs for the ``mcap`` package's pure-Python writer, measured here), which sets
-    every message's ``publish_time`` to its ``log_time``; sequence numbers count per channel.
+    The MCAP file is framed by :mod:`timo_recorder.mcap_chunks` (the layout of the ``mcap``
+    package's writer, byte for byte): :meth:`write_stamped` frames a batch of one topic's
+    fixed-layout messages in a few numpy calls, :meth:`write` one message with one
+    ``struct`` call.  ``publish_time`` = ``log_time``; sequence numbers count per channel
+    from 1.
 
-    :param chunk_size: uncompressed bytes after which a chunk is closed (and reaches the disk);
-        also bounds how long one write can take (a chunk is compressed when it closes).
+    :param chunk_size: uncompressed bytes after which a chunk is closed (after the message
+        that crosses it; the chunk then reaches the disk).
     :param chunk_interval: wall seconds after which an open chunk is closed (checked on write
         and by :meth:`tick`), so a killed recorder loses at most that much.
     :param compression: ``'zstd'`` or ``'none'``.
     :param custom_data: strings for ``metadata.yaml``'s ``custom_data``.
     :param background_io: the file's bytes go to the disk in a thread of its own
-        (:class:`BackgroundFile`, :attr:`pending_bytes`), so a slow disk never blocks
-        :meth:`write`; encoding (chunks, indexes, compression) stays in the caller's thread.
+        (:class:`BackgroundFile`, :attr:`pending_bytes`), so a slow disk never blocks a
+        write, and the chunks are sealed (compressed, checksummed, indexed) there as well
+        (:data:`SEAL_IN_IO_THREAD`); else all of it happens in the caller's thread.
     """
 
     def __init__(self, bag: str | Path, chunk_size: int = 1 << 18, chunk_interval: float = 1.0,
                  compression: str = 'zstd', custom_data: Mapping[str, str] | None = None,
                  msg_locator: Callable[[str, str], Path] | None = None,
-                 overwrite: bool = False, background_io: bool = False) -> None:
-        import foxglove
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+                 overwrite: bool = False, background_io: bool = False,
+                 seal_in_io_thread: bool | None = None) -> None:
+        from timo_recorder.mcap_chunks import OpenChunk, Sealer, header_bytes
 
         if compression not in ('zstd', 'none'):
             raise ValueError(f"compression = {compression!r} is not known: 'zstd' or 'none'")
+        if chunk_size < 1:
+            raise ValueError(f'chunk_size = {chunk_size} is out of range: must be >= 1 byte')
         self.directory, self.path = bag_paths(bag)
         if self.directory.exists() and not self.directory.is_dir():
             raise FileExistsError(f'{self.directory} exists and is not a bag directory')
         if self.directory.exists() and any(self.directory.iterdir()) and not overwrite:
             raise FileExistsError(f'bag directory {self.directory} exists and is not empty')
         self.directory.mkdir(parents=True, exist_ok=True)
-        self._context = foxglove.Context()
-        # compression_threads=0: zstd in the writing thread; with worker threads a chunk's
-        # close waited up to 2.7 ms here, in the thread itself at most ~0.1 ms for 256 KiB.
-        self._file = BackgroundFile(self.path, overwrite) if background_io else None
+        self._sealer = Sealer('zstd' if compression == 'zstd' else '')
+        if seal_in_io_thread is None:
+            seal_in_io_thread = SEAL_IN_IO_THREAD
+        self._seal_here = not (background_io and seal_in_io_thread)
         self._reserve = self.directory / RESERVE_NAME if background_io else None
         self.saved_counts: dict[str, int] | None = None
         if self._reserve is not None:
             _make_reserve(self._reserve)
-        self._writer = foxglove.open_mcap(
-            self._file if background_io else str(self.path), allow_overwrite=overwrite,
-            context=self._context,
-            writer_options=MCAPWriteOptions(
-                compression=MCAPCompression.Zstd if compression == 'zstd' else None,
-                profile='ros2', chunk_size=chunk_size, compression_threads=0,
-                disable_seeking=background_io))
+        self._background = background_io
+        self._file = (BackgroundFile(self.path, overwrite,
+                                     None if self._seal_here else self._sealer)
+                      if background_io else DirectFile(self.path, overwrite))
+        self._chunk = OpenChunk()
+        self._chunk_size = chunk_size
         self._chunk_interval = chunk_interval
         self._chunk_opened = time.monotonic()
-        self._schemas: dict[str, Any] = {}
+        self._schemas: dict[str, Any] = {}           # type name → its mcap Schema, once used
+        self._channel_records: list[Any] = []        # the mcap Channel records, in id order
         self._channels: list[_Channel] = []
+        self._written: dict[int, int] = {}           # mcap channel id → messages
         self._locator = msg_locator
         self.custom_data: dict[str, str] = dict(custom_data or {})
         self.start_ns: int | None = None
         self.end_ns: int | None = None
         self.message_count = 0
         self.closed = False
+        self._submit(header_bytes('ros2', LIBRARY))
+
+    def _submit(self, item) -> None:
+        if self._seal_here:
+            self._file.write(self._sealer.emit(item))
+        else:
+            self._file.submit(item)
 
     # -- set-up
     def add_topic(self, topic: str, type_name: str, qos: Any, type_hash: str = '',
                   definition: str | None = None) -> int:
-        """Register a topic (a channel, and its type's schema once); returns the channel id.
+        """Register a topic; returns the channel's index for :meth:`write`.  Its MCAP channel
+        (and its type's schema, once) go into the file with its first message, as
+        rosbag2_storage_mcap and foxglove-sdk write them: a topic without a message has none
+        (metadata.yaml lists it, with a count of 0).
 
         :param qos: one offered profile (rclpy QoSProfile or mapping, see :func:`qos_dict`), a
             list of them, or the ready ``offered_qos_profiles`` YAML text.
         :param definition: the full ros2msg text; default: built from the installed .msg files.
         """
-        from foxglove import Channel, Schema
-
         if isinstance(qos, str):
             qos_text = qos
             profiles = yaml.safe_load(qos) or []
@@ -539,16 +679,36 @@ class BagWriter:
             qos_text = qos_yaml(profiles)
         if definition is None:
             definition = message_definition(type_name, self._locator)
-        if type_name not in self._schemas:
-            self._schemas[type_name] = Schema(name=type_name, encoding='ros2msg',
-                                              data=definition.encode())
-        handle = Channel(topic, message_encoding='cdr', schema=self._schemas[type_name],
-                         context=self._context,
-                         metadata={'offered_qos_profiles': qos_text,
-                                   'topic_type_hash': type_hash})
         self._channels.append(_Channel(topic, type_name, profiles, qos_text, type_hash,
-                                       stamp_is_first_field(definition, type_name), handle))
+                                       stamp_is_first_field(definition, type_name), definition))
         return len(self._channels) - 1
+
+    def _define(self, channel: _Channel) -> int:
+        """Put the channel's record (and its schema's, the first time) into the open chunk;
+        returns its MCAP id (ids count 1, 2, ... in the order of the first messages)."""
+        from mcap.records import Channel, Schema
+
+        from timo_recorder.mcap_chunks import definition_bytes
+
+        schema = self._schemas.get(channel.type_name)
+        if schema is None:
+            schema = self._schemas[channel.type_name] = Schema(
+                id=len(self._schemas) + 1, name=channel.type_name, encoding='ros2msg',
+                data=channel.definition.encode())
+            self._add_definition(definition_bytes(schema))
+        record = Channel(id=len(self._channel_records) + 1, topic=channel.topic,
+                         message_encoding='cdr', schema_id=schema.id,
+                         metadata={'offered_qos_profiles': channel.qos_text,
+                                   'topic_type_hash': channel.type_hash})
+        self._channel_records.append(record)
+        self._add_definition(definition_bytes(record))
+        channel.mcap_id = record.id
+        return record.id
+
+    def _add_definition(self, record: bytes) -> None:
+        self._chunk.add_definition(record)
+        if self._chunk.size > self._chunk_size:
+            self._close_chunk()           # only a chunk with messages closes (it is kept)
 
     def stamped(self, channel_id: int) -> bool:
         """True if the channel's messages carry a stamp at the start (log_time = the stamp)."""
@@ -561,45 +721,129 @@ class BagWriter:
         :param log_time: ns; default: the message's stamp if the type has one first, else the
             wall clock now.
         """
+        from timo_recorder.mcap_chunks import message_record
+
         channel = self._channels[channel_id]
         if log_time is None:
             log_time = cdr_stamp_ns(data) if channel.stamped else None
             if log_time is None:
                 log_time = time.time_ns()
-        channel.handle.log(data, log_time=log_time)
+        mcap_id = channel.mcap_id or self._define(channel)
         channel.count += 1
-        self.message_count += 1
-        if self.start_ns is None or log_time < self.start_ns:
-            self.start_ns = log_time
-        if self.end_ns is None or log_time > self.end_ns:
-            self.end_ns = log_time
+        self._chunk.add_message(mcap_id, log_time,
+                                message_record(mcap_id, channel.count, log_time, data))
+        self._account(mcap_id, 1, log_time, log_time)
+        if self._chunk.size > self._chunk_size:
+            self._close_chunk()
         return log_time
 
-    def raw_log(self, channel_id: int) -> Callable[[bytes, int, None], None]:
-        """The channel's bare log function ``f(data, log_time, None)`` for a writer loop that
-        accounts for what it wrote with :meth:`account` (about 0.5 µs a message less)."""
-        return self._channels[channel_id].handle.base.log
+    def write_batch(self, channel_id: int, messages: Sequence[bytes], log_time: int) -> None:
+        """Append messages that are all logged at ``log_time`` (ns)."""
+        for data in messages:
+            self.write(channel_id, data, log_time)
 
-    def account(self, channel_id: int, count: int, first_ns: int, last_ns: int) -> None:
-        """Count ``count`` messages written with :meth:`raw_log`, log times in
-        [``first_ns``, ``last_ns``]."""
-        if count:
-            self._channels[channel_id].count += count
-            self.message_count += count
-            if self.start_ns is None or first_ns < self.start_ns:
-                self.start_ns = first_ns
-            if self.end_ns is None or last_ns > self.end_ns:
-                self.end_ns = last_ns
+    def write_stamped(self, channel_id: int, messages: Sequence[bytes], log_time: int = 0,
+                      first_of_stamp: bool = True) -> StampedBatch:
+        """Append a batch of one stamped channel's messages (in the order taken), each logged
+        at its stamp; with ``first_of_stamp``, a message whose stamp is the one of the message
+        taken before it on this channel (a re-send) is counted in ``repeats`` and not written.
+
+        Messages of one size, little-endian, with stamps (the twin's fixed layouts): stamps
+        read, repeats found and Message records framed for the whole batch in a few numpy
+        calls (:func:`fixed_rows`, :func:`cdr_stamps`, :func:`first_of_each_stamp`,
+        :func:`timo_recorder.mcap_chunks.message_records`).  Any other batch goes message by
+        message, the same way; a message without a readable stamp is logged at the stamp of
+        the one before it in the batch (or ``log_time``) and is no repeat.
+        """
+        channel = self._channels[channel_id]
+        rows = fixed_rows(messages)
+        stamps = cdr_stamps(rows) if rows is not None else None
+        if stamps is None:
+            return self._write_each(channel_id, messages, log_time, first_of_stamp)
+        count = len(stamps)
+        if first_of_stamp:
+            keep = first_of_each_stamp(stamps, channel.last_stamp)
+            if not keep.all():
+                rows, kept = rows[keep], stamps[keep]
+            else:
+                kept = stamps
+        else:
+            kept = stamps
+        channel.last_stamp = last = int(stamps[-1])
+        if len(kept):
+            self._append_rows(channel_id, rows, kept)
+        return StampedBatch(len(kept), count - len(kept), kept, last)
+
+    def _write_each(self, channel_id: int, messages: Sequence[bytes], log_time: int,
+                    first_of_stamp: bool) -> StampedBatch:
+        channel = self._channels[channel_id]
+        kept: list[int] = []
+        repeats = unstamped = 0
+        last = None
+        for data in messages:
+            stamp = cdr_stamp_ns(data)
+            if stamp is None:
+                self.write(channel_id, data, last if last is not None else log_time)
+                unstamped += 1
+                continue
+            last = stamp
+            if first_of_stamp and stamp == channel.last_stamp:
+                repeats += 1
+                continue
+            channel.last_stamp = stamp
+            self.write(channel_id, data, stamp)
+            kept.append(stamp)
+        return StampedBatch(len(kept) + unstamped, repeats, np.array(kept, dtype=np.int64),
+                            last)
+
+    def _append_rows(self, channel_id: int, rows: np.ndarray, log_times: np.ndarray) -> None:
+        """Frame rows of one size as Message records and append them, closing the chunk after
+        the record that takes it past ``chunk_size`` (as :meth:`write` does)."""
+        from timo_recorder.mcap_chunks import MESSAGE_OVERHEAD, message_records
+
+        channel = self._channels[channel_id]
+        mcap_id = channel.mcap_id or self._define(channel)
+        count = len(log_times)
+        records = message_records(mcap_id, rows, log_times, channel.count + 1)
+        channel.count += count
+        self._account(mcap_id, count, int(log_times.min()), int(log_times.max()))
+        size = rows.shape[1] + MESSAGE_OVERHEAD
+        view = memoryview(records)
+        done = 0
+        while done < count:
+            chunk = self._chunk
+            # the first record after which the chunk holds more than chunk_size bytes
+            take = min(count - done, max(1, (self._chunk_size - chunk.size) // size + 1))
+            chunk.add_records(mcap_id, records if take == count else
+                              view[done * size:(done + take) * size],
+                              log_times[done:done + take])
+            done += take
+            if chunk.size > self._chunk_size:
+                self._close_chunk()
+
+    def _account(self, mcap_id: int, count: int, first_ns: int, last_ns: int) -> None:
+        self._written[mcap_id] = self._written.get(mcap_id, 0) + count
+        self.message_count += count
+        if self.start_ns is None or first_ns < self.start_ns:
+            self.start_ns = first_ns
+        if self.end_ns is None or last_ns > self.end_ns:
+            self.end_ns = last_ns
+
+    def _close_chunk(self) -> None:
+        job = self._chunk.take()
+        if job is not None:
+            self._submit(job)
+        self._chunk_opened = time.monotonic()
 
     @property
     def pending_bytes(self) -> int:
         """Bytes written and not on the disk yet (background I/O; else 0)."""
-        return self._file.pending_bytes if self._file is not None else 0
+        return self._file.pending_bytes
 
     @property
     def io_error(self) -> OSError | None:
         """The background I/O's write error (a full disk), if any."""
-        return self._file.error if self._file is not None else None
+        return self._file.error
 
     def tick(self) -> None:
         """Close the open chunk if it has been open for ``chunk_interval`` (call it often)."""
@@ -607,9 +851,8 @@ class BagWriter:
             self.flush()
 
     def flush(self) -> None:
-        """Close the open chunk now (it reaches the disk; the file stays open)."""
-        self._writer.flush()
-        self._chunk_opened = time.monotonic()
+        """Close the open chunk now (it goes to the disk; the file stays open)."""
+        self._close_chunk()
 
     # -- the end
     def counts(self) -> dict[str, int]:
@@ -621,17 +864,22 @@ class BagWriter:
 
         :return: the metadata document (the parsed content of metadata.yaml).
         """
+        from timo_recorder.mcap_chunks import FinishJob
+
         if self.closed:
             return self.metadata
         self.closed = True
-        self._writer.write_metadata('rosbag2', {'ROS_DISTRO': ROS_DISTRO})
-        self._writer.close()
-        if self._file is not None:
-            try:
-                self._file.close()            # raises the write error, if one happened
-            except OSError as error:
+        self._close_chunk()
+        self._submit(FinishJob(
+            schemas=list(self._schemas.values()), channels=self._channel_records,
+            channel_counts=dict(self._written), start=self.start_ns or 0,
+            end=self.end_ns or 0, metadata=[('rosbag2', {'ROS_DISTRO': ROS_DISTRO})]))
+        try:
+            self._file.close()                # raises the write error, if one happened
+        except OSError as error:
+            if self._background:
                 self._finish_after(error)
-                raise
+            raise
         self._release_reserve()
         self.metadata = write_metadata(self.directory, self.path, [
             (c.topic, c.type_name, c.qos_profiles, c.type_hash, c.count)

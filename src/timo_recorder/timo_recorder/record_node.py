@@ -15,18 +15,23 @@ Python is busy), or, in the one-process twin, through the intra-process hand-off
 (``in_process_roles``): the same bytes, without a DDS delivery (which costs the publishing
 loop about 8 µs a message, a third of the composed loop's rate for five messages a period).
 
-Cache, encoding and the disk.  Every message goes into a bounded cache (``cache_depth``
-messages per topic, the counterpart of ``ros2 bag record --max-cache-size``).  A timer of the
-node (``writer_period``) encodes the caches into MCAP chunks (foxglove-sdk's writer, ~1 µs a
-message, in the executor's thread: no second Python thread trades the GIL with the loop), and
-the file's bytes go to the disk in a thread of its own (:class:`~.bag_writer.BackgroundFile`),
-so a slow disk never stalls the callbacks or, in the container, the loop: while more than
-``max_pending_bytes`` wait for the disk, encoding pauses and the caches fill.  A full cache
-drops its oldest messages, counted per topic, as rosbag2 counts what its full cache lost.
+Cache, framing and the disk.  Every message goes into a bounded cache (``cache_depth``
+messages per topic, the counterpart of ``ros2 bag record --max-cache-size``; in the container
+the hand-off's sink is the cache deque's own ``append``, no Python frame).  A timer of the
+node (``writer_period``) takes each topic's cached batch and appends it to the bag as the bytes
+the nodes made (:meth:`~.bag_writer.BagWriter.write_stamped`: for the fixed-layout topics the
+stamps, the re-sends and the MCAP Message records of the whole batch in a few numpy calls, no
+Python object or second encoding per message), in the executor's thread: no second Python
+thread trades the GIL with the loop for the per-message work.  Closed chunks are sealed (CRC32,
+zstd, message indexes) and written in the bag's I/O thread
+(:class:`~.bag_writer.BackgroundFile`), whose C calls let go of the GIL, so a slow disk never
+stalls the callbacks or, in the container, the loop: while more than ``max_pending_bytes``
+wait for the disk, the writer pauses and the caches fill.  A full cache drops its oldest
+messages, counted per topic, as rosbag2 counts what its full cache lost.
 
 Time stamps: ``log_time`` = the message's simulation-time stamp (``header.stamp``, or
 ``clock`` for rosgraph_msgs/Clock), so a bag's start is t = 0 of the run and its duration the
-simulated time; ``publish_time`` = ``log_time`` (foxglove-sdk's writer).  ``diagnostics`` is
+simulated time; ``publish_time`` = ``log_time``.  ``diagnostics`` is
 the exception: each node stamps it with its own clock (the controller's is wall time), so it
 is logged at the latest simulation stamp received before it.
 
@@ -98,13 +103,13 @@ CACHE_DEPTH = 100_000
 #: Topics stamped by the publishing node's clock rather than the simulation's: no gap count.
 WALL_STAMPED_TOPICS = ('diagnostics',)
 #: How often the recorder writes its caches into the bag, s (parameter ``writer_period``): a
-#: timer of the node, so encoding runs in the executor's thread between callbacks (a writer
+#: timer of the node, so the framing runs in the executor's thread between callbacks (a writer
 #: thread of its own traded the GIL with the composed loop's thread: +60 µs a period where
-#: the encoding itself costs ~6 µs).
+#: the encoding itself cost ~6 µs).
 WRITER_PERIOD_S = 0.02
 #: Messages written per timer call (parameter ``writer_slice``; 0: all that are cached).
 WRITER_SLICE = 0
-#: Bytes of encoded chunks not yet on the disk above which encoding pauses (the caches then
+#: Bytes of closed chunks not yet on the disk above which the writer pauses (the caches then
 #: fill, and what they drop is counted): a stalled disk costs memory up to this, no time.
 MAX_PENDING_BYTES = 64 * 1024 * 1024
 
@@ -196,9 +201,8 @@ class RecorderNode(Node):
         self._tapped: list[int | None] = []     # intra.published() at subscription, or None
         self._gaps: list[GapCounter | None] = []
         self._wall_stamped: list[bool] = []
-        #: Per channel: the stamp of the last message written (None before the first), and
-        #: how many messages repeated it (re-sends: written once).
-        self._last_stamp: list[int | None] = []
+        #: Per channel: how many messages repeated the stamp of the one before (re-sends:
+        #: written once).
         self.resends: list[int] = []
         self._sim_now = 0                     # the latest simulation stamp written
         self._last_arrival = time.monotonic()
@@ -241,7 +245,6 @@ class RecorderNode(Node):
             self._caches.append(cache)
             self._wall_stamped.append(wall)
             self._gaps.append(gap)
-            self._last_stamp.append(None)
             self.resends.append(0)
         # The plant's statuses announce the run's span (timo_recorder.completeness): heard
         # whatever topics are recorded, so the bag can say what it misses after its last sample.
@@ -297,18 +300,19 @@ class RecorderNode(Node):
     def _encoders(self) -> list:
         """Per channel: what :meth:`_write_cached` needs, bound once."""
         bag = self.bag
-        return [(k, cache.items, cache, bag.raw_log(k),
-                 bag.stamped(k) and not self._wall_stamped[k], self._gaps[k])
+        return [(k, cache.items, cache, bag.stamped(k) and not self._wall_stamped[k],
+                 self._gaps[k])
                 for k, cache in enumerate(self._caches)]
 
     def _write_cached(self, everything: bool = False) -> None:
-        """Write the cached messages into the bag (at most ``writer_slice`` a call unless
-        ``everything``), in the executor's thread; the file's bytes go to the disk in the bag's
-        I/O thread.  While more than ``max_pending_bytes`` wait for the disk, nothing is
-        written (the caches fill and count what they drop); a write error (a full disk) ends
-        the recording, what was written kept."""
-        import struct
-
+        """Write the cached messages into the bag (at most ``writer_slice`` a topic and call
+        unless ``everything``), in the executor's thread, a topic's batch at a time: the bag
+        frames the batch's bytes as they are (:meth:`~.bag_writer.BagWriter.write_stamped`:
+        stamps read, re-sends dropped and counted, records framed, all in numpy), the stamp
+        segments take the batch's stamps at once, and the chunks are sealed and go to the disk
+        in the bag's I/O thread.  While more than ``max_pending_bytes`` wait for the disk,
+        nothing is written (the caches fill and count what they drop); a write error (a full
+        disk) ends the recording, what was written kept."""
         bag = self.bag
         if self.error is not None:
             for cache in self._caches:
@@ -319,49 +323,27 @@ class RecorderNode(Node):
             return
         if not everything and bag.pending_bytes > self.max_pending:
             return
-        stamp_le = struct.Struct('<iI').unpack_from
-        stamp_be = struct.Struct('>iI').unpack_from
         budget = self.writer_slice if not everything else 0
         try:
-            for k, items, cache, log, stamped, gap in self._channels:
+            for k, items, cache, stamped, gap in self._channels:
                 if not items:
                     continue
-                count = len(items) if not budget else min(len(items), budget)
-                pop = items.popleft
-                first = last = self._sim_now
-                written = count
+                if budget and len(items) > budget:
+                    pop = items.popleft
+                    batch = [pop() for _ in range(budget)]
+                else:                # the sinks append in this thread: nothing comes between
+                    batch = list(items)
+                    items.clear()
                 if stamped:
-                    add = gap.add if gap is not None else None
-                    first = None
-                    previous = self._last_stamp[k]
-                    for _ in range(count):
-                        data = pop()
-                        try:                       # little-endian CDR (encapsulation 00 01)
-                            sec, nanosec = (stamp_le if data[1] & 1 else stamp_be)(data, 4)
-                        except (struct.error, IndexError):
-                            sec, nanosec = -1, 0
-                        if sec >= 0:
-                            last = sec * 1_000_000_000 + nanosec
-                            if last == previous:   # a re-send of the stamp just written
-                                written -= 1
-                                continue
-                            previous = last
-                        log(data, last, None)
-                        if first is None:
-                            first = last
-                        if add is not None:
-                            add(last)
-                    self._last_stamp[k] = previous
-                    self.resends[k] += count - written
-                    if last > self._sim_now:
-                        self._sim_now = last
-                    if first is None:
-                        first = last
+                    done = bag.write_stamped(k, batch, self._sim_now)
+                    self.resends[k] += done.repeats
+                    if gap is not None and done.stamps.size:
+                        gap.add_many(done.stamps)
+                    if done.last is not None and done.last > self._sim_now:
+                        self._sim_now = done.last
                 else:
-                    for _ in range(count):
-                        log(pop(), last, None)
-                cache.written += count
-                bag.account(k, written, min(first, last), last)
+                    bag.write_batch(k, batch, self._sim_now)
+                cache.written += len(batch)
             bag.tick()
         except (OSError, RuntimeError) as error:
             self._fail(error)
