@@ -29,14 +29,17 @@ from timo_recorder.bag_writer import (
     BagWriter,
     GapCounter,
     cdr_stamp_ns,
-    cdr_stamps,
-    first_of_each_stamp,
-    fixed_rows,
     message_definition,
     qos_dict,
     qos_yaml,
 )
-from timo_recorder.mcap_chunks import message_record, message_records
+from timo_recorder.mcap_chunks import (
+    FRAMED,
+    NOT_STAMPED,
+    copy_rows,
+    frame_rows,
+    message_record,
+)
 
 PERIOD = 500_000
 #: (topic, type, QoS) of the channels of the test bag, in the order they are added.
@@ -174,7 +177,9 @@ def test_the_file_is_byte_for_byte_the_mcap_reference_writers(tmp_path, ops, com
     """Several chunks (by size and by flush), re-sends dropped, a reset, batches of several
     sizes and single messages: the same bytes as mcap's Writer for the same messages."""
     bag = tmp_path / 'bag'
-    _write_ours(bag, ops, chunk_size=CHUNK_SIZE, compression=compression, **options)
+    # zstd level 3: the mcap package's (the bags' default is rosbag2's, 1)
+    _write_ours(bag, ops, chunk_size=CHUNK_SIZE, compression=compression, zstd_level=3,
+                **options)
     ours = (bag / 'bag_0.mcap').read_bytes()
     reference = _write_reference(ops, compression)
     assert ours.count(b'\x89MCAP0\r\n') == 2 and len(ours) > 10 * CHUNK_SIZE // 4
@@ -301,33 +306,62 @@ def test_chunks_are_foxglove_sdks_for_the_same_batches(tmp_path, ops) -> None:
 
 # --- the batch functions against their scalar versions --------------------------------------
 
-def test_stamps_repeats_and_records_of_a_batch_equal_the_message_by_message_ones() -> None:
+def test_frame_rows_gives_the_records_of_one_message_at_a_time() -> None:
+    """The compiled framing of a batch (re-sends, a reset, sequence numbers wrapping at
+    2**32, a chunk limit crossed) against :func:`message_record` and a loop of its own."""
     rng = np.random.default_rng(3)
     stamps = np.repeat(np.arange(300) * PERIOD, rng.integers(1, 3, 300))
-    stamps[150:] -= stamps[150]                                      # a reset
+    stamps[150:] -= stamps[150] - 3 * PERIOD                          # a reset
     messages = [convert.measurement_to_cdr(rng.uniform(-1, 1, 10).tolist(), int(s))
                 for s in stamps]
-    rows = fixed_rows(messages)
-    assert rows.shape == (len(messages), len(messages[0]))
-    assert np.array_equal(cdr_stamps(rows), [cdr_stamp_ns(m) for m in messages])
-    for previous in (None, 0, int(stamps[0]), 7):
-        keep, last = [], previous
-        for s in stamps.tolist():
-            keep.append(s != last)
-            last = s
-        assert first_of_each_stamp(stamps, previous).tolist() == keep
-    log_times = stamps + 11
-    framed = message_records(4, rows, log_times, 2**32 - 3)          # sequence wraps
-    assert framed == b''.join(message_record(4, 2**32 - 3 + k, int(t), m)
-                              for k, (t, m) in enumerate(zip(log_times, messages, strict=True)))
-    # what the batch path refuses, for the message-by-message one
-    assert fixed_rows(messages[:3] + [messages[0] + b'\0\0\0\0']) is None
-    assert fixed_rows([b'\x00\x01\x00\x00'] * 3) is None                # no room for a stamp
-    big_endian = bytearray(messages[0])
+    size = len(messages[0])
+    source = np.frombuffer(b''.join(messages), dtype=np.uint8)
+    kept, last = [], stamps[0]                                       # the first one repeats
+    for k, s in enumerate(stamps.tolist()):
+        if s != last:
+            kept.append(k)
+        last = s
+    expected = b''.join(message_record(9, 2**32 - 4 + n, int(stamps[k]), messages[k])
+                        for n, k in enumerate(kept, start=1))
+    out = np.zeros(len(messages) * (31 + size) + 100, dtype=np.uint8)   # room for all rows
+    entries = np.zeros((len(messages), 2), dtype=np.uint64)
+    rows = np.zeros(len(messages), dtype=np.int64)
+    limit = len(expected) // 2
+    first = frame_rows(source, size, 0, 9, 2**32 - 4, int(stamps[0]), True, True, out, 100,
+                       limit, entries, 0, rows)
+    row, written, at, entry_at, previous, has_previous, low, high, least, most, status = first
+    assert status == FRAMED and has_previous and at == 100 + written * (31 + size) > limit
+    copy_rows(source, size, out, 100, rows[:written])
+    assert rows[:written].tolist() == kept[:written]
+    rest = frame_rows(source, size, row, 9, 2**32 - 4 + written, previous, True, True, out, at,
+                      10**9, entries, entry_at, rows)
+    assert rest[0] == len(messages) and rest[10] == FRAMED and rest[4] == int(stamps[-1])
+    copy_rows(source, size, out, at, rows[:rest[1]])
+    assert bytes(out[100:rest[2]]) == expected
+    assert entries[:rest[3], 0].tolist() == [int(stamps[k]) for k in kept]
+    assert entries[:rest[3], 1].tolist() == [100 + n * (31 + size) for n in range(len(kept))]
+    assert (low, high) == (min(int(stamps[k]) for k in kept[:written]),
+                           max(int(stamps[k]) for k in kept[:written]))
+    steps = np.diff([int(stamps[0])] + [int(stamps[k]) for k in kept])   # from `previous`
+    assert (least, most) == (steps[:written].min(), steps[:written].max())
+    assert (rest[8], rest[9]) == (steps[written:].min(), steps[written:].max())
+    assert min(least, rest[8]) < 0 < max(most, rest[9]) == PERIOD        # the reset: back
+    # without first_of_stamp every row is a record, in one block
+    every = frame_rows(source, size, 0, 9, 0, 0, False, False, out, 0, 10**9, entries, 0, rows)
+    copy_rows(source, size, out, 0, rows[:every[1]])
+    assert every[1] == len(messages) and bytes(out[:every[2]]) == b''.join(
+        message_record(9, n + 1, int(t), m)
+        for n, (t, m) in enumerate(zip(stamps, messages, strict=True)))
+    # rows that are not little-endian CDR with a stamp: nothing framed
+    big_endian = bytearray(messages[5])
     big_endian[1] = 0
-    assert cdr_stamps(fixed_rows([messages[0], bytes(big_endian)])) is None
-    negative = convert.clock_to_cdr(0)[:4] + struct.pack('<iI', -1, 0)
-    assert cdr_stamps(fixed_rows([convert.clock_to_cdr(5), negative])) is None
+    negative = bytearray(messages[5])
+    negative[7] = 0xFF                                               # sec < 0
+    for odd in (big_endian, negative):
+        bad = np.frombuffer(b''.join(messages[:5] + [bytes(odd)]), dtype=np.uint8)
+        result = frame_rows(bad, size, 0, 9, 0, 0, False, True, out, 0, 10**9, entries, 0,
+                            rows)
+        assert result[10] == NOT_STAMPED and result[1] == 0 and result[2] == 0
 
 
 class _FewSegments(GapCounter):
@@ -335,9 +369,10 @@ class _FewSegments(GapCounter):
 
 
 @pytest.mark.parametrize('seed', range(6))
-def test_gap_counter_of_batches_equals_one_stamp_at_a_time(seed) -> None:
+def test_gap_counter_of_batches_equals_one_stamp_at_a_time(tmp_path, seed) -> None:
     """Random streams with gaps, repeats and resets (more resets than segments kept), cut
-    into random batches: add_many gives add's steps, segments and missing count."""
+    into random batches: add_many, and add_many with the steps write_stamped found for the
+    batches it wrote, give add's steps, segments and missing count."""
     rng = random.Random(seed)
     stream, stamp = [], rng.randrange(5) * PERIOD
     for _ in range(rng.randint(50, 3000)):
@@ -346,18 +381,31 @@ def test_gap_counter_of_batches_equals_one_stamp_at_a_time(seed) -> None:
         stamp = (0 if roll < 0.004 else stamp - rng.randint(1, 9) * PERIOD if roll < 0.008
                  else stamp if roll < 0.1 else stamp + rng.choice([1, 1, 1, 1, 2, 5]) * PERIOD)
         stamp = max(stamp, 0)
-    one, batches = _FewSegments(), _FewSegments()
+    one, batches, hinted = _FewSegments(), _FewSegments(), _FewSegments()
     for s in stream:
         one.add(s)
+    kept_reference = _FewSegments()
+    last = None
+    for s in stream:                              # what the bag keeps: first of each stamp
+        if s != last:
+            kept_reference.add(s)
+        last = s
     position = 0
-    while position < len(stream):
-        size = rng.choice([1, 2, 3, 5, 8, 40, 400])
-        batches.add_many(np.array(stream[position:position + size], dtype=np.int64))
-        position += size
-    assert batches.segments == one.segments
-    assert batches._steps == one._steps                      # noqa: SLF001 - the state itself
-    assert batches.missing() == one.missing()
-    assert all(type(v) is int for segment in batches.segments for v in segment)
+    with BagWriter(tmp_path / 'gaps', chunk_size=4000) as bag:
+        clock = bag.add_topic('/clock', 'rosgraph_msgs/msg/Clock', topics.CLOCK_QOS)
+        while position < len(stream):
+            size = rng.choice([1, 2, 3, 5, 8, 40, 400])
+            piece = stream[position:position + size]
+            batches.add_many(np.array(piece, dtype=np.int64))
+            done = bag.write_stamped(clock, [convert.clock_to_cdr(s) for s in piece])
+            hinted.add_many(done.stamps, done.steps)
+            position += size
+    for counter, reference in ((batches, one), (hinted, kept_reference)):
+        assert counter.segments == reference.segments
+        assert counter._steps == reference._steps            # noqa: SLF001 - the state itself
+        assert counter.missing() == reference.missing()
+        assert all(type(v) is int for segment in counter.segments for v in segment)
+    assert one.missing() == kept_reference.missing()          # repeats are no gaps
 
 
 def test_write_stamped_takes_odd_batches_message_by_message(tmp_path) -> None:

@@ -24,7 +24,8 @@ Robustness: a chunk is closed when it holds ``chunk_size`` bytes or has been ope
 
 Time stamps: ``log_time`` is the message's own stamp where it has one (a first field
 ``std_msgs/Header`` or ``builtin_interfaces/Time``: simulation time in the twin), decoded
-cheaply from the CDR bytes by :func:`cdr_stamp_ns` (a batch at once: :func:`cdr_stamps`);
+cheaply from the CDR bytes by :func:`cdr_stamp_ns` (a batch at once:
+:meth:`BagWriter.write_stamped`);
 ``publish_time`` equals ``log_time``.
 
 The file is framed by :mod:`timo_recorder.mcap_chunks` (:class:`BagWriter`: the twin's
@@ -189,45 +190,6 @@ def cdr_stamp_ns(data: bytes) -> int | None:
     return sec * 1_000_000_000 + nanosec
 
 
-_STAMP_FIELDS = np.dtype([('sec', '<i4'), ('nanosec', '<u4')])
-
-
-def fixed_rows(messages: Sequence[bytes]) -> np.ndarray | None:
-    """The messages as the rows of one ``(n, size)`` uint8 array (one copy, by ``b''.join``)
-    if they all have one size of at least a stamp's 12 bytes; else None."""
-    count = len(messages)
-    if not count:
-        return None
-    size = len(messages[0])
-    if size < 12 or (count > 1 and len(set(map(len, messages))) != 1):
-        return None
-    return np.frombuffer(b''.join(messages), dtype=np.uint8).reshape(count, size)
-
-
-def cdr_stamps(rows: np.ndarray) -> np.ndarray | None:
-    """:func:`cdr_stamp_ns` of every row of :func:`fixed_rows` at once (int64 ns), or None
-    unless every row is little-endian CDR with a stamp (``sec`` >= 0)."""
-    if not np.all(rows[:, 1] & 1):
-        return None
-    fields = np.ndarray((rows.shape[0],), dtype=_STAMP_FIELDS, buffer=rows.data, offset=4,
-                        strides=(rows.shape[1],))
-    sec = fields['sec'].astype(np.int64)
-    if sec.size and sec.min() < 0:
-        return None
-    return sec * 1_000_000_000 + fields['nanosec']
-
-
-def first_of_each_stamp(stamps: np.ndarray, previous: int | None) -> np.ndarray:
-    """A mask of the messages to keep: each one whose stamp differs from the one before it
-    (``previous``: the stamp before the first; None: none), i.e. the first message of each
-    run of one stamp (a re-send repeats the stamp it re-sends)."""
-    keep = np.empty(stamps.shape[0], dtype=bool)
-    if keep.size:
-        keep[0] = previous is None or int(stamps[0]) != previous
-        np.not_equal(stamps[1:], stamps[:-1], out=keep[1:])
-    return keep
-
-
 # --- QoS -----------------------------------------------------------------------------------------
 
 _POLICY_FIELDS = ('history', 'reliability', 'durability', 'liveliness')
@@ -338,9 +300,23 @@ class GapCounter:
                 del self.segments[0]
         self._last = stamp
 
-    def add_many(self, stamps: np.ndarray) -> None:
-        """:meth:`add` of each stamp in order, in a few numpy calls (a batch of the writer)."""
+    def add_many(self, stamps: np.ndarray,
+                 steps: tuple[int | None, int, int] | None = None) -> None:
+        """:meth:`add` of each stamp in order, in a few numpy calls (a batch of the writer).
+
+        :param steps: (the stamp before the first, the smallest and the largest step from one
+            stamp to the next, the first one from it), as the bag's writer found them
+            (:attr:`StampedBatch.steps`): a run at one period after the last stamp added then
+            needs no look at the stamps.
+        """
         count = len(stamps)
+        if (steps is not None and count and steps[0] is not None and steps[0] == self._last
+                and steps[1] == steps[2] > 0):
+            self._steps[steps[1]] = self._steps.get(steps[1], 0) + count
+            segment = self.segments[-1]
+            segment[1] = self._last = int(stamps[-1])
+            segment[2] += count
+            return
         if count <= 4:
             for stamp in np.asarray(stamps).tolist():
                 self.add(stamp)
@@ -348,8 +324,16 @@ class GapCounter:
         stamps = np.asarray(stamps, dtype=np.int64)
         last = self._last
         step = np.empty(count, dtype=np.int64)          # stamp - the stamp before it
-        step[1:] = stamps[1:] - stamps[:-1]
+        np.subtract(stamps[1:], stamps[:-1], out=step[1:])
         step[0] = -1 if last is None else int(stamps[0]) - last   # None: a segment begins
+        low, high = int(step.min()), int(step.max())
+        if low == high > 0:                             # a run at one period: the usual case
+            self._steps[low] = self._steps.get(low, 0) + count
+            segment = self.segments[-1]
+            segment[1] = int(stamps[-1])
+            segment[2] += count
+            self._last = segment[1]
+            return
         up = step > 0
         if up.any():
             values, counts = np.unique(step[up], return_counts=True)
@@ -404,6 +388,10 @@ class StampedBatch:
     stamps: np.ndarray
     #: the stamp of the batch's last message with one (None: none had one)
     last: int | None
+    #: (the stamp before the batch's first on the channel or None, the smallest and largest
+    #: step from a written stamp to the next, that one included): what lets
+    #: :meth:`GapCounter.add_many` take a run at one period without a look at the stamps
+    steps: tuple[int | None, int, int] | None = None
 
 
 def bag_paths(bag: str | Path) -> tuple[Path, Path]:
@@ -600,6 +588,7 @@ class BagWriter:
     :param chunk_interval: wall seconds after which an open chunk is closed (checked on write
         and by :meth:`tick`), so a killed recorder loses at most that much.
     :param compression: ``'zstd'`` or ``'none'``.
+    :param zstd_level: default :data:`timo_recorder.mcap_chunks.ZSTD_LEVEL` (rosbag2's).
     :param custom_data: strings for ``metadata.yaml``'s ``custom_data``.
     :param background_io: the file's bytes go to the disk in a thread of its own
         (:class:`BackgroundFile`, :attr:`pending_bytes`), so a slow disk never blocks a
@@ -611,8 +600,8 @@ class BagWriter:
                  compression: str = 'zstd', custom_data: Mapping[str, str] | None = None,
                  msg_locator: Callable[[str, str], Path] | None = None,
                  overwrite: bool = False, background_io: bool = False,
-                 seal_in_io_thread: bool | None = None) -> None:
-        from timo_recorder.mcap_chunks import OpenChunk, Sealer, header_bytes
+                 seal_in_io_thread: bool | None = None, zstd_level: int | None = None) -> None:
+        from timo_recorder.mcap_chunks import ZSTD_LEVEL, OpenChunk, Sealer, header_bytes
 
         if compression not in ('zstd', 'none'):
             raise ValueError(f"compression = {compression!r} is not known: 'zstd' or 'none'")
@@ -624,7 +613,8 @@ class BagWriter:
         if self.directory.exists() and any(self.directory.iterdir()) and not overwrite:
             raise FileExistsError(f'bag directory {self.directory} exists and is not empty')
         self.directory.mkdir(parents=True, exist_ok=True)
-        self._sealer = Sealer('zstd' if compression == 'zstd' else '')
+        self._sealer = Sealer('zstd' if compression == 'zstd' else '',
+                              ZSTD_LEVEL if zstd_level is None else zstd_level)
         if seal_in_io_thread is None:
             seal_in_io_thread = SEAL_IN_IO_THREAD
         self._seal_here = not (background_io and seal_in_io_thread)
@@ -636,7 +626,10 @@ class BagWriter:
         self._file = (BackgroundFile(self.path, overwrite,
                                      None if self._seal_here else self._sealer)
                       if background_io else DirectFile(self.path, overwrite))
-        self._chunk = OpenChunk()
+        self._chunk = OpenChunk(min(chunk_size, 1 << 24) + 4096)
+        self._rows = np.empty(1024, dtype=np.int64)  # frame_rows' rows, reused
+        from timo_recorder.mcap_chunks import copy_rows, frame_rows
+        self._framing = (frame_rows, copy_rows)
         self._chunk_size = chunk_size
         self._chunk_interval = chunk_interval
         self._chunk_opened = time.monotonic()
@@ -748,31 +741,61 @@ class BagWriter:
         at its stamp; with ``first_of_stamp``, a message whose stamp is the one of the message
         taken before it on this channel (a re-send) is counted in ``repeats`` and not written.
 
-        Messages of one size, little-endian, with stamps (the twin's fixed layouts): stamps
-        read, repeats found and Message records framed for the whole batch in a few numpy
-        calls (:func:`fixed_rows`, :func:`cdr_stamps`, :func:`first_of_each_stamp`,
-        :func:`timo_recorder.mcap_chunks.message_records`).  Any other batch goes message by
-        message, the same way; a message without a readable stamp is logged at the stamp of
-        the one before it in the batch (or ``log_time``) and is no repeat.
+        Messages of one size, little-endian, with stamps (the twin's fixed layouts): one
+        ``b''.join`` and one compiled call per chunk the batch reaches
+        (:func:`timo_recorder.mcap_chunks.frame_rows`: stamps, repeats, records, index
+        entries).  Any other batch goes message by message, the same way; a message without a
+        readable stamp is logged at the stamp of the one before it in the batch (or
+        ``log_time``) and is no repeat.
         """
-        channel = self._channels[channel_id]
-        rows = fixed_rows(messages)
-        stamps = cdr_stamps(rows) if rows is not None else None
-        if stamps is None:
+        count = len(messages)
+        size = len(messages[0]) if count else 0
+        if size < 12 or (count > 1 and len(set(map(len, messages))) != 1):
             return self._write_each(channel_id, messages, log_time, first_of_stamp)
-        count = len(stamps)
-        if first_of_stamp:
-            keep = first_of_each_stamp(stamps, channel.last_stamp)
-            if not keep.all():
-                rows, kept = rows[keep], stamps[keep]
-            else:
-                kept = stamps
-        else:
-            kept = stamps
-        channel.last_stamp = last = int(stamps[-1])
-        if len(kept):
-            self._append_rows(channel_id, rows, kept)
-        return StampedBatch(len(kept), count - len(kept), kept, last)
+        frame_rows, copy_rows = self._framing
+        channel = self._channels[channel_id]
+        source = np.frombuffer(b''.join(messages), dtype=np.uint8)
+        mcap_id = channel.mcap_id or self._define(channel)
+        record = size + 31                   # mcap_chunks.MESSAGE_OVERHEAD
+        after = previous = channel.last_stamp
+        has_previous = previous is not None
+        previous = previous or 0
+        stamps = []
+        done = written = 0
+        step_low = step_high = None
+        while done < count:
+            chunk = self._chunk
+            # records until the chunk holds more than chunk_size bytes
+            rows = min(count - done, max(0, self._chunk_size - chunk.size) // record + 1)
+            buffer = chunk.reserve(rows * record)
+            slot = chunk.entries(mcap_id, rows)
+            first_entry, at = slot[1], chunk.size
+            if self._rows.shape[0] < rows:
+                self._rows = np.empty(max(rows, 2 * self._rows.shape[0]), dtype=np.int64)
+            (done, framed, chunk.size, slot[1], previous, took, low, high, least, most,
+             status) = frame_rows(source, size, done, mcap_id, channel.count, previous,
+                                  has_previous, first_of_stamp, buffer, at,
+                                  self._chunk_size, slot[0], first_entry, self._rows)
+            if status:                        # nothing framed: not the twin's layout
+                return self._write_each(channel_id, messages, log_time, first_of_stamp)
+            if framed:
+                copy_rows(source, size, buffer, at, self._rows[:framed])
+                chunk.span(framed, low, high)
+                channel.count += framed
+                written += framed
+                self._account(mcap_id, framed, low, high)
+                stamps.append(slot[0][first_entry:slot[1], 0])
+                if has_previous or framed > 1:        # steps were taken
+                    step_low = least if step_low is None else min(step_low, least)
+                    step_high = most if step_high is None else max(step_high, most)
+            has_previous = took
+            if chunk.size > self._chunk_size:
+                self._close_chunk()
+        channel.last_stamp = previous
+        stamps = (stamps[0] if len(stamps) == 1 else np.concatenate(stamps) if stamps
+                  else np.empty(0, dtype=np.uint64)).view(np.int64)
+        return StampedBatch(written, count - written, stamps, previous,
+                            None if step_low is None else (after, step_low, step_high))
 
     def _write_each(self, channel_id: int, messages: Sequence[bytes], log_time: int,
                     first_of_stamp: bool) -> StampedBatch:
@@ -795,31 +818,6 @@ class BagWriter:
             kept.append(stamp)
         return StampedBatch(len(kept) + unstamped, repeats, np.array(kept, dtype=np.int64),
                             last)
-
-    def _append_rows(self, channel_id: int, rows: np.ndarray, log_times: np.ndarray) -> None:
-        """Frame rows of one size as Message records and append them, closing the chunk after
-        the record that takes it past ``chunk_size`` (as :meth:`write` does)."""
-        from timo_recorder.mcap_chunks import MESSAGE_OVERHEAD, message_records
-
-        channel = self._channels[channel_id]
-        mcap_id = channel.mcap_id or self._define(channel)
-        count = len(log_times)
-        records = message_records(mcap_id, rows, log_times, channel.count + 1)
-        channel.count += count
-        self._account(mcap_id, count, int(log_times.min()), int(log_times.max()))
-        size = rows.shape[1] + MESSAGE_OVERHEAD
-        view = memoryview(records)
-        done = 0
-        while done < count:
-            chunk = self._chunk
-            # the first record after which the chunk holds more than chunk_size bytes
-            take = min(count - done, max(1, (self._chunk_size - chunk.size) // size + 1))
-            chunk.add_records(mcap_id, records if take == count else
-                              view[done * size:(done + take) * size],
-                              log_times[done:done + take])
-            done += take
-            if chunk.size > self._chunk_size:
-                self._close_chunk()
 
     def _account(self, mcap_id: int, count: int, first_ns: int, last_ns: int) -> None:
         self._written[mcap_id] = self._written.get(mcap_id, 0) + count

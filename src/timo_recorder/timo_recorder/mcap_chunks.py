@@ -1,13 +1,16 @@
 """The bag's MCAP framing, written by the project: messages appended as bytes, a batch of
-fixed-layout messages framed in one numpy call, chunks sealed (CRC32, zstd, message
+fixed-layout messages framed in one compiled call, chunks sealed (CRC32, zstd, message
 indexes) where the bytes go to the disk (no ROS).
 
 Why not a library writer.  foxglove-sdk's writer (Rust) takes one Python call per message,
-about 1.6 µs with the recorder's bookkeeping, in the composed loop's thread: a quarter of the
-loop's cycle for its five messages a period.  The twin's messages are fixed-layout CDR bytes
-(:mod:`timo_msgs_py.cdr`), so a topic's messages of one writer call are rows of one size,
-and their MCAP Message records (opcode, length, channel, sequence, log time, publish time,
-the CDR bytes) are the rows of one numpy structured array: :func:`message_records`.
+about 1.6 µs with the recorder's bookkeeping, in the composed loop's thread, and compresses
+each closed chunk in that thread too.  The twin's messages are fixed-layout CDR bytes
+(:mod:`timo_msgs_py.cdr`), so a topic's messages of one writer call are rows of one size
+(``b''.join`` of them is one copy), and :func:`frame_rows`, compiled by numba, turns them
+into MCAP Message records (opcode, length, channel, sequence, log time = publish time = the
+stamp read at its offset) in the chunk's buffer in one call, dropping re-sent stamps on the
+way and noting each record's index entry, and :func:`copy_rows` puts the CDR bytes after the
+headers in one numpy copy: no Python object and no Python step per message.
 
 The layout is that of the ``mcap`` package's reference writer (:class:`mcap.writer.Writer`
 with data-section CRCs, the indexes but the attachment index): byte for byte the same file
@@ -34,7 +37,6 @@ knows the file's position, its data CRC and the chunk indexes for the summary.
 """
 from __future__ import annotations
 
-import functools
 import struct
 import zlib
 from collections.abc import Mapping, Sequence
@@ -55,9 +57,10 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
+from numba import njit
 
 __all__ = ['MAGIC', 'MESSAGE_OVERHEAD', 'ChunkJob', 'FinishJob', 'OpenChunk', 'Sealer',
-           'header_bytes', 'message_record', 'message_records']
+           'copy_rows', 'frame_rows', 'header_bytes', 'message_record']
 
 MAGIC = b'\x89MCAP0\r\n'
 #: Bytes of a Message record before its data: opcode, length, channel id, sequence, log time,
@@ -67,8 +70,10 @@ _MESSAGE_HEAD = struct.Struct('<BQHIQQ')
 _HEAD = struct.Struct('<BQ')
 _CHUNK_HEAD = struct.Struct('<BQQQQI')          # opcode, length, start, end, size, CRC
 _INDEX_HEAD = struct.Struct('<BQHI')            # opcode, length, channel id, entries' bytes
-#: zstd level of the chunks: the ``mcap`` package's (``zstandard.compress``'s default).
-ZSTD_LEVEL = 3
+#: zstd level of the chunks: rosbag2's (the mcap C++ writer's CompressionLevel::Default is
+#: zstd level 1); the ``mcap`` package's Python writer uses 3 (``zstandard.compress``'s
+#: default): 2x the time for ~1 % less size on the twin's messages (measured here).
+ZSTD_LEVEL = 1
 
 
 def header_bytes(profile: str, library: str) -> bytes:
@@ -90,37 +95,116 @@ def message_record(channel_id: int, sequence: int, log_time: int, data: bytes) -
                               sequence & 0xFFFF_FFFF, log_time, log_time) + data
 
 
-@functools.lru_cache(maxsize=64)
-def _record_dtype(size: int) -> np.dtype:
-    """A Message record of ``size`` data bytes as a packed numpy structured type."""
-    return np.dtype([('op', 'u1'), ('length', '<u8'), ('channel', '<u2'), ('sequence', '<u4'),
-                     ('log_time', '<u8'), ('publish_time', '<u8'), ('data', 'u1', (size,))])
+#: :func:`frame_rows` status: the rows were framed; a row is not little-endian CDR with a
+#: stamp (``sec`` >= 0) at offset 4, nothing was framed.
+FRAMED, NOT_STAMPED = 0, 1
 
 
-def message_records(channel_id: int, rows: np.ndarray, log_times: np.ndarray,
-                    first_sequence: int) -> bytes:
-    """The Message records of ``rows`` (messages of one size: a ``(m, size)`` uint8 array)
-    on one channel, logged (and published) at ``log_times`` (ns), with the sequence numbers
-    ``first_sequence``, ``first_sequence + 1``, ... (mod 2**32): the bytes that
-    :func:`message_record` gives one message at a time, in one pass."""
-    count, size = rows.shape
-    records = np.empty(count, _record_dtype(size))
-    records['op'] = Opcode.MESSAGE
-    records['length'] = 22 + size
-    records['channel'] = channel_id
-    records['sequence'] = np.arange(first_sequence, first_sequence + count,
-                                    dtype=np.uint64) & 0xFFFF_FFFF
-    records['log_time'] = log_times
-    records['publish_time'] = log_times
-    records['data'] = rows
-    return records.tobytes()
+@njit(cache=True)
+def _put(out, at, value, size):  # pragma: no cover - compiled
+    for i in range(size):
+        out[at + i] = (value >> (8 * i)) & 0xFF
+
+
+@njit(cache=True)
+def frame_rows(src, size, start, channel_id, sequence, previous, has_previous, first_of_stamp,
+               out, at, limit, entries, entry_at, rows):  # pragma: no cover - compiled
+    """Frame the rows ``start, start + 1, ...`` of ``src`` (messages of ``size`` bytes, one
+    after the other: ``b''.join`` of a batch) as MCAP Message records in ``out`` from byte
+    ``at``, each logged and published at its stamp (CDR: int32 sec, uint32 nanosec at offset
+    4), with the sequence numbers after ``sequence``; with ``first_of_stamp``, a row whose
+    stamp equals the one of the row before it (``previous`` before the first, if
+    ``has_previous``) is dropped (a re-send).  This writes each record's header (31 bytes)
+    and its [log time, offset] in ``entries[entry_at:]``, and the index of the row it holds in
+    ``rows``; the caller copies the rows' bytes after the headers (numpy copies rows faster
+    than a compiled loop of slices: :func:`copy_rows`).  Stops after the record that takes
+    ``at`` past ``limit`` (the chunk is full), or after the last row; ``out``, ``entries`` and
+    ``rows`` must have room for that.
+
+    :return: (next row, records written, at, entry_at, last stamp, has_previous, smallest
+        and largest stamp written, smallest and largest step from one written stamp to the
+        next (the first one from ``previous``, if ``has_previous``; 0, 0 if none), status
+        :data:`FRAMED`, or :data:`NOT_STAMPED` when a row from ``start`` on is not
+        little-endian CDR with a stamp: then nothing is framed).
+    """
+    count = src.shape[0] // size
+    for k in range(start, count):
+        base = k * size
+        if (src[base + 1] & 1) == 0 or src[base + 7] >= 0x80:
+            return start, 0, at, entry_at, previous, has_previous, 0, 0, 0, 0, NOT_STAMPED
+    record = 31 + size
+    length = np.int64(22 + size)
+    k = start
+    written = 0
+    low = high = 0
+    step_low = step_high = 0
+    stepped = False
+    while k < count:
+        base = k * size
+        sec = (np.int64(src[base + 4]) | (np.int64(src[base + 5]) << 8)
+               | (np.int64(src[base + 6]) << 16) | (np.int64(src[base + 7]) << 24))
+        nanosec = (np.int64(src[base + 8]) | (np.int64(src[base + 9]) << 8)
+                   | (np.int64(src[base + 10]) << 16) | (np.int64(src[base + 11]) << 24))
+        stamp = sec * 1_000_000_000 + nanosec
+        if first_of_stamp and has_previous and stamp == previous:
+            k += 1
+            continue
+        if has_previous:
+            step = stamp - previous
+            if stepped:
+                step_low = min(step_low, step)
+                step_high = max(step_high, step)
+            else:
+                step_low = step_high = step
+                stepped = True
+        previous = stamp
+        has_previous = True
+        sequence += 1
+        out[at] = 5                                    # Opcode.MESSAGE
+        _put(out, at + 1, length, 8)
+        _put(out, at + 9, np.int64(channel_id), 2)
+        _put(out, at + 11, sequence & 0xFFFF_FFFF, 4)
+        _put(out, at + 15, stamp, 8)                   # log time
+        _put(out, at + 23, stamp, 8)                   # publish time
+        entries[entry_at, 0] = stamp
+        entries[entry_at, 1] = at
+        entry_at += 1
+        rows[written] = k
+        if written == 0:
+            low = high = stamp
+        else:
+            low = min(low, stamp)
+            high = max(high, stamp)
+        written += 1
+        at += record
+        k += 1
+        if at > limit:
+            break
+    return (k, written, at, entry_at, previous, has_previous, low, high, step_low, step_high,
+            FRAMED)
+
+
+def copy_rows(src: np.ndarray, size: int, out: np.ndarray, at: int, rows: np.ndarray) -> None:
+    """Copy the rows ``rows`` of ``src`` (rows of ``size`` bytes) after the headers that
+    :func:`frame_rows` wrote from byte ``at`` of ``out``: the records' data."""
+    count = rows.shape[0]
+    if not count:
+        return
+    record = MESSAGE_OVERHEAD + size
+    data = out[at:at + count * record].reshape(count, record)[:, MESSAGE_OVERHEAD:]
+    table = src.reshape(-1, size)
+    first = int(rows[0])
+    if int(rows[-1]) - first == count - 1:            # no re-send dropped: one block
+        data[...] = table[first:first + count]
+    else:
+        data[...] = table[rows]
 
 
 @dataclass
 class ChunkJob:
     """A closed chunk, not yet sealed: its records, uncompressed, and their index."""
 
-    data: bytes
+    data: np.ndarray                   # uint8: the records
     start: int
     end: int
     messages: int
@@ -143,77 +227,76 @@ class FinishJob:
 
 
 class OpenChunk:
-    """The chunk being filled, in the caller's thread: record bytes in pieces, and per
-    channel the log times and offsets of its messages."""
+    """The chunk being filled, in the caller's thread: the records in one growing uint8
+    buffer (handed over as it is when the chunk closes: no copy), and per channel a growing
+    (k, 2) uint64 array of their [log time, offset]."""
 
-    def __init__(self) -> None:
-        self._parts: list[bytes] = []
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        self.buffer = np.empty(max(capacity, 64), dtype=np.uint8)
         self.size = 0
         self.messages = 0
         self.start = 0
         self.end = 0
-        # channel id → (pieces of [log time, offset] arrays, pending scalar entries)
-        self._index: dict[int, tuple[list[np.ndarray], list[int]]] = {}
+        #: channel id → [entries array, entries used], in the order of first messages
+        self.index: dict[int, list] = {}
+
+    def reserve(self, extra: int) -> np.ndarray:
+        """The buffer, with room for ``extra`` more bytes."""
+        need = self.size + extra
+        if need > self.buffer.shape[0]:
+            grown = np.empty(max(need, 2 * self.buffer.shape[0]), dtype=np.uint8)
+            grown[:self.size] = self.buffer[:self.size]
+            self.buffer = grown
+        return self.buffer
+
+    def entries(self, channel_id: int, extra: int) -> list:
+        """[entries array, used] of a channel, with room for ``extra`` more entries."""
+        slot = self.index.get(channel_id)
+        if slot is None:
+            slot = self.index[channel_id] = [np.empty((max(extra, 16), 2), dtype='<u8'), 0]
+        elif slot[1] + extra > slot[0].shape[0]:
+            grown = np.empty((max(slot[1] + extra, 2 * slot[0].shape[0]), 2), dtype='<u8')
+            grown[:slot[1]] = slot[0][:slot[1]]
+            slot[0] = grown
+        return slot
+
+    def _append(self, record: bytes) -> None:
+        self.reserve(len(record))[self.size:self.size + len(record)] = np.frombuffer(
+            record, dtype=np.uint8)
+        self.size += len(record)
 
     def add_definition(self, record: bytes) -> None:
         """A schema or channel record (it goes into the chunk, as the reference writers')."""
-        self._parts.append(record)
-        self.size += len(record)
+        self._append(record)
 
-    def _entries(self, channel_id: int) -> tuple[list[np.ndarray], list[int]]:
-        entries = self._index.get(channel_id)
-        if entries is None:
-            entries = self._index[channel_id] = ([], [])
-        return entries
-
-    def _span(self, first: int, last: int) -> None:
+    def span(self, written: int, low: int, high: int) -> None:
+        """Count ``written`` messages logged between ``low`` and ``high``."""
+        if not written:
+            return
         if self.messages == 0:
-            self.start, self.end = first, last
+            self.start, self.end = low, high
         else:
-            self.start = min(self.start, first)
-            self.end = max(self.end, last)
+            self.start = min(self.start, low)
+            self.end = max(self.end, high)
+        self.messages += written
 
     def add_message(self, channel_id: int, log_time: int, record: bytes) -> None:
         """One message record (:func:`message_record`) logged at ``log_time``."""
-        self._span(log_time, log_time)
-        self._entries(channel_id)[1].extend((log_time, self.size))
-        self._parts.append(record)
-        self.size += len(record)
-        self.messages += 1
-
-    def add_records(self, channel_id: int, records: bytes, log_times: np.ndarray) -> None:
-        """Records of one size (:func:`message_records`) logged at ``log_times``."""
-        count = len(log_times)
-        if not count:
-            return
-        record_size = len(records) // count
-        self._span(int(log_times.min()), int(log_times.max()))
-        pieces, scalars = self._entries(channel_id)
-        if scalars:
-            pieces.append(np.array(scalars, dtype=np.uint64).reshape(-1, 2))
-            scalars.clear()
-        entries = np.empty((count, 2), dtype='<u8')
-        entries[:, 0] = log_times
-        entries[:, 1] = np.arange(self.size, self.size + count * record_size, record_size,
-                                  dtype=np.uint64)
-        pieces.append(entries)
-        self._parts.append(records)
-        self.size += len(records)
-        self.messages += count
+        slot = self.entries(channel_id, 1)
+        slot[0][slot[1]] = (log_time, self.size)
+        slot[1] += 1
+        self._append(record)
+        self.span(1, log_time, log_time)
 
     def take(self) -> ChunkJob | None:
         """The chunk as a job, and a fresh chunk in its place; None (and the chunk kept, with
         its definitions) if it holds no message, as the reference writer does."""
         if not self.messages:
             return None
-        index = []
-        for channel_id, (pieces, scalars) in self._index.items():
-            if scalars:
-                pieces.append(np.array(scalars, dtype=np.uint64).reshape(-1, 2))
-            index.append((channel_id, pieces[0] if len(pieces) == 1 else np.concatenate(pieces)))
-        data = self._parts[0] if len(self._parts) == 1 else b''.join(self._parts)
-        job = ChunkJob(bytes(data), self.start, self.end, self.messages, index)
-        self.__init__()
+        job = ChunkJob(self.buffer[:self.size], self.start, self.end, self.messages,
+                       [(channel_id, entries[:used]) for channel_id, (entries, used)
+                        in self.index.items()])
+        self.__init__(self.buffer.shape[0])
         return job
 
 
@@ -225,6 +308,7 @@ class Sealer:
     chunk indexes for the summary."""
 
     compression: str = 'zstd'
+    level: int = ZSTD_LEVEL
     position: int = 0
     data_crc: int = 0
     chunk_indexes: list[ChunkIndex] = field(default_factory=list)
@@ -235,7 +319,7 @@ class Sealer:
             raise ValueError(f'compression = {self.compression!r}: zstd or none')
         if self.compression == 'zstd':
             import zstandard
-            self._compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+            self._compressor = zstandard.ZstdCompressor(level=self.level)
 
     def emit(self, item: bytes | ChunkJob | FinishJob) -> bytes:
         """The file's next bytes for ``item`` (the caller writes them, in this order)."""

@@ -338,7 +338,7 @@ class RecorderNode(Node):
                     done = bag.write_stamped(k, batch, self._sim_now)
                     self.resends[k] += done.repeats
                     if gap is not None and done.stamps.size:
-                        gap.add_many(done.stamps)
+                        gap.add_many(done.stamps, done.steps)
                     if done.last is not None and done.last > self._sim_now:
                         self._sim_now = done.last
                 else:
