@@ -563,7 +563,7 @@ def test_message_definition_parses_with_mcap_ros2_and_decodes_our_bytes(tmp_path
         assert writer.stamped(channel)
         writer.write(channel, data)
     ((_, message, decoded),) = list(_decoded(tmp_path / 'unit' / 'unit_0.mcap'))
-    # log time = the stamp; foxglove-sdk's writer sets publish time = log time
+    # log time = the stamp; the bag's writer sets publish time = log time
     assert message.log_time == message.publish_time == 3_000_000_250
     assert list(decoded.name) == ['a', 'bc']
     assert list(decoded.position) == [1.5, -2.0]

@@ -628,7 +628,8 @@ class BagWriter:
                       if background_io else DirectFile(self.path, overwrite))
         self._chunk = OpenChunk(min(chunk_size, 1 << 24) + 4096)
         self._rows = np.empty(1024, dtype=np.int64)  # frame_rows' rows, reused
-        from timo_recorder.mcap_chunks import copy_rows, frame_rows
+        from timo_recorder.mcap_chunks import copy_rows, frame_rows, warm_up
+        warm_up()                                     # numba's load now, not in a write
         self._framing = (frame_rows, copy_rows)
         self._chunk_size = chunk_size
         self._chunk_interval = chunk_interval

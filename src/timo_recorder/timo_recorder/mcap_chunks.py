@@ -60,7 +60,7 @@ from mcap.records import (
 from numba import njit
 
 __all__ = ['MAGIC', 'MESSAGE_OVERHEAD', 'ChunkJob', 'FinishJob', 'OpenChunk', 'Sealer',
-           'copy_rows', 'frame_rows', 'header_bytes', 'message_record']
+           'copy_rows', 'frame_rows', 'header_bytes', 'message_record', 'warm_up']
 
 MAGIC = b'\x89MCAP0\r\n'
 #: Bytes of a Message record before its data: opcode, length, channel id, sequence, log time,
@@ -182,6 +182,16 @@ def frame_rows(src, size, start, channel_id, sequence, previous, has_previous, f
             break
     return (k, written, at, entry_at, previous, has_previous, low, high, step_low, step_high,
             FRAMED)
+
+
+def warm_up() -> None:
+    """Load (or, the first time on a machine, compile) :func:`frame_rows` now: ~0.6 s from
+    numba's cache in a fresh process here, which a recorder pays before the run, not in its
+    first writer call."""
+    row = np.zeros(12, dtype=np.uint8)
+    row[1] = 1
+    frame_rows(row, 12, 0, 1, 0, 0, False, True, np.zeros(64, dtype=np.uint8), 0, 64,
+               np.zeros((1, 2), dtype=np.uint64), 0, np.zeros(1, dtype=np.int64))
 
 
 def copy_rows(src: np.ndarray, size: int, out: np.ndarray, at: int, rows: np.ndarray) -> None:
