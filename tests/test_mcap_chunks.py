@@ -33,13 +33,7 @@ from timo_recorder.bag_writer import (
     qos_dict,
     qos_yaml,
 )
-from timo_recorder.mcap_chunks import (
-    FRAMED,
-    NOT_STAMPED,
-    copy_rows,
-    frame_rows,
-    message_record,
-)
+from timo_recorder.mcap_chunks import FRAMED, NOT_STAMPED, frame_rows, message_record
 
 PERIOD = 500_000
 #: (topic, type, QoS) of the channels of the test bag, in the order they are added.
@@ -325,18 +319,14 @@ def test_frame_rows_gives_the_records_of_one_message_at_a_time() -> None:
                         for n, k in enumerate(kept, start=1))
     out = np.zeros(len(messages) * (31 + size) + 100, dtype=np.uint8)   # room for all rows
     entries = np.zeros((len(messages), 2), dtype=np.uint64)
-    rows = np.zeros(len(messages), dtype=np.int64)
     limit = len(expected) // 2
     first = frame_rows(source, size, 0, 9, 2**32 - 4, int(stamps[0]), True, True, out, 100,
-                       limit, entries, 0, rows)
+                       limit, entries, 0)
     row, written, at, entry_at, previous, has_previous, low, high, least, most, status = first
     assert status == FRAMED and has_previous and at == 100 + written * (31 + size) > limit
-    copy_rows(source, size, out, 100, rows[:written])
-    assert rows[:written].tolist() == kept[:written]
     rest = frame_rows(source, size, row, 9, 2**32 - 4 + written, previous, True, True, out, at,
-                      10**9, entries, entry_at, rows)
+                      10**9, entries, entry_at)
     assert rest[0] == len(messages) and rest[10] == FRAMED and rest[4] == int(stamps[-1])
-    copy_rows(source, size, out, at, rows[:rest[1]])
     assert bytes(out[100:rest[2]]) == expected
     assert entries[:rest[3], 0].tolist() == [int(stamps[k]) for k in kept]
     assert entries[:rest[3], 1].tolist() == [100 + n * (31 + size) for n in range(len(kept))]
@@ -347,8 +337,7 @@ def test_frame_rows_gives_the_records_of_one_message_at_a_time() -> None:
     assert (rest[8], rest[9]) == (steps[written:].min(), steps[written:].max())
     assert min(least, rest[8]) < 0 < max(most, rest[9]) == PERIOD        # the reset: back
     # without first_of_stamp every row is a record, in one block
-    every = frame_rows(source, size, 0, 9, 0, 0, False, False, out, 0, 10**9, entries, 0, rows)
-    copy_rows(source, size, out, 0, rows[:every[1]])
+    every = frame_rows(source, size, 0, 9, 0, 0, False, False, out, 0, 10**9, entries, 0)
     assert every[1] == len(messages) and bytes(out[:every[2]]) == b''.join(
         message_record(9, n + 1, int(t), m)
         for n, (t, m) in enumerate(zip(stamps, messages, strict=True)))
@@ -359,8 +348,7 @@ def test_frame_rows_gives_the_records_of_one_message_at_a_time() -> None:
     negative[7] = 0xFF                                               # sec < 0
     for odd in (big_endian, negative):
         bad = np.frombuffer(b''.join(messages[:5] + [bytes(odd)]), dtype=np.uint8)
-        result = frame_rows(bad, size, 0, 9, 0, 0, False, True, out, 0, 10**9, entries, 0,
-                            rows)
+        result = frame_rows(bad, size, 0, 9, 0, 0, False, True, out, 0, 10**9, entries, 0)
         assert result[10] == NOT_STAMPED and result[1] == 0 and result[2] == 0
 
 

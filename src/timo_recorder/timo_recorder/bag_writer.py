@@ -522,7 +522,7 @@ class BackgroundFile:
         return size
 
     def _drain(self) -> None:
-        emit = self._sealer.emit if self._sealer is not None else None
+        emit = self._sealer.emit_all if self._sealer is not None else b''.join
         while True:
             self._wake.wait(0.1)
             self._wake.clear()
@@ -531,8 +531,7 @@ class BackgroundFile:
                 size = sum(s for _, s in items)
                 if self.error is None:
                     try:
-                        parts = [emit(item) if emit is not None else item for item, _ in items]
-                        data = parts[0] if len(parts) == 1 else b''.join(parts)
+                        data = emit([item for item, _ in items])
                         try:
                             self._write_all(data)
                         finally:
@@ -627,10 +626,9 @@ class BagWriter:
                                      None if self._seal_here else self._sealer)
                       if background_io else DirectFile(self.path, overwrite))
         self._chunk = OpenChunk(min(chunk_size, 1 << 24) + 4096)
-        self._rows = np.empty(1024, dtype=np.int64)  # frame_rows' rows, reused
-        from timo_recorder.mcap_chunks import copy_rows, frame_rows, warm_up
+        from timo_recorder.mcap_chunks import frame_rows, warm_up
         warm_up()                                     # numba's load now, not in a write
-        self._framing = (frame_rows, copy_rows)
+        self._frame_rows = frame_rows
         self._chunk_size = chunk_size
         self._chunk_interval = chunk_interval
         self._chunk_opened = time.monotonic()
@@ -753,7 +751,7 @@ class BagWriter:
         size = len(messages[0]) if count else 0
         if size < 12 or (count > 1 and len(set(map(len, messages))) != 1):
             return self._write_each(channel_id, messages, log_time, first_of_stamp)
-        frame_rows, copy_rows = self._framing
+        frame_rows = self._frame_rows
         channel = self._channels[channel_id]
         source = np.frombuffer(b''.join(messages), dtype=np.uint8)
         mcap_id = channel.mcap_id or self._define(channel)
@@ -771,16 +769,13 @@ class BagWriter:
             buffer = chunk.reserve(rows * record)
             slot = chunk.entries(mcap_id, rows)
             first_entry, at = slot[1], chunk.size
-            if self._rows.shape[0] < rows:
-                self._rows = np.empty(max(rows, 2 * self._rows.shape[0]), dtype=np.int64)
             (done, framed, chunk.size, slot[1], previous, took, low, high, least, most,
              status) = frame_rows(source, size, done, mcap_id, channel.count, previous,
                                   has_previous, first_of_stamp, buffer, at,
-                                  self._chunk_size, slot[0], first_entry, self._rows)
+                                  self._chunk_size, slot[0], first_entry)
             if status:                        # nothing framed: not the twin's layout
                 return self._write_each(channel_id, messages, log_time, first_of_stamp)
             if framed:
-                copy_rows(source, size, buffer, at, self._rows[:framed])
                 chunk.span(framed, low, high)
                 channel.count += framed
                 written += framed

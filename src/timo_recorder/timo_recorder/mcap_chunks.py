@@ -8,9 +8,9 @@ each closed chunk in that thread too.  The twin's messages are fixed-layout CDR 
 (:mod:`timo_msgs_py.cdr`), so a topic's messages of one writer call are rows of one size
 (``b''.join`` of them is one copy), and :func:`frame_rows`, compiled by numba, turns them
 into MCAP Message records (opcode, length, channel, sequence, log time = publish time = the
-stamp read at its offset) in the chunk's buffer in one call, dropping re-sent stamps on the
-way and noting each record's index entry, and :func:`copy_rows` puts the CDR bytes after the
-headers in one numpy copy: no Python object and no Python step per message.
+stamp read at its offset, the CDR bytes) in the chunk's buffer in one call, dropping re-sent
+stamps on the way and noting each record's index entry: no Python object and no Python step
+per message.
 
 The layout is that of the ``mcap`` package's reference writer (:class:`mcap.writer.Writer`
 with data-section CRCs, the indexes but the attachment index): byte for byte the same file
@@ -60,7 +60,7 @@ from mcap.records import (
 from numba import njit
 
 __all__ = ['MAGIC', 'MESSAGE_OVERHEAD', 'ChunkJob', 'FinishJob', 'OpenChunk', 'Sealer',
-           'copy_rows', 'frame_rows', 'header_bytes', 'message_record', 'warm_up']
+           'frame_rows', 'header_bytes', 'message_record', 'warm_up']
 
 MAGIC = b'\x89MCAP0\r\n'
 #: Bytes of a Message record before its data: opcode, length, channel id, sequence, log time,
@@ -108,18 +108,17 @@ def _put(out, at, value, size):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def frame_rows(src, size, start, channel_id, sequence, previous, has_previous, first_of_stamp,
-               out, at, limit, entries, entry_at, rows):  # pragma: no cover - compiled
+               out, at, limit, entries, entry_at):  # pragma: no cover - compiled
     """Frame the rows ``start, start + 1, ...`` of ``src`` (messages of ``size`` bytes, one
     after the other: ``b''.join`` of a batch) as MCAP Message records in ``out`` from byte
     ``at``, each logged and published at its stamp (CDR: int32 sec, uint32 nanosec at offset
     4), with the sequence numbers after ``sequence``; with ``first_of_stamp``, a row whose
     stamp equals the one of the row before it (``previous`` before the first, if
-    ``has_previous``) is dropped (a re-send).  This writes each record's header (31 bytes)
-    and its [log time, offset] in ``entries[entry_at:]``, and the index of the row it holds in
-    ``rows``; the caller copies the rows' bytes after the headers (numpy copies rows faster
-    than a compiled loop of slices: :func:`copy_rows`).  Stops after the record that takes
-    ``at`` past ``limit`` (the chunk is full), or after the last row; ``out``, ``entries`` and
-    ``rows`` must have room for that.
+    ``has_previous``) is dropped (a re-send).  Each record's [log time, offset] goes to
+    ``entries[entry_at:]``.  Stops after the record that takes ``at`` past ``limit`` (the
+    chunk is full), or after the last row; ``out`` and ``entries`` must have room for that.
+    The GIL is kept (a numpy copy of the rows would let it go, and the bag's I/O thread, which
+    waits for it, would take it for as long as its Python step lasts: ~80 µs a call here).
 
     :return: (next row, records written, at, entry_at, last stamp, has_previous, smallest
         and largest stamp written, smallest and largest step from one written stamp to the
@@ -166,10 +165,13 @@ def frame_rows(src, size, start, channel_id, sequence, previous, has_previous, f
         _put(out, at + 11, sequence & 0xFFFF_FFFF, 4)
         _put(out, at + 15, stamp, 8)                   # log time
         _put(out, at + 23, stamp, 8)                   # publish time
+        data = out[at + 31:at + record]                # a loop of bytes over views: as fast
+        row = src[base:base + size]                    # as numpy's copy, without its slicing
+        for i in range(size):
+            data[i] = row[i]
         entries[entry_at, 0] = stamp
         entries[entry_at, 1] = at
         entry_at += 1
-        rows[written] = k
         if written == 0:
             low = high = stamp
         else:
@@ -191,36 +193,25 @@ def warm_up() -> None:
     row = np.zeros(12, dtype=np.uint8)
     row[1] = 1
     frame_rows(row, 12, 0, 1, 0, 0, False, True, np.zeros(64, dtype=np.uint8), 0, 64,
-               np.zeros((1, 2), dtype=np.uint64), 0, np.zeros(1, dtype=np.int64))
-
-
-def copy_rows(src: np.ndarray, size: int, out: np.ndarray, at: int, rows: np.ndarray) -> None:
-    """Copy the rows ``rows`` of ``src`` (rows of ``size`` bytes) after the headers that
-    :func:`frame_rows` wrote from byte ``at`` of ``out``: the records' data."""
-    count = rows.shape[0]
-    if not count:
-        return
-    record = MESSAGE_OVERHEAD + size
-    data = out[at:at + count * record].reshape(count, record)[:, MESSAGE_OVERHEAD:]
-    table = src.reshape(-1, size)
-    first = int(rows[0])
-    if int(rows[-1]) - first == count - 1:            # no re-send dropped: one block
-        data[...] = table[first:first + count]
-    else:
-        data[...] = table[rows]
+               np.zeros((1, 2), dtype=np.uint64), 0)
 
 
 @dataclass
 class ChunkJob:
-    """A closed chunk, not yet sealed: its records, uncompressed, and their index."""
+    """A closed chunk, not yet compressed: its records, uncompressed, their CRC32, and its
+    message index records (all made in the writer's thread, so that the thread that seals it
+    has one compression and one write to do, and few turns of the GIL to take)."""
 
     data: np.ndarray                   # uint8: the records
+    crc: int
     start: int
     end: int
     messages: int
-    #: (channel id, (k, 2) uint64 array of [log time, offset in ``data``]) in the order of
-    #: each channel's first message in the chunk
-    index: list[tuple[int, np.ndarray]]
+    #: the message index records, one after the other
+    index: bytes
+    #: (channel id, offset of its message index record in ``index``), in the order of each
+    #: channel's first message in the chunk
+    index_offsets: list[tuple[int, int]]
 
 
 @dataclass
@@ -299,13 +290,21 @@ class OpenChunk:
         self.span(1, log_time, log_time)
 
     def take(self) -> ChunkJob | None:
-        """The chunk as a job, and a fresh chunk in its place; None (and the chunk kept, with
-        its definitions) if it holds no message, as the reference writer does."""
+        """The chunk as a job (its CRC32 and message index records made here), and a fresh
+        chunk in its place; None (and the chunk kept, with its definitions) if it holds no
+        message, as the reference writer does."""
         if not self.messages:
             return None
-        job = ChunkJob(self.buffer[:self.size], self.start, self.end, self.messages,
-                       [(channel_id, entries[:used]) for channel_id, (entries, used)
-                        in self.index.items()])
+        data = self.buffer[:self.size]
+        parts, offsets, at = [], [], 0
+        for channel_id, (entries, used) in self.index.items():
+            entry_bytes = entries[:used].tobytes()
+            parts += [_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(entry_bytes),
+                                       channel_id, len(entry_bytes)), entry_bytes]
+            offsets.append((channel_id, at))
+            at += 9 + 2 + 4 + len(entry_bytes)
+        job = ChunkJob(data, zlib.crc32(data), self.start, self.end, self.messages,
+                       b''.join(parts), offsets)
         self.__init__(self.buffer.shape[0])
         return job
 
@@ -333,42 +332,57 @@ class Sealer:
 
     def emit(self, item: bytes | ChunkJob | FinishJob) -> bytes:
         """The file's next bytes for ``item`` (the caller writes them, in this order)."""
-        if isinstance(item, ChunkJob):
-            data = self._seal(item)
-        elif isinstance(item, FinishJob):
-            data = self._finish(item)
+        return self.emit_all([item])
+
+    def emit_all(self, items: Sequence[bytes | ChunkJob | FinishJob]) -> bytes:
+        """The file's next bytes for ``items``, in this order: the chunks among them
+        compressed by one call (``multi_compress_to_buffer``: the GIL let go once for all)."""
+        chunks = [item.data for item in items if isinstance(item, ChunkJob)]
+        if self._compressor is not None and len(chunks) > 1:
+            packed = iter(self._compressor.multi_compress_to_buffer(chunks))
+        elif self._compressor is not None:
+            packed = iter([self._compressor.compress(chunk) for chunk in chunks])
         else:
-            data = item
-        self.data_crc = zlib.crc32(data, self.data_crc)
-        self.position += len(data)
+            packed = iter(chunks)
+        parts = []
+        checked = 0                       # parts[:checked] are in data_crc
+        for item in items:
+            if isinstance(item, ChunkJob):
+                data = self._seal(item, next(packed))
+            elif isinstance(item, FinishJob):
+                for part in parts[checked:]:
+                    self.data_crc = zlib.crc32(part, self.data_crc)
+                checked = len(parts) + 1              # the end is no data to check
+                data = self._finish(item)
+            else:
+                data = item
+            self.position += len(data)
+            parts.append(data)
+        data = parts[0] if len(parts) == 1 else b''.join(parts)
+        if checked == 0:
+            self.data_crc = zlib.crc32(data, self.data_crc)
+        else:
+            for part in parts[checked:]:
+                self.data_crc = zlib.crc32(part, self.data_crc)
         return data
 
-    def _seal(self, job: ChunkJob) -> bytes:
-        raw = job.data
-        crc = zlib.crc32(raw)
-        packed = self._compressor.compress(raw) if self._compressor is not None else raw
+    def _seal(self, job: ChunkJob, packed) -> bytes:
+        """The chunk record and its message index records, at :attr:`position`."""
         name = self.compression.encode()
         body_length = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(packed)
-        parts = [_CHUNK_HEAD.pack(Opcode.CHUNK, body_length, job.start, job.end, len(raw), crc),
-                 struct.pack('<I', len(name)), name, struct.pack('<Q', len(packed)), packed]
         chunk_length = 9 + body_length
-        offsets = {}
-        at = self.position + chunk_length
-        index_start = at
-        for channel_id, entries in job.index:
-            entry_bytes = entries.tobytes()
-            parts.append(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(entry_bytes),
-                                          channel_id, len(entry_bytes)))
-            parts.append(entry_bytes)
-            offsets[channel_id] = at
-            at += 9 + 2 + 4 + len(entry_bytes)
+        index_start = self.position + chunk_length
         self.chunk_indexes.append(ChunkIndex(
             message_start_time=job.start, message_end_time=job.end,
             chunk_start_offset=self.position, chunk_length=chunk_length,
-            message_index_offsets=offsets, message_index_length=at - index_start,
-            compression=self.compression, compressed_size=len(packed),
-            uncompressed_size=len(raw)))
-        return b''.join(parts)
+            message_index_offsets={channel_id: index_start + at
+                                   for channel_id, at in job.index_offsets},
+            message_index_length=len(job.index), compression=self.compression,
+            compressed_size=len(packed), uncompressed_size=len(job.data)))
+        return b''.join([_CHUNK_HEAD.pack(Opcode.CHUNK, body_length, job.start, job.end,
+                                          len(job.data), job.crc),
+                         struct.pack('<I', len(name)), name, struct.pack('<Q', len(packed)),
+                         packed, job.index])
 
     def _finish(self, job: FinishJob) -> bytes:
         """Metadata records, data end, summary, footer and magic (mcap's Writer.finish)."""
