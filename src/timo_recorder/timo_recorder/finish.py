@@ -38,7 +38,7 @@ from mcap.records import (
 
 from timo_recorder.bag_check import MAGIC, FileCheck, _message_index, check_file
 
-__all__ = ['FinishError', 'finish_in_place']
+__all__ = ['FinishError', 'finish_in_place', 'summary_section']
 
 _HEAD = struct.Struct('<BQ')
 
@@ -134,18 +134,34 @@ def _chunk_head_length(body) -> int:
     return 32 + name_length + 8
 
 
+def summary_section(summary_start: int, groups) -> bytes:
+    """The summary section from byte ``summary_start`` on, as mcap's ``Writer.finish`` writes
+    it: each group of records (``(opcode, records)``, mcap record objects) with its summary
+    offset, the footer with the summary's CRC, and the magic."""
+    builder = RecordBuilder()
+    offsets: list[SummaryOffset] = []
+    for opcode, records in groups:
+        start = builder.count
+        for record in records:
+            record.write(builder)
+        offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
+                                     group_length=builder.count - start))
+    summary_offset_start = summary_start + builder.count
+    for offset in offsets:
+        offset.write(builder)
+    summary = builder.end()
+    crc = zlib.crc32(summary)
+    crc = zlib.crc32(struct.pack('<BQQQ', Opcode.FOOTER, 8 + 8 + 4, summary_start,
+                                 summary_offset_start), crc)
+    footer = RecordBuilder()
+    Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
+           summary_crc=crc).write(footer)
+    return summary + footer.end() + MAGIC
+
+
 def _summary(check: FileCheck, kept, summary_start: int, metadata_at: int,
              metadata_length: int) -> bytes:
     """The summary section, footer and magic for the ``kept`` chunks (mcap's Writer.finish)."""
-    builder = RecordBuilder()
-    offsets: list[SummaryOffset] = []
-
-    def group(opcode: Opcode, write) -> None:
-        start = builder.count
-        write()
-        offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
-                                     group_length=builder.count - start))
-
     counts: dict[int, int] = {}
     indexes = []
     first = last = None
@@ -167,29 +183,19 @@ def _summary(check: FileCheck, kept, summary_start: int, metadata_at: int,
             message_index_length=0 if index_end is None else
             _index_end(check.path, index_end) - index_start,
             compression=compression, compressed_size=compressed, uncompressed_size=size))
-    group(Opcode.SCHEMA, lambda: [s.write(builder) for _, s in sorted(check.schemas.items())])
-    group(Opcode.CHANNEL, lambda: [c.write(builder)
-                                   for _, c in sorted(check.channels.items())])
-    group(Opcode.STATISTICS, lambda: Statistics(
-        message_count=sum(counts.values()), schema_count=len(check.schemas),
-        channel_count=len(check.channels), attachment_count=0, metadata_count=1,
-        chunk_count=len(kept), message_start_time=first or 0, message_end_time=last or 0,
-        channel_message_counts={cid: counts.get(cid, 0) for cid in sorted(check.channels)},
-    ).write(builder))
-    group(Opcode.CHUNK_INDEX, lambda: [i.write(builder) for i in indexes])
-    group(Opcode.METADATA_INDEX, lambda: MetadataIndex(
-        offset=metadata_at, length=metadata_length, name='rosbag2').write(builder))
-    summary_offset_start = summary_start + builder.count
-    for offset in offsets:
-        offset.write(builder)
-    summary = builder.end()
-    crc = zlib.crc32(summary)
-    crc = zlib.crc32(struct.pack('<BQQQ', Opcode.FOOTER, 8 + 8 + 4, summary_start,
-                                 summary_offset_start), crc)
-    footer = RecordBuilder()
-    Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
-           summary_crc=crc).write(footer)
-    return summary + footer.end() + MAGIC
+    return summary_section(summary_start, [
+        (Opcode.SCHEMA, [s for _, s in sorted(check.schemas.items())]),
+        (Opcode.CHANNEL, [c for _, c in sorted(check.channels.items())]),
+        (Opcode.STATISTICS, [Statistics(
+            message_count=sum(counts.values()), schema_count=len(check.schemas),
+            channel_count=len(check.channels), attachment_count=0, metadata_count=1,
+            chunk_count=len(kept), message_start_time=first or 0, message_end_time=last or 0,
+            channel_message_counts={cid: counts.get(cid, 0) for cid in sorted(check.channels)},
+        )]),
+        (Opcode.CHUNK_INDEX, indexes),
+        (Opcode.METADATA_INDEX, [MetadataIndex(offset=metadata_at, length=metadata_length,
+                                               name='rosbag2')]),
+    ])
 
 
 def _chunk_fields(head: bytes) -> tuple[int, int, int, int, str, int]:

@@ -49,20 +49,20 @@ from mcap.records import (
     Channel,
     ChunkIndex,
     DataEnd,
-    Footer,
     Header,
     Metadata,
     MetadataIndex,
     Schema,
     Statistics,
-    SummaryOffset,
 )
 from numba import njit
+
+from timo_recorder.bag_check import MAGIC
+from timo_recorder.finish import summary_section
 
 __all__ = ['MAGIC', 'MESSAGE_OVERHEAD', 'ChunkJob', 'FinishJob', 'OpenChunk', 'Sealer',
            'frame_rows', 'header_bytes', 'message_record', 'warm_up']
 
-MAGIC = b'\x89MCAP0\r\n'
 #: Bytes of a Message record before its data: opcode, length, channel id, sequence, log time,
 #: publish time.
 MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
@@ -399,34 +399,15 @@ class Sealer:
         DataEnd(data_section_crc=crc).write(builder)
         head += builder.end()
         summary_start = self.position + len(head)
-        summary = RecordBuilder()
-        offsets: list[SummaryOffset] = []
-
-        def group(opcode: Opcode, records) -> None:
-            start = summary.count
-            for record in records:
-                record.write(summary)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
-                                         group_length=summary.count - start))
-
-        group(Opcode.SCHEMA, job.schemas)
-        group(Opcode.CHANNEL, job.channels)
-        group(Opcode.STATISTICS, [Statistics(
-            message_count=sum(job.channel_counts.values()), schema_count=len(job.schemas),
-            channel_count=len(job.channels), attachment_count=0,
-            metadata_count=len(job.metadata), chunk_count=len(self.chunk_indexes),
-            message_start_time=job.start, message_end_time=job.end,
-            channel_message_counts=dict(job.channel_counts))])
-        group(Opcode.CHUNK_INDEX, self.chunk_indexes)
-        group(Opcode.METADATA_INDEX, metadata_indexes)
-        summary_offset_start = summary_start + summary.count
-        for offset in offsets:
-            offset.write(summary)
-        summary_data = summary.end()
-        summary_crc = zlib.crc32(summary_data)
-        summary_crc = zlib.crc32(struct.pack('<BQQQ', Opcode.FOOTER, 8 + 8 + 4, summary_start,
-                                             summary_offset_start), summary_crc)
-        footer = RecordBuilder()
-        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
-               summary_crc=summary_crc).write(footer)
-        return head + summary_data + footer.end() + MAGIC
+        return head + summary_section(summary_start, [
+            (Opcode.SCHEMA, job.schemas),
+            (Opcode.CHANNEL, job.channels),
+            (Opcode.STATISTICS, [Statistics(
+                message_count=sum(job.channel_counts.values()), schema_count=len(job.schemas),
+                channel_count=len(job.channels), attachment_count=0,
+                metadata_count=len(job.metadata), chunk_count=len(self.chunk_indexes),
+                message_start_time=job.start, message_end_time=job.end,
+                channel_message_counts=dict(job.channel_counts))]),
+            (Opcode.CHUNK_INDEX, self.chunk_indexes),
+            (Opcode.METADATA_INDEX, metadata_indexes),
+        ])
