@@ -2,6 +2,7 @@
 #
 #   make setup   create/update .venv (idempotent; a stamp makes the second run instant)
 #   make test    setup + ruff check + the whole pytest suite, with the ament index pointed at .venv
+#   make test-stress  the timing-sensitive modules beside a CPU hog on every core, 3 times
 #   make lint    ruff check
 #   make format  ruff format
 #   make bench   setup + every bench/*.py
@@ -25,10 +26,10 @@ export PATH := $(VENV)/bin:$(PATH)
 # Keep DDS discovery on this machine (Jazzy's knob); tests must not talk to other hosts.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: help setup test lint format bench colcon demo freeze clean
+.PHONY: help setup test test-stress lint format bench colcon demo freeze clean
 
 help:
-	@sed -n '3,12p' Makefile | sed 's/^# //'
+	@sed -n '3,13p' Makefile | sed 's/^# //'
 
 setup:
 	@bash scripts/setup_env.sh
@@ -36,6 +37,10 @@ setup:
 test: setup
 	$(VENV)/bin/ruff check --quiet .
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# STRESS_RUNS=1 for one run (CI); scripts/stress.py --help for the modules and the hogs.
+test-stress: setup
+	$(PY) scripts/stress.py $(STRESS_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check .
