@@ -217,3 +217,30 @@ class TimeProbe:
     def destroy(self) -> None:
         self._executor.shutdown()
         self.node.destroy_node()
+
+
+class OutputLines:
+    """The lines a process writes to its stdout pipe, read in a thread as they come, so a test
+    can wait for one (a condition) while the process runs; :attr:`text` is all of it."""
+
+    def __init__(self, proc) -> None:
+        import threading
+        self.lines: list[str] = []
+        self._thread = threading.Thread(target=self._read, args=(proc.stdout,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            self.lines.append(line)
+
+    @property
+    def text(self) -> str:
+        return ''.join(self.lines)
+
+    def wait_for(self, text: str, timeout: float) -> bool:
+        return wait_for(lambda: text in self.text, timeout, 0.02)
+
+    def finish(self, timeout: float = 60.0) -> str:
+        """Everything, once the process closed its output."""
+        self._thread.join(timeout)
+        return self.text

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from graph_support import Probe, graph_domain, wait_for
+from graph_support import OutputLines, Probe, graph_domain, wait_for
 
 from timo_analysis.analysis import load_bag
 from timo_bringup.twin import (
@@ -192,17 +192,22 @@ def test_container_and_nodes_stop_cleanly_on_signals(domain, mode, sig) -> None:
 
 @pytest.mark.parametrize('layout', ['composed', 'processes'])
 def test_timo_twin_stops_cleanly_on_ctrl_c(domain, layout) -> None:
-    """Ctrl-C (SIGINT) in the middle of `timo twin`: exit 0, the outcome says it was stopped,
-    no traceback."""
+    """Ctrl-C (SIGINT) in the middle of `timo twin` (once the loop ran its first 2000
+    periods): exit 0, the outcome says it was stopped, no traceback."""
     env, procs, tmp_path = domain
     proc = subprocess.Popen(
         [sys.executable, '-m', 'timo_cli.cli', 'twin', '--layout', layout, '--quiet',
          '--set', 'timo_plant.duration=0.0', '--log-dir', str(tmp_path)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     procs.append(proc)
-    time.sleep(8.0)
+    output = OutputLines(proc)
+    plant_log = tmp_path / 'plant.log'
+    assert wait_for(lambda: 'progress: t = 1 s' in output.text or (
+        plant_log.exists() and 'progress: t = 1 s' in plant_log.read_text()), 120.0), \
+        output.text[-3000:]
     proc.send_signal(signal.SIGINT)
-    out, _ = proc.communicate(timeout=60)
+    proc.wait(timeout=60)
+    out = output.finish()
     assert proc.returncode == 0, out[-3000:]
     assert 'stopped (signal)' in out and 'Traceback' not in out and 'FATAL' not in out, out
 

@@ -266,7 +266,9 @@ def test_parameters_and_services_from_a_client(domain) -> None:
     assert client.wait(lambda: {theta, k1, '/timo_plant.duration'} <= names(), 30.0), names()
     assert next(p for p in client.get_parameters([k1]))['value'] == 50.0
     client.subscribe_parameters([theta, k1, k2])
-    time.sleep(0.2)
+    # a request answered after the subscription (the server handles a client's messages in
+    # order): the subscription is in place before the first change
+    client.get_parameters([theta])
 
     client.set_parameters([{'name': theta, 'value': 0.8, 'type': 'float64'}])
     assert probe.spin_until(lambda: probe.get_parameter(topics.CONTROLLER_NODE,

@@ -31,9 +31,10 @@ def context():
     rclpy.shutdown(context=ctx)
 
 
-def _record(context, tmp_path, count: int, **params):
+def _record(context, tmp_path, count: int, before_finish=None, **params):
     """Publish ``count`` boundary_state messages through the hand-off into a recorder of that
-    topic; returns (report, longest publish call in s)."""
+    topic, call ``before_finish()`` (if given), finish; returns (report, longest publish call
+    in s)."""
     plant = rclpy.create_node('timo_plant', context=context)
     publisher = intra.Publisher(plant, JointState, topics.BOUNDARY_STATE, topics.CONTROL_QOS)
     overrides = [Parameter('output', value=str(tmp_path / 'bag')),
@@ -53,6 +54,8 @@ def _record(context, tmp_path, count: int, **params):
             if k % 50 == 0:
                 executor.spin_once(timeout_sec=0.0)      # the recorder's encoding timer
                 time.sleep(0.001)
+        if before_finish is not None:
+            before_finish()
         return recorder.finish(), longest
     finally:
         executor.shutdown()
@@ -61,23 +64,38 @@ def _record(context, tmp_path, count: int, **params):
 
 
 def test_a_stalled_disk_drops_from_the_cache_counted_exactly(context, tmp_path, monkeypatch):
-    """Every file write of the bag takes 50 ms: the bytes waiting for the disk pass
-    max_pending_bytes, encoding pauses, the 200-message cache overflows.  The publisher never
-    waits (no publish call near the disk's 50 ms), and the bag's count plus the counted drops
-    is every message published; the bag holds them in order, no stamp twice."""
-    class SlowDisk(bag_writer.BackgroundFile):
+    """The bag's disk stops: every file write waits until the test lets the disk go on.  The
+    bytes waiting for it pass max_pending_bytes, encoding pauses, the 200-message cache
+    overflows.  All 6000 messages are published while the disk stands still (a publisher
+    that waited for the disk would never get there: a watchdog lets the disk go after 120 s
+    and the test fails), then the disk goes on: the bag's count plus the counted drops is
+    every message published; the bag holds them in order, no stamp twice."""
+    import threading
+    disk_goes_on = threading.Event()
+
+    class StoppedDisk(bag_writer.BackgroundFile):
         def _write_all(self, data: bytes) -> None:
-            time.sleep(0.05)
+            disk_goes_on.wait()
             super()._write_all(data)
-    monkeypatch.setattr(bag_writer, 'BackgroundFile', SlowDisk)
+    monkeypatch.setattr(bag_writer, 'BackgroundFile', StoppedDisk)
+    watchdog = threading.Timer(120.0, disk_goes_on.set)
+    watchdog.start()
+    published_while_stopped = []
+
+    def release() -> None:
+        published_while_stopped.append(not disk_goes_on.is_set())
+        disk_goes_on.set()
     count = 6000
-    report, longest = _record(context, tmp_path, count, cache_depth=200,
-                              max_pending_bytes=20_000, chunk_size=8192, writer_period=0.002)
+    try:
+        report, _ = _record(context, tmp_path, count, before_finish=release, cache_depth=200,
+                            max_pending_bytes=20_000, chunk_size=8192, writer_period=0.002)
+    finally:
+        watchdog.cancel()
+    assert published_while_stopped == [True], 'the publisher waited for the stopped disk'
     written = report['counts']['/boundary_state']
     dropped = report['cache_drops']['boundary_state']
     assert dropped > 0 and written + dropped == count
     assert report['drops'] == dropped
-    assert longest < 0.02, f'a publish waited {longest:.3f} s for the disk'
     with open_bag(tmp_path / 'bag') as bag:
         stamps = [m.log_time_ns for m in bag.messages()]
     assert len(stamps) == written and stamps == sorted(set(stamps))

@@ -384,7 +384,16 @@ def test_topic_list_echo_hz_on_a_running_twin(domain) -> None:
     hz = subprocess.Popen(TIMO + ['topic', 'hz', '/clock', '--window', '200'], env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     procs += [echo, hz]
-    time.sleep(1.5)
+    # the loop starts once echo and hz are in the graph (so both see it from its start)
+    watcher = create_node('topic_watcher')
+    try:
+        deadline = time.monotonic() + 60.0
+        while (watcher.count_subscribers('/boundary_state') < 1
+               or watcher.count_subscribers('/clock') < 1):
+            assert time.monotonic() < deadline, 'timo topic echo / hz never subscribed'
+            spin_once(watcher, timeout_sec=0.05)
+    finally:
+        watcher.destroy_node()
     controller, _ = start_node('controller', PAPER_SCENARIO, env=env, log_dir=tmp_path)
     procs.append(controller)
     out, err = echo.communicate(timeout=40)
