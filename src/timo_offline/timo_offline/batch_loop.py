@@ -25,10 +25,16 @@ The Python loop stays the reference: it is what the ROS graph is tested against.
 Sampling per control period k (as in ``run_scenario``): record y_k, the estimates, d(t_k) and
 E(t_k) (profiles every ``profile_decimation`` rows); answer y_k with c_k (closed loop); check the
 row; integrate Tc/Δt plant steps with c_k held.
+
+Beside it, :func:`replay_inputs` (:func:`replay_compiled`) drives the plant open loop with
+*given* inputs (an arm's recorded ``applied_command``, for ``timo calibrate``) and records only
+its exact measurement; its reference is :func:`timo_offline.closed_loop.replay_reference`, the
+Python :class:`Plant` fed the same inputs, and the two give the same bits.
 """
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +57,7 @@ from timo_offline.closed_loop import (
     empty_arrays,
 )
 from timo_offline.scenario import Scenario
-from timo_sim_node.core import Plant
+from timo_sim_node.core import InitialState, Plant, PlantParameters
 from timo_sim_node.core.kernel import advance
 from timo_sim_node.core.observers import energy_into, measure_into
 from timo_sim_node.core.realism import apply_event, noise_table
@@ -179,6 +185,57 @@ def closed_loop_compiled(
     return k_end, -1, 0.0
 
 
+@njit(cache=True)
+def replay_compiled(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
+                    clamped, dt, steps, dist, inputs, held, measurement
+                    ):  # pragma: no cover - compiled
+    """Drive the plant open loop with given inputs and record its exact measurement per row.
+
+    Row k records y_k (``observers.measure_into``), then the plant integrates the ``steps``
+    steps of period k with the inputs of that period: an input with ``held[i]`` is c_k,i held
+    (zero-order hold, :meth:`Plant.advance`); the others are a signal sampled at the step ends,
+    linear from c_k,i at t_k to c_{k+1},i at t_{k+1} (:meth:`Plant.advance_inputs`, the way the
+    plant applies a lagged actuator's output).  Rows 0 .. R − 1 with R = ``measurement.shape[0]``.
+
+    :param dist: ((R − 1) steps + 1, 3) disturbances at every plant step time.
+    :param inputs: (R, 3) inputs (u, γ1, γ2) of each row (row R − 1 is read only where an input
+        is sampled: the end value of the last period).
+    :param held: (3,) bool.
+    :param measurement: (R, 10) written.
+    """
+    rows = measurement.shape[0]
+    n = w.shape[0] - 1
+    acc = np.zeros((2, n + 1))
+    forcing = np.zeros((steps + 1, 3))
+    zero = np.zeros(3)
+    all_held = held[0] and held[1] and held[2]
+    # disturbance column of each input: d1 with u, d2 with γ2, d3 with γ1
+    columns = (0, 2, 1)
+    for k in range(rows):
+        measure_into(w, phi, v, phid, hub, z, dz, measurement[k])
+        if k + 1 == rows:
+            break
+        first = k * steps
+        window = dist[first:first + steps + 1]
+        c = inputs[k]
+        if all_held:
+            advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
+                    clamped, dt, c, window, acc)
+            continue
+        nxt = inputs[k + 1]
+        for i in range(3):
+            column = columns[i]
+            for j in range(steps + 1):
+                if held[i]:
+                    value = c[i]
+                else:
+                    s = j / steps
+                    value = (1.0 - s) * c[i] + s * nxt[i]
+                forcing[j, column] = window[j, column] + value
+        advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear, clamped,
+                dt, zero, forcing, acc)
+
+
 def _dependency_digest() -> str:
     """SHA-256 of the sources compiled into :func:`closed_loop_compiled` from other files."""
     import hashlib
@@ -194,29 +251,32 @@ def _dependency_digest() -> str:
 
 
 def _drop_stale_cache() -> None:
-    """Flush the on-disk cache of the loop when a function it calls from another file changed.
+    """Flush the on-disk cache of the loops when a function they call from another file
+    changed.
 
-    numba's cache of a function is invalidated by a change of *its own* file only; the loop
-    carries compiled copies of the kernel, the observers and the controller's laws, which
+    numba's cache of a function is invalidated by a change of *its own* file only; the loops
+    carry compiled copies of the kernel, the observers and the controller's laws, which
     would stay stale after an edit of those files.  A stamp beside the cache holds their
     digest.
     """
-    cache = getattr(closed_loop_compiled, '_cache', None)
-    path = getattr(cache, 'cache_path', None)
-    if cache is None or path is None:
-        return
-    stamp = Path(path) / 'batch_loop.closed_loop_compiled.deps'
-    digest = _dependency_digest()
-    try:
-        if stamp.read_text() == digest:
-            return
-    except OSError:
-        pass
-    cache.flush()
-    try:
-        stamp.write_text(digest)
-    except OSError:
-        pass                            # an unwritable cache: numba will not save either
+    digest = None
+    for function in (closed_loop_compiled, replay_compiled):
+        cache = getattr(function, '_cache', None)
+        path = getattr(cache, 'cache_path', None)
+        if cache is None or path is None:
+            continue
+        stamp = Path(path) / f'batch_loop.{function.__name__}.deps'
+        digest = digest or _dependency_digest()
+        try:
+            if stamp.read_text() == digest:
+                continue
+        except OSError:
+            pass
+        cache.flush()
+        try:
+            stamp.write_text(digest)
+        except OSError:
+            pass                        # an unwritable cache: numba will not save either
 
 
 _drop_stale_cache()
@@ -276,6 +336,40 @@ def run_compiled(scenario: Scenario, open_loop: bool = False,
                            float(value), divergence_bound,
                            assemble_record(raw, scenario, plant.z, open_loop, rows=rows))
     return assemble_record(raw, scenario, plant.z, open_loop)
+
+
+def replay_inputs(params: PlantParameters, initial: InitialState, dist: NDArray[np.float64],
+                  inputs: NDArray[np.float64], held: Sequence[bool], steps: int
+                  ) -> NDArray[np.float64]:
+    """The exact boundary measurement of the plant driven open loop by given inputs.
+
+    The compiled counterpart of :func:`timo_offline.closed_loop.replay_reference` (the same
+    bits): the plant of ``params`` starts at ``initial`` and row k records y_k, then period k
+    is integrated with the inputs of row k (``held``) or from row k to row k + 1 (sampled), see
+    :func:`replay_compiled`.
+
+    :param dist: ((R − 1) steps + 1, 3) the disturbance (d1, d2, d3) at every plant step time
+        k Δt (what ``Plant.advance`` samples).
+    :param inputs: (R, 3) the inputs (u, γ1, γ2) of each row.
+    :param held: per input, True: held over its period; False: sampled (linear in between).
+    :param steps: plant steps per control period.
+    :return: (R, 10) measurements in ``layout.MEASUREMENT_FIELDS`` order.
+    """
+    inputs = np.ascontiguousarray(inputs, dtype=np.float64)
+    rows = inputs.shape[0]
+    if inputs.ndim != 2 or inputs.shape[1] != layout.COMMAND_SIZE or rows < 1:
+        raise ValueError(f'inputs must be (rows, {layout.COMMAND_SIZE}), got {inputs.shape}')
+    if dist.shape != ((rows - 1) * steps + 1, 3):
+        raise ValueError(f'dist must be ({(rows - 1) * steps + 1}, 3) for {rows} rows of '
+                         f'{steps} steps, got {dist.shape}')
+    plant = Plant(params, initial=initial, disturbance='zero')
+    out = np.empty((rows, layout.MEASUREMENT_SIZE))
+    replay_compiled(plant.w, plant.phi, plant.v, plant.phid, plant.hub, plant.z, plant._inv_m,
+                    plant._inv_j, plant._inv_hub, plant._dz, params.bending_stiffness,
+                    params.shear_stiffness, params.hub_clamped, params.time_step, steps,
+                    np.ascontiguousarray(dist, dtype=np.float64), inputs,
+                    np.array([bool(h) for h in held]), out)
+    return out
 
 
 def _sensor_arguments(scenario: Scenario, count: int) -> tuple:

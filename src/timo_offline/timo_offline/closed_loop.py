@@ -16,13 +16,16 @@ actuators (saturation, lag: ``u_applied`` ...).  The row check reads the exact y
 
 Recorded arrays (:data:`ARRAY_DOCS` documents every name written to the ``.npz``); a row per
 control instant k = 0..K (K = duration/Tc), the last row's command never being applied.
+
+:func:`replay_reference` is the plant alone driven open loop by given inputs (the reference of
+the compiled replay ``timo_offline.batch_loop.replay_inputs`` that ``timo calibrate`` uses).
 """
 from __future__ import annotations
 
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +34,8 @@ from numpy.typing import NDArray
 from timo_controller_node.core import initial_state, update
 from timo_msgs_py import layout
 from timo_offline.scenario import ROS_PARAMETERS, Scenario
-from timo_sim_node.core import Plant
+from timo_sim_node.core import InitialState, Plant, PlantParameters
+from timo_sim_node.core.disturbances import Disturbance
 from timo_sim_node.core.realism import Actuators, Sensor, apply_event, event_arrays
 
 #: Every array of a run record, with its shape and units (K+1 rows, P profile rows; E events).
@@ -236,6 +240,43 @@ def run_scenario(scenario: Scenario, open_loop: bool = False,
         if progress is not None and (k % report_every == 0 or k + 1 == count):
             progress(k, count - 1)
     return assemble_record(raw, scenario, plant.z, open_loop)
+
+
+def replay_reference(params: PlantParameters, initial: InitialState, disturbance: Disturbance,
+                     inputs: NDArray, held: Sequence[bool], steps: int) -> NDArray:
+    """The plant driven open loop by given inputs, through :class:`Plant` (the reference of
+    :func:`timo_offline.batch_loop.replay_inputs`, which gives the same bits).
+
+    Row k records ``plant.measurement()`` (y_k, exact); then period k is integrated: with every
+    input held, ``plant.advance(steps, c_k)`` (zero-order hold, as the plant applies a command);
+    otherwise ``plant.advance_inputs`` with the held inputs at c_k and the others sampled at the
+    step ends, linear from c_k at t_k to c_{k+1} at t_{k+1} (as the plant applies a lagged
+    actuator's output, which ``applied_command`` records at each t_k).
+
+    :param disturbance: a function of time (the scenario's shape and scale).
+    :param inputs: (R, 3) the inputs (u, γ1, γ2) of each row, ``layout.COMMAND_FIELDS`` order.
+    :param held: per input, True: held over its period; False: sampled.
+    :return: (R, 10) measurements.
+    """
+    plant = Plant(params, initial=initial, disturbance=disturbance)
+    inputs = np.asarray(inputs, dtype=np.float64)
+    rows = inputs.shape[0]
+    out = np.empty((rows, layout.MEASUREMENT_SIZE))
+    fractions = [j / steps for j in range(steps + 1)]
+    all_held = all(held)
+    for k in range(rows):
+        out[k] = plant.measurement()
+        if k + 1 == rows:
+            break
+        c = inputs[k].tolist()
+        if all_held:
+            plant.advance(steps, c)
+            continue
+        nxt = inputs[k + 1].tolist()
+        plant.advance_inputs(steps, [
+            [c[i] if held[i] else (1.0 - s) * c[i] + s * nxt[i] for i in range(3)]
+            for s in fractions])
+    return out
 
 
 def empty_arrays(count: int, every: int, nodes: int) -> dict[str, NDArray]:
