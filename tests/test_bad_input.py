@@ -150,7 +150,8 @@ BAD_SETS = [
 
 #: The verbs that read a scenario, each as it must refuse before starting anything.
 SCENARIO_VERBS = [('sim', '--out', 'never.npz'), ('stability',), ('twin', '--quiet'),
-                  ('demo', '--out', 'never_bags')]
+                  ('demo', '--out', 'never_bags'),
+                  ('calibrate', 'never_bag', '--out', 'never_calibration')]
 
 
 def _scenario_file(tmp_path: Path, content: str | bytes) -> Path:
@@ -174,6 +175,7 @@ def test_a_bad_scenario_file_is_one_line_naming_the_file(name, content, message,
         assert code == 2, (verb, err)
         assert message in line and str(path) in line, (verb, line)
     assert not (tmp_path / 'never.npz').exists() and not (tmp_path / 'never_bags').exists()
+    assert not (tmp_path / 'never_calibration').exists()
 
 
 @pytest.mark.parametrize('text, message', BAD_SETS, ids=[case[0] for case in BAD_SETS])
