@@ -165,7 +165,7 @@ def test_truth_without_noise_is_found_to_0_1_percent(tmp_path: Path) -> None:
             f'timo_plant.{key}']['estimate']
 
 
-def test_truth_arm_recorded_over_ros(tmp_path: Path) -> None:
+def test_truth_arm_recorded_over_ros(tmp_path: Path, capsys) -> None:
     """End to end, the issue's truth test: the truth arm recorded over ROS
     (`timo twin --record`, composed, lock-step, 2 s), calibrated with `timo calibrate` from the
     paper's values (seven parameters and ten biases), a holdout run of the same arm
@@ -186,10 +186,12 @@ def test_truth_arm_recorded_over_ros(tmp_path: Path) -> None:
         'timo_plant.duration=2.0', 'timo_plant.noise_seed=2',
         'timo_controller.theta_desired=0.9')))
     out = tmp_path / 'calibration'
-    result = _timo('calibrate', str(bag), '--holdout', str(holdout), '--out', str(out),
-                   '--params', ','.join(TRUTH_KEYS))
-    assert result.returncode == 0, result.stderr
-    assert 'first window' in result.stderr and 'reweighted' in result.stderr   # progress
+    from timo_cli.cli import main
+    code = main(['calibrate', str(bag), '--holdout', str(holdout), '--out', str(out),
+                 '--params', ','.join(TRUTH_KEYS)])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert 'first window' in err and 'reweighted' in err          # progress, stage by stage
     document = json.loads((out / 'calibration.json').read_text())
     truth = _arm_values()
     noise = {c: truth[f'noise_{c}'] for c in layout.MEASUREMENT_FIELDS}

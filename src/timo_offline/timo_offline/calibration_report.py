@@ -25,8 +25,10 @@ from numpy.typing import NDArray
 
 from timo_msgs_py import layout
 from timo_offline.calibration import (
+    BIAS_KEYS,
     CHANNELS,
     DELAY_KEY,
+    WEAK_NONLINEARITY,
     WEAK_RELATIVE_HALF_WIDTH,
     WEAK_VIF,
     Calibration,
@@ -72,6 +74,9 @@ def calibration_document(result: Calibration) -> dict[str, Any]:
             'constrained': p.constrained,
             'relative_half_width': _number(p.relative_half_width),
             'vif': _number(p.vif),
+            'curvature': [_number(c) for c in p.curvature],
+            'profile_ci95': None if p.profile_ci95 is None else [
+                _number(p.profile_ci95[0]), _number(p.profile_ci95[1])],
             'why': p.why,
         }
     holdout = None
@@ -102,7 +107,7 @@ def calibration_document(result: Calibration) -> dict[str, Any]:
         'cost_per_dof': _number(result.cost_per_dof),
         'residuals': result.residual_count,
         'thresholds': {'weak_relative_half_width': WEAK_RELATIVE_HALF_WIDTH,
-                       'weak_vif': WEAK_VIF},
+                       'weak_vif': WEAK_VIF, 'weak_nonlinearity': WEAK_NONLINEARITY},
         'stages': [{'name': s.name, 'window_s': s.window, 'replays': s.evaluations,
                     'cost_per_dof': _number(s.cost_per_dof), 'seconds': round(s.seconds, 3),
                     'sensor_delay': s.delay} for s in result.stages],
@@ -182,6 +187,14 @@ def write_figures(result: Calibration, out: Path) -> dict[str, Path]:
 
     figures: dict[str, Path] = {}
     recording = result.recordings[0]
+
+    def save(fig, name: str, axes=None, xlabel: str = 't (s)') -> None:
+        for ax in (axes[4], axes[9]) if axes is not None else ():
+            ax.set_xlabel(xlabel)
+        fig.tight_layout()
+        figures[name] = out / f'{name}.png'
+        fig.savefig(figures[name], dpi=100)
+        plt.close(fig)
     predicted = _predictions(result, recording)
     t = np.arange(recording.rows) * recording.period
     residual = recording.measurement - predicted
@@ -205,12 +218,7 @@ def write_figures(result: Calibration, out: Path) -> dict[str, Path]:
             ax.set_ylim(low - margin, high + margin)    # the prior may leave the range
             ax.set_ylabel(channel_label(i), fontsize=8)
         axes[0].legend(fontsize=8, loc='upper right')
-        for ax in (axes[4], axes[9]):
-            ax.set_xlabel('t (s)')
-        fig.tight_layout()
-        figures[name] = out / f'{name}.png'
-        fig.savefig(figures[name], dpi=100)
-        plt.close(fig)
+        save(fig, name, axes)
 
     measured_vs_predicted(recording, predicted, 'measured_vs_predicted',
                           f'{recording.source}\nmeasured vs predicted: the recorded inputs '
@@ -229,12 +237,7 @@ def write_figures(result: Calibration, out: Path) -> dict[str, Path]:
         ax.axhline(band, color='C3', lw=0.8, ls='--')
         ax.axhline(-band, color='C3', lw=0.8, ls='--')
         ax.set_ylabel(channel_label(i), fontsize=8)
-    for ax in (axes[4], axes[9]):
-        ax.set_xlabel('t (s)')
-    fig.tight_layout()
-    figures['residuals'] = out / 'residuals.png'
-    fig.savefig(figures['residuals'], dpi=100)
-    plt.close(fig)
+    save(fig, 'residuals', axes)
 
     lags, acf = residual_autocorrelation(residual[recording.present])
     band = whiteness_band(int(recording.present.sum()))
@@ -246,14 +249,9 @@ def write_figures(result: Calibration, out: Path) -> dict[str, Path]:
         top = max(3.0 * band, 1.2 * float(np.max(np.abs(acf[1:, i]), initial=0.0)))
         ax.set_ylim(-top, top)
         ax.set_ylabel(CHANNELS[i], fontsize=8)
-    for ax in (axes[4], axes[9]):
-        ax.set_xlabel('lag (ms)')
-    fig.tight_layout()
-    figures['residual_autocorrelation'] = out / 'residual_autocorrelation.png'
-    fig.savefig(figures['residual_autocorrelation'], dpi=100)
-    plt.close(fig)
+    save(fig, 'residual_autocorrelation', axes, 'lag (ms)')
 
-    keys = [k for k in result.correlation_keys]
+    keys = list(result.correlation_keys)
     size = len(keys)
     fig, ax = plt.subplots(figsize=(2.0 + 0.45 * size, 1.5 + 0.45 * size))
     image = ax.imshow(result.correlation, vmin=-1.0, vmax=1.0, cmap='RdBu_r')
@@ -261,10 +259,7 @@ def write_figures(result: Calibration, out: Path) -> dict[str, Path]:
     ax.set_yticks(range(size), keys, fontsize=7)
     fig.colorbar(image, ax=ax, shrink=0.8, label='correlation of the estimates')
     ax.set_title('correlation matrix', fontsize=9)
-    fig.tight_layout()
-    figures['correlation'] = out / 'correlation.png'
-    fig.savefig(figures['correlation'], dpi=100)
-    plt.close(fig)
+    save(fig, 'correlation')
     return figures
 
 
@@ -322,16 +317,28 @@ def report_markdown(result: Calibration, figures: dict[str, Path]) -> str:
                  ('u', 'γ1', 'γ2'), result.recordings[0].held, strict=True)) + '.', '',
              '## Parameters', '',
              f'"weak": the 95 % interval\'s half-width exceeds {WEAK_RELATIVE_HALF_WIDTH:.0%} of '
-             'the estimate (a bias: the channel\'s σ), or the parameter is nearly collinear '
-             f'with the others (variance inflation factor ≥ {WEAK_VIF:g}).', '']
+             'the estimate (a bias: the channel\'s σ), the parameter is nearly collinear with '
+             f'the others (variance inflation factor ≥ {WEAK_VIF:g}), or the cost is not '
+             'quadratic over the interval (Δχ² at its ends outside '
+             f'[{WEAK_NONLINEARITY ** -2:.2f}, {WEAK_NONLINEARITY ** 2:.2f}] × the 3.84 of a '
+             'quadratic: the interval is off by more than '
+             f'{100 * (WEAK_NONLINEARITY - 1):.0f} % on a side). A weak parameter\'s '
+             'profile-likelihood interval is in "why".', '']
     rows = []
     for key, p in result.parameters.items():
+        if key == DELAY_KEY:
+            width = '—'
+        elif key in BIAS_KEYS:
+            half = (p.ci95[1] - p.ci95[0]) / 2.0
+            width = f'{half / result.noise_sigma[BIAS_KEYS.index(key)]:.2g} σ'
+        else:
+            width = f'{100 * p.relative_half_width:.2g} %'
         rows.append([f'`{qualified(key)}`', _g(p.prior), _g(p.estimate, 7),
-                     f'[{_g(p.ci95[0])}, {_g(p.ci95[1])}]',
-                     f'{100 * p.relative_half_width:.2g} %' if key != DELAY_KEY else '—',
-                     _g(p.vif, 3), f'**{p.constrained}**', p.why or ''])
-    lines += _table(('parameter', 'prior', 'estimate', '95 % interval', '± rel.', 'VIF',
-                     'constrained', 'why'), rows)
+                     f'[{_g(p.ci95[0], 7)}, {_g(p.ci95[1], 7)}]', width, _g(p.vif, 3),
+                     ' / '.join(_g(c, 3) for c in p.curvature), f'**{p.constrained}**',
+                     p.why or ''])
+    lines += _table(('parameter', 'prior', 'estimate', '95 % interval', 'half-width', 'VIF',
+                     'Δχ² at the ends / 3.84', 'constrained', 'why'), rows)
     lines += ['', f'The calibrated link has l/r = {l_over_r:.3g} (r = √(Iρ/ρ), its radius of '
               f'gyration), l/h = {l_over_h:.3g} for a rectangular section: '
               + ('slender (Euler–Bernoulli regime above l/h ≈ 19): shear and rotary inertia '
