@@ -226,6 +226,23 @@ def test_truth_arm_recorded_over_ros(tmp_path: Path, capsys) -> None:
     assert json.loads(again.stdout)['completed']
 
 
+def test_the_same_recording_gives_the_same_numbers() -> None:
+    """Calibrating the same recording twice gives the same estimates, intervals, noise σ and
+    frequencies bit for bit (seeded starts, one BLAS thread; only the timings differ)."""
+    record = run_compiled(_arm('timo_plant.duration=0.25'))
+    inputs = np.column_stack([record['u_applied'], record['gamma1_applied'],
+                              record['gamma2_applied']])
+    recording = cal.Recording('arm', record['measurement'], inputs, (False, False, False),
+                              'applied_command', 0.0005)
+    first, second = (cal.calibrate([recording], load_scenario()) for _ in range(2))
+    for key in cal.PHYSICAL_KEYS:
+        a, b = first.parameters[key], second.parameters[key]
+        assert (a.estimate, a.ci95, a.constrained) == (b.estimate, b.ci95, b.constrained)
+    assert np.array_equal(first.noise_sigma, second.noise_sigma)
+    assert np.array_equal(first.frequencies, second.frequencies)
+    assert np.array_equal(first.correlation, second.correlation)
+
+
 # --- more keys, weak parameters --------------------------------------------------------------
 
 def test_sensor_delay_is_estimated_first(tmp_path: Path) -> None:

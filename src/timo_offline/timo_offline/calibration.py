@@ -45,8 +45,10 @@ the first stage fits only the first :data:`FIRST_WINDOW` s (a short window: the 
 a ±30 % start is a fraction of a period there), from the prior and from
 :data:`STARTS` − 1 Latin-hypercube starts within ±50 % of it (cheap at that length; the best
 fit wins), and each next stage doubles the window, starting from the last estimate, up to the
-whole run.  Measured on the truth arm (the README): from the paper's values every draw of ±30 %
-converged, and the first window alone put every parameter within 0.2 % of the truth.
+whole run.  Measured on the truth arm (the README): from the paper's values 20 of 20 draws of
+the seven within ±30 % and 20 of 20 within ±50 % converged, and the first window alone put
+every parameter within 0.2 % of the truth.  The starts are seeded and the fit runs on one BLAS
+thread: the same recordings give the same numbers.
 
 ``sensor_delay`` (whole control periods, as the plant node applies it) is not differentiable:
 when asked for, it is estimated first (FINDINGS: a lag fitted jointly from a wrong start does
