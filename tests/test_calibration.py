@@ -46,6 +46,13 @@ def _arm(*overrides: str):
     return load_scenario(TRUTH_ARM, overrides)
 
 
+def _cli(capsys, *args: str) -> tuple[int, str]:
+    """``timo calibrate ARGS`` in this process: (exit status, stderr)."""
+    from timo_cli.cli import main
+    code = main(['calibrate', *args])
+    return code, capsys.readouterr().err
+
+
 def _timo(*args: str, env=None, timeout: float = 300.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, '-m', 'timo_cli.cli', *args], capture_output=True,
                           text=True, timeout=timeout, env=env)
@@ -144,25 +151,30 @@ def _truth_checks(document: dict, truth: dict, noise: dict, accuracy: float) -> 
             assert after[channel] <= 1.2 * noise[channel], (channel, after[channel])
 
 
-def test_truth_without_noise_is_found_to_0_1_percent(tmp_path: Path) -> None:
-    """The truth arm without sensor noise, bias or quantisation (lags kept), 1 s written
-    offline: from the paper's values (up to 26 % off) the continuation finds every parameter
+def test_truth_without_noise_is_found_to_0_1_percent(tmp_path: Path, capsys) -> None:
+    """The truth arm without sensor noise, bias or quantisation (lags kept) and with its
+    disturbance 1.3× the paper's, 1 s written offline: from the paper's values (up to 26 %
+    off, disturbance_scale 1.0) the continuation finds the seven and the disturbance scale
     within 0.1 % (measured: ~1e-14), and the first three modes within 1 %; calibrated.yaml
     reads back (the nodes' rules) as the paper's scenario with the fitted values."""
     quiet = [f'timo_plant.{k}=0.0' for k in _arm_values() if k.startswith(
         ('noise_', 'bias_', 'quantisation_')) and k != 'noise_seed']
-    bag = write_run_bag(tmp_path / 'clean', run_compiled(_arm('timo_plant.duration=1.0',
-                                                              *quiet)))
+    bag = write_run_bag(tmp_path / 'clean', run_compiled(_arm(
+        'timo_plant.duration=1.0', 'timo_plant.disturbance_scale=1.3', *quiet)))
     out = tmp_path / 'out'
-    result = _timo('calibrate', str(bag), '--out', str(out), '--quiet', '--no-plots')
-    assert result.returncode == 0, result.stderr
+    code, err = _cli(capsys, str(bag), '--out', str(out), '--quiet', '--no-plots',
+                     '--params', ','.join(cal.PHYSICAL_KEYS + (cal.SCALE_KEY,)))
+    assert code == 0, err
     document = json.loads((out / 'calibration.json').read_text())
     truth = _arm_values()
     _truth_checks(document, truth, {}, 1e-3)
+    scale = document['parameters']['timo_plant.disturbance_scale']
+    assert scale['prior'] == 1.0 and scale['estimate'] == pytest.approx(1.3, rel=1e-3)
     calibrated = load_scenario(out / 'calibrated.yaml')
     for key in cal.PHYSICAL_KEYS:
         assert getattr(calibrated.plant, key) == document['parameters'][
             f'timo_plant.{key}']['estimate']
+    assert calibrated.disturbance_scale == scale['estimate']
 
 
 def test_truth_arm_recorded_over_ros(tmp_path: Path, capsys) -> None:
@@ -186,10 +198,8 @@ def test_truth_arm_recorded_over_ros(tmp_path: Path, capsys) -> None:
         'timo_plant.duration=2.0', 'timo_plant.noise_seed=2',
         'timo_controller.theta_desired=0.9')))
     out = tmp_path / 'calibration'
-    from timo_cli.cli import main
-    code = main(['calibrate', str(bag), '--holdout', str(holdout), '--out', str(out),
-                 '--params', ','.join(TRUTH_KEYS)])
-    err = capsys.readouterr().err
+    code, err = _cli(capsys, str(bag), '--holdout', str(holdout), '--out', str(out),
+                     '--params', ','.join(TRUTH_KEYS))
     assert code == 0, err
     assert 'first window' in err and 'reweighted' in err          # progress, stage by stage
     document = json.loads((out / 'calibration.json').read_text())
@@ -319,30 +329,24 @@ def small_bag(tmp_path_factory) -> Path:
                          run_compiled(load_scenario(overrides=('timo_plant.duration=0.02',))))
 
 
-def _refused(capsys, *args: str) -> tuple[int, str]:
-    from timo_cli.cli import main
-    code = main(['calibrate', *args])
-    return code, capsys.readouterr().err
-
-
 def test_bad_keys_and_outputs_are_refused_before_anything_runs(tmp_path: Path, small_bag,
                                                                capsys) -> None:
     """An unknown or repeated key, a scenario value a fitted key cannot start from, and an
     --out holding an earlier calibration are refused with one line naming the parameter or
     option and what is allowed (exit 2); the earlier calibration is left as it was."""
     out = str(tmp_path / 'out')
-    code, err = _refused(capsys, str(small_bag), '--out', out, '--params', 'tip_mas')
+    code, err = _cli(capsys, str(small_bag), '--out', out, '--params', 'tip_mas')
     assert code == 2 and "'tip_mas' cannot be calibrated" in err and "'tip_mass'" in err
     assert 'bias_<channel>' in err and 'sensor_delay' in err
-    code, err = _refused(capsys, str(small_bag), '--out', out, '--params', 'tip_mass,tip_mass')
+    code, err = _cli(capsys, str(small_bag), '--out', out, '--params', 'tip_mass,tip_mass')
     assert code == 2 and "'tip_mass' is given twice" in err
-    code, err = _refused(capsys, str(small_bag), '--out', out, '--params', 'tip_mass',
+    code, err = _cli(capsys, str(small_bag), '--out', out, '--params', 'tip_mass',
                          '--set', 'timo_plant.tip_mass=0.0')
     assert code == 2 and 'timo_plant.tip_mass = 0.0' in err and '> 0' in err
     earlier = tmp_path / 'earlier'
     earlier.mkdir()
     (earlier / 'calibration.json').write_text('{"kept": true}')
-    code, err = _refused(capsys, str(small_bag), '--out', str(earlier))
+    code, err = _cli(capsys, str(small_bag), '--out', str(earlier))
     assert code == 2 and 'earlier calibration' in err and '--overwrite' in err
     assert (earlier / 'calibration.json').read_text() == '{"kept": true}'
     assert not (tmp_path / 'out').exists()
@@ -356,16 +360,16 @@ def test_bags_that_cannot_be_calibrated_are_refused(tmp_path: Path, small_bag,
     record = run_compiled(load_scenario(overrides=('timo_plant.duration=0.02',)))
     no_inputs = write_run_bag(tmp_path / 'plant_only', record, controller=False)
     out = str(tmp_path / 'out')
-    code, err = _refused(capsys, str(no_inputs), '--out', out)
+    code, err = _cli(capsys, str(no_inputs), '--out', out)
     assert code == 2 and 'neither applied_command nor command' in err
-    code, err = _refused(capsys, str(small_bag), '--out', out, '--set',
+    code, err = _cli(capsys, str(small_bag), '--out', out, '--set',
                          'timo_plant.control_period=0.001', '--set',
                          'timo_controller.control_period=0.001')
     assert code == 2 and "control_period = 0.001 s" in err and 'not on the grid' in err
     events = write_run_bag(tmp_path / 'events', run_compiled(load_scenario(overrides=(
         'timo_plant.duration=0.02', 'timo_plant.events=t=0.01 tip_mass=3.0'))))
-    code, err = _refused(capsys, str(events), '--out', out)
+    code, err = _cli(capsys, str(events), '--out', out)
     assert code == 2 and 'events at t = 0.01 s' in err
-    code, err = _refused(capsys, str(tmp_path / 'nowhere'), '--out', out)
+    code, err = _cli(capsys, str(tmp_path / 'nowhere'), '--out', out)
     assert code == 1 and 'nowhere' in err
     assert not (tmp_path / 'out').exists()
