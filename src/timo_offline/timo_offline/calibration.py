@@ -853,7 +853,9 @@ def _profile_interval(problem: _Problem, x: NDArray, cov: NDArray, index: int,
 
     Searched from the Jacobian's interval (doubling while the profile stays below the
     threshold, then interpolating √Δχ², which is linear in the parameter for a quadratic
-    cost), each refit starting where the linear model puts the others.
+    cost), each refit starting where the linear model puts the others.  It stops at the first
+    crossing: on a rippled cost (undamped fast modes) that is the first ripple, not the
+    interval (README, "Limits").
     """
     target = quantile ** 2
     lower, upper = problem.bounds()
