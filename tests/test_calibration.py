@@ -110,6 +110,22 @@ def test_replaying_a_bag_s_applied_inputs_gives_the_arm_s_exact_measurement(
     assert recording.rows == record['t'].size       # an offline record has a(t_K) too
 
 
+def test_held_or_sampled_inputs_are_told_apart() -> None:
+    """held_inputs: an applied input equal to the command, saturated at its bound, a stale
+    command held in real time (the previous applied value) or the zero fallback is held; a
+    lag's output (a_k ≠ c_k and ≠ a_{k−1}) is sampled; applied inputs without commands are
+    sampled."""
+    command = np.array([[3.0, 0.5, 2.0], [4.0, 0.6, 2.5], [5.0, 0.7, 3.0], [1.0, 0.8, 3.5]])
+    held = command.copy()
+    held[:, 0] = np.clip(command[:, 0], -4.5, 4.5)       # saturated at 4.5
+    held[2, 1] = held[1, 1]                               # a stale command held
+    held[3, 1] = 0.0                                      # the fallback
+    lagged = command[:, 2] * (1.0 - np.exp(-np.arange(1, 5) / 2.0))
+    applied = np.column_stack([held[:, 0], held[:, 1], lagged])
+    assert list(cal.held_inputs(applied, command)) == [True, True, False]
+    assert list(cal.held_inputs(applied, None)) == [False, False, False]
+
+
 def test_modes_match_the_euler_bernoulli_cantilever() -> None:
     """calibration.modes (the natural frequencies of calibration.json) of a clamped hub with
     no payload, a stiff shear and a small rotary inertia (Timoshenko corrections ~1e-5): the

@@ -13,10 +13,11 @@ same inputs) from the scenario's initial state and with the scenario's disturban
 
     ŷ_k = y_{max(k − d, 0)}(p) + b                (d: ``sensor_delay``, b: ``bias_<channel>``)
 
-An input is replayed *held* over its period (zero-order hold) when the applied value is the
-command, or its saturation bound, at every instant (a digital command, an instantaneous
-actuator); otherwise (a lagged or measured actuator output) it is a signal sampled at the
-plant's step ends, linear between the recorded instants, as the plant applies a lagged input.
+An input is replayed *held* over its period (zero-order hold) when every applied value is one a
+plant holding commands applies (the command, its saturation bound, the previous value: a stale
+command held in real time, or 0: the fallback; :func:`held_inputs`); otherwise (a lagged or
+measured actuator output) it is a signal sampled at the plant's step ends, linear between the
+recorded instants, as the plant applies a lagged input.
 
 The fit minimises Σ_k Σ_c ((y_k,c − ŷ_k,c)/σ_c)² over the chosen keys (:data:`CALIBRATABLE`;
 default :data:`PHYSICAL_KEYS`) with SciPy's ``least_squares`` (trust-region reflective, bounds):
@@ -308,19 +309,24 @@ def recording_from_run(run, scenario: Scenario) -> Recording:
 
 
 def held_inputs(applied: NDArray, command: NDArray | None) -> NDArray[np.bool_]:
-    """Per input: True when ``applied`` is the command or ±its bound wherever both are known
-    (zero-order hold); without the command (applied only) False: a sampled signal."""
+    """Per input: True (zero-order hold) when every applied value is what a plant holding
+    commands applies: the command of that instant, ±its saturation bound, the previous
+    applied value (a real-time plant holding a stale command) or 0 (its fallback without a
+    controller); False (a sampled signal) otherwise, e.g. a lag's output, which moves every
+    period.  Without the command (applied only): False."""
     if command is None:
         return np.zeros(layout.COMMAND_SIZE, dtype=bool)
     out = np.ones(layout.COMMAND_SIZE, dtype=bool)
     for i in range(layout.COMMAND_SIZE):
         a, c = applied[:, i], command[:, i]
-        both = np.isfinite(a) & np.isfinite(c)
-        if not both.any():
+        known = np.isfinite(a)
+        if not known.any():
             continue
-        a, c = a[both], c[both]
-        bound = np.max(np.abs(a))
-        out[i] = bool(np.all((a == c) | ((np.abs(a) == bound) & (np.abs(c) >= bound))))
+        bound = np.max(np.abs(a[known]))
+        previous = np.concatenate([[np.nan], a[:-1]])
+        explained = ((a == c) | ((np.abs(a) == bound) & (np.abs(c) >= bound))
+                     | (a == previous) | (a == 0.0))
+        out[i] = bool(np.all(explained[known]))
     return out
 
 
