@@ -57,6 +57,7 @@ VERBS: list[str] = [
     'timo_cli.verbs.record:add_record_parser',
     'timo_cli.verbs.bag:add_bag_parser',
     'timo_cli.verbs.report:add_report_parser',
+    'timo_cli.verbs.shadow:add_shadow_parser',
     'timo_cli.verbs.play:add_play_parser',
     'timo_cli.verbs.topic:add_topic_parser',
     'timo_cli.verbs.shm:add_shm_parser',

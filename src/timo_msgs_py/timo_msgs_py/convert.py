@@ -56,6 +56,9 @@ CONTROLLER_STATE = cdr.JointStateLayout(CONTROLLER_STATE_NAMES,
                                         position=len(CONTROLLER_STATE_NAMES))
 DISTURBANCE = cdr.JointStateLayout(DISTURBANCE_NAMES, effort=len(DISTURBANCE_NAMES))
 CLOCK = cdr.ClockLayout()
+#: The shadow twin's residual: every entry in position (``layout.RESIDUAL_FIELDS``).
+RESIDUAL_NAMES: list[str] = list(layout.RESIDUAL_FIELDS)
+RESIDUAL = cdr.JointStateLayout(RESIDUAL_NAMES, position=layout.RESIDUAL_SIZE)
 
 
 class MalformedMessage(ValueError):
@@ -180,6 +183,21 @@ def applied_command_to_cdr(applied: Sequence[float], stamp_ns: int) -> bytes:
     """applied_command bytes of the (u, γ1, γ2) the actuators apply from ``stamp_ns`` on (the
     command's layout)."""
     return COMMAND.encode(stamp_ns, (), (), applied)
+
+
+def residual_to_cdr(values: Sequence[float], stamp_ns: int) -> bytes:
+    """residual bytes: the ``layout.RESIDUAL_FIELDS`` values of one measurement's stamp."""
+    return RESIDUAL.encode(stamp_ns, values)
+
+
+def residual_from_cdr(data: bytes) -> tuple[list[float], int]:
+    """(``layout.RESIDUAL_FIELDS`` values, stamp in ns) of residual bytes."""
+    try:
+        stamp, position, _, _ = RESIDUAL.decode(data)
+    except cdr.LayoutMismatch:
+        values, stamp = named_values_from_msg(_deserialize(data, 'residual'), RESIDUAL_NAMES)
+        return values, stamp
+    return list(position), stamp
 
 
 def controller_state_to_cdr(estimates: Sequence[float], errors: Sequence[float],

@@ -13,6 +13,11 @@ pairs (value, time derivative) for five boundary quantities, in this order::
     6 tip_rotation            φ(l)       rad      7 tip_rotation_rate           φ̇(l)    rad/s
     8 tip_rotation_slope      φ'(l)      rad/m    9 tip_rotation_slope_rate     φ̇'(l)   rad/(m s)
 
+Shadow residual (``residual`` of a plant in ``mode: shadow``), :data:`RESIDUAL_FIELDS`, 31 values:
+the residual measured − predicted of each measured channel (its unit), the same normalised by
+its predicted standard deviation (1), the normalised innovation squared νᵀS⁻¹ν of all ten (1),
+and each channel's CUSUM statistic (1).
+
 Command, a float64 vector of length 3: ``u`` (tip force, N, eq. 11), ``γ1`` (hub torque, N m,
 eq. 12), ``γ2`` (tip torque, N m, eq. 13).
 """
@@ -33,6 +38,15 @@ TIP_DEFLECTION, TIP_DEFLECTION_RATE = 2, 3
 TIP_SLOPE, TIP_SLOPE_RATE = 4, 5
 TIP_ROTATION, TIP_ROTATION_RATE = 6, 7
 TIP_ROTATION_SLOPE, TIP_ROTATION_SLOPE_RATE = 8, 9
+
+#: Entries of the shadow twin's ``residual`` (position = value): ν_i = measured − predicted of
+#: each channel (its unit), z_i = ν_i / √S_ii (``<channel>_normalised``), the normalised
+#: innovation squared νᵀS⁻¹ν of the ten (``nis``), and the CUSUM g_i (``<channel>_cusum``) of
+#: :mod:`timo_sim_node.core.shadow`.
+RESIDUAL_FIELDS: tuple[str, ...] = (
+    *MEASUREMENT_FIELDS, *(f'{name}_normalised' for name in MEASUREMENT_FIELDS), 'nis',
+    *(f'{name}_cusum' for name in MEASUREMENT_FIELDS))
+RESIDUAL_SIZE = len(RESIDUAL_FIELDS)
 
 #: Command vector order (u, γ1, γ2).
 COMMAND_FIELDS: tuple[str, ...] = ('tip_force', 'hub_torque', 'tip_torque')

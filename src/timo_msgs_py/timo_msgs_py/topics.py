@@ -21,12 +21,20 @@ topic                    type                           rate                    
 ``link_marker``          visualization_msgs/Marker      every profile_decimation    TELEMETRY
 ``clock``                rosgraph_msgs/Clock            every control period        CLOCK
 ``diagnostics``          diagnostic_msgs/DiagnosticArray  1 Hz wall clock           DIAGNOSTICS
+``residual``             sensor_msgs/JointState         shadow: one per measurement CONTROL
 =======================  =============================  ==========================  ===========
 
 ``boundary_state_true`` (the exact measurement, for analysis: the controller never reads it),
 ``applied_command`` (the input the actuators apply) and ``events`` (the plant's parameters
 after each event) carry the realism options of ``timo_sim_node.core.realism``; the plant
 publishes them only when those options are on.
+
+A plant in ``mode: shadow`` (:mod:`timo_sim_node.shadow_node`) follows another arm: it reads
+that arm's ``real/boundary_state`` and ``real/applied_command`` (else ``real/command``), names
+under its own namespace that a user remaps onto the arm (``-r
+real/boundary_state:=/arm/boundary_state``; :data:`SHADOW_INPUTS`), and publishes its
+prediction on ``boundary_state``, the residuals on ``residual`` and its verdict on
+``diagnostics``, all in its own namespace.
 
 Services: ``reset`` (std_srvs/Trigger: back to the initial state, t = 0), ``pause``
 (std_srvs/SetBool: true pauses, false resumes).
@@ -61,6 +69,13 @@ CLOCK = 'clock'
 DIAGNOSTICS = 'diagnostics'
 # Controller telemetry: estimates and errors used for the command of the same stamp.
 CONTROLLER_STATE = 'controller_state'
+# Shadow twin (plant in mode: shadow): measured − predicted, normalised, NIS and CUSUM.
+RESIDUAL = 'residual'
+# What a shadow twin reads of the arm it follows: relative names under the shadow's namespace,
+# to be remapped onto the arm's topics (-r real/boundary_state:=/arm/boundary_state).
+SHADOW_MEASUREMENT = 'real/boundary_state'
+SHADOW_APPLIED_COMMAND = 'real/applied_command'
+SHADOW_COMMAND = 'real/command'
 
 # Services of the plant node.
 RESET_SERVICE = 'reset'
@@ -109,11 +124,25 @@ def _types() -> dict[str, tuple[str, QoSProfile]]:
         LINK_MARKER: ('visualization_msgs/msg/Marker', TELEMETRY_QOS),
         CLOCK: ('rosgraph_msgs/msg/Clock', CLOCK_QOS),
         DIAGNOSTICS: ('diagnostic_msgs/msg/DiagnosticArray', DIAGNOSTICS_QOS),
+        RESIDUAL: ('sensor_msgs/msg/JointState', CONTROL_QOS),
     }
 
 
 #: Every twin topic (relative name) → (ROS type name, QoS).  The recorder records these.
 TOPICS: dict[str, tuple[str, QoSProfile]] = _types()
+
+#: A shadow twin's readers of the arm: reliable and deep (50 s at 2 kHz, as the recorder's),
+#: since a lock-step arm never waits for its shadow: DDS keeps delivering into the reader's
+#: history while the shadow works through a backlog, and nothing is lost unless it falls
+#: that far behind.
+SHADOW_READER_QOS = _reliable(depth=100_000)
+#: The arm's topics a shadow twin reads (relative names to remap) → (ROS type, QoS): the arm's
+#: measurement and the inputs it applied (applied_command when it publishes one, else command).
+SHADOW_INPUTS: dict[str, tuple[str, QoSProfile]] = {
+    SHADOW_MEASUREMENT: ('sensor_msgs/msg/JointState', SHADOW_READER_QOS),
+    SHADOW_APPLIED_COMMAND: ('sensor_msgs/msg/JointState', SHADOW_READER_QOS),
+    SHADOW_COMMAND: ('sensor_msgs/msg/JointState', SHADOW_READER_QOS),
+}
 
 #: Which of the twin's nodes publish each topic ('plant', 'controller'): an in-process reader
 #: (:mod:`timo_msgs_py.intra`) has a topic complete through the hand-off when every role that
@@ -124,7 +153,7 @@ PUBLISHED_BY: dict[str, tuple[str, ...]] = {
     LINK_MARKER: ('plant',), BOUNDARY_STATE_TRUE: ('plant',), APPLIED_COMMAND: ('plant',),
     EVENTS: ('plant',),
     COMMAND: ('controller',), CONTROLLER_STATE: ('controller',),
-    DIAGNOSTICS: ('plant', 'controller'),
+    DIAGNOSTICS: ('plant', 'controller'), RESIDUAL: ('plant',),
 }
 assert set(PUBLISHED_BY) == set(TOPICS)
 
@@ -134,7 +163,7 @@ assert set(PUBLISHED_BY) == set(TOPICS)
 #: serializes them) and reach every reader, in-process ones too, over DDS (a few a second).
 HANDED_OFF: tuple[str, ...] = (BOUNDARY_STATE, COMMAND, DISTURBANCE, CONTROLLER_STATE, CLOCK,
                                DEFLECTION_PROFILE, ROTATION_PROFILE, ENERGY,
-                               BOUNDARY_STATE_TRUE, APPLIED_COMMAND)
+                               BOUNDARY_STATE_TRUE, APPLIED_COMMAND, RESIDUAL)
 
 #: Topics published at irregular instants of simulation time (``events``): a reader that
 #: counts the samples missing from a periodic topic's stamps (the recorder) leaves them out.

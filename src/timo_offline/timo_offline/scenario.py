@@ -32,12 +32,13 @@ import yaml
 from timo_controller_node.core import ControllerGains
 from timo_offline import params
 from timo_offline.params import ROS_PARAMETERS, ScenarioError
-from timo_sim_node.core import InitialState, PlantParameters, realism
+from timo_sim_node.core import InitialState, PlantParameters, realism, shadow
 from timo_sim_node.core.realism import KEYS as REALISM_KEYS
 from timo_sim_node.core.realism import Realism, ScheduledEvent
 from timo_sim_node.core.run import NODE_ONLY_KEYS, RunSettings
 
-__all__ = ['PAPER_SCENARIO', 'Scenario', 'ScenarioError', 'load_scenario', 'node_overrides',
+__all__ = ['PAPER_SCENARIO', 'Scenario', 'ScenarioError', 'load_scenario',
+           'load_shadow_scenario', 'node_overrides',
            'params_file_values', 'parse_override', 'scenario_from_dict', 'set_value']
 
 PLANT_SECTION = 'timo_plant'
@@ -170,6 +171,16 @@ def _realism_declarations() -> tuple[params.Declaration, ...]:
     return tuple(out)
 
 
+def _shadow_declarations() -> tuple[params.Declaration, ...]:
+    """The shadow keys (:data:`timo_sim_node.core.shadow.KEYS`, declared after the realism
+    keys by the plant node)."""
+    out = []
+    for name, (_, _, declared) in shadow.KEYS.items():
+        out.append(params.string(name) if declared is None
+                   else params.double(name, declared[1], declared[2]))
+    return tuple(out)
+
+
 #: The plant node's parameters in its declaration order, with the type of each default and
 #: the descriptor's range (``timo_sim_node.plant_node.PARAMETERS``; tests/test_scenario_rules.py
 #: compares this table with what a running plant node describes).
@@ -191,7 +202,7 @@ PLANT_DECLARATIONS = _declarations(
     params.string('frame_id'), params.double('divergence_bound', 1.0, 1e300),
     params.integer('start_subscribers', 1, 1000),
     params.integer('start_listeners', 0, 1000), params.dynamic('cpu_affinity'),
-    *_realism_declarations(),
+    *_realism_declarations(), *_shadow_declarations(),
 )
 
 _POSITIVE = (0.0, math.inf)
@@ -335,6 +346,8 @@ def _scenario(merged: _Values, source: str) -> Scenario:
     options = _core(lambda: Realism.from_values({key: plant_values[key] for key in REALISM_KEYS
                                                  if key in plant_values}),
                     plant_values, plant_where, source)
+    _core(lambda: shadow.ShadowSettings.from_values(plant_values), plant_values, plant_where,
+          source)
     params.check_declared(CONTROLLER_DECLARATIONS, gain_values, gain_where)
     gains = {k: tuple(v) if isinstance(v, list) else v for k, v in gain_values.items()
              if k in GAIN_FIELDS}
@@ -427,6 +440,18 @@ def read_scenario_file(path: str | Path) -> str:
         raise ScenarioError(
             f'{path}: not a text file (byte {data[error.start]:#04x} at offset {error.start} '
             'is not UTF-8): a scenario is a YAML params file') from None
+
+
+def load_shadow_scenario(path: str | Path | None = None, overrides: tuple[str, ...] = ()
+                         ) -> tuple[Scenario, shadow.ShadowSettings]:
+    """:func:`load_scenario`, and the shadow settings of its plant section (the node-only
+    ``shadow_*`` keys a plant in ``mode: shadow`` reads, which a :class:`Scenario` does not
+    hold), with the same rules."""
+    path = Path(path) if path is not None else PAPER_SCENARIO
+    text = read_scenario_file(path)
+    merged = _collect(params.parse_params_file(text, str(path)), overrides, str(path))
+    scenario = _scenario(merged, str(path))
+    return scenario, shadow.ShadowSettings.from_values(merged.values[PLANT_SECTION])
 
 
 def load_scenario(path: str | Path | None = None, overrides: tuple[str, ...] = ()) -> Scenario:

@@ -20,7 +20,8 @@ measurement, is logged and published on ``events``.  The node calls the same obj
 one-process loop, in the same order, so the graph stays bit for bit equal to it; the noise is
 drawn from the seeded generator period by period as the offline loops draw it.
 
-Modes (parameter ``mode``, read-only):
+Modes (parameter ``mode``, read-only; ``shadow``, a twin that follows another arm, is in
+:mod:`timo_sim_node.shadow_node`):
 
 * ``lockstep`` (default): deterministic and as fast as the graph allows.  The node waits until
   a controller is matched on both topics, publishes the measurement of t_0 and integrates the
@@ -93,12 +94,12 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker
 
 from timo_msgs_py import convert, intra, runtime, topics
-from timo_sim_node.core import Plant, PlantParameters, realism
+from timo_sim_node.core import Plant, PlantParameters, realism, shadow
 from timo_sim_node.core.realism import Actuators, Realism, Sensor
 from timo_sim_node.core.run import RunSettings
 from timo_sim_node.pacing import LatenessHistogram, Schedule
 
-MODES = ('lockstep', 'realtime')
+MODES = ('lockstep', 'realtime', 'shadow')
 GIVE_UP_EXIT_CODE = 3
 #: Exit status of a plant whose closed loop diverged (state not finite or beyond the bound).
 DIVERGED_EXIT_CODE = 4
@@ -115,19 +116,27 @@ def _float_range(low: float, high: float) -> list[FloatingPointRange]:
     return [FloatingPointRange(from_value=low, to_value=high, step=0.0)]
 
 
+def _descriptor_range(declared: tuple[type, Any, Any] | None) -> list | None:
+    """A descriptor range of a declared (int or float, low, high), or None."""
+    if declared is None:
+        return None
+    if declared[0] is int:
+        return [IntegerRange(from_value=declared[1], to_value=declared[2], step=1)]
+    return _float_range(declared[1], declared[2])
+
+
 def _realism_parameters() -> dict[str, tuple[Any, str, list | None]]:
     """The realism keys of :data:`timo_sim_node.core.realism.KEYS` with their ranges."""
     out: dict[str, tuple[Any, str, list | None]] = {}
     for name, (default, description) in realism.KEYS.items():
-        declared = realism.declared_range(name)
-        if declared is None:
-            value_range = None
-        elif declared[0] is int:
-            value_range = [IntegerRange(from_value=declared[1], to_value=declared[2], step=1)]
-        else:
-            value_range = _float_range(declared[1], declared[2])
-        out[name] = (default, description, value_range)
+        out[name] = (default, description, _descriptor_range(realism.declared_range(name)))
     return out
+
+
+def _shadow_parameters() -> dict[str, tuple[Any, str, list | None]]:
+    """The shadow keys of :data:`timo_sim_node.core.shadow.KEYS` (``mode: shadow``)."""
+    return {name: (default, description, _descriptor_range(declared))
+            for name, (default, description, declared) in shadow.KEYS.items()}
 
 
 #: name → (default, description, range); one block, in the order of the scenario YAML.
@@ -158,8 +167,8 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
                           _float_range(0.0, 1e6)),
     'profile_decimation': (20, 'profiles, energy and marker every this many control periods',
                            [IntegerRange(from_value=1, to_value=1000000, step=1)]),
-    'mode': ('lockstep', "'lockstep' (deterministic, waits for each command) or 'realtime'",
-             None),
+    'mode': ('lockstep', "'lockstep' (deterministic, waits for each command), 'realtime' or "
+             "'shadow' (follows another arm: timo_sim_node.shadow_node)", None),
     'real_time_factor': (1.0, 'realtime mode: simulated seconds per wall second',
                          _float_range(0.001, 1000.0)),
     'busy_wait': (True, 'realtime mode: poll for the next period instead of sleeping (one '
@@ -189,6 +198,8 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     runtime.CPU_AFFINITY: ('', runtime.CPU_AFFINITY_DESCRIPTION, None),
     # realism (timo_sim_node.core.realism): actuator limits and lags, the sensor model, events
     **_realism_parameters(),
+    # shadow mode (timo_sim_node.core.shadow): process noise, the CUSUM, inputs, calibration
+    **_shadow_parameters(),
 }
 READ_ONLY = ('mode', 'busy_wait', runtime.CPU_AFFINITY)
 #: Parameters that take a string or a list of strings (a CPU list may also be an integer).
@@ -250,6 +261,7 @@ def build_configuration(values: dict[str, Any]
     node = NodeSettings(**{k: values[k] for k in fields_of(NodeSettings)})
     options = Realism.from_values({k: values[k] for k in realism.KEYS})
     options.schedule(plant, run.disturbance_scale, run.control_period, run.duration)
+    shadow.ShadowSettings.from_values(values)
     return plant, run, node, options
 
 
@@ -276,14 +288,21 @@ class PlantNode(Node):
         self.params, self.run, self.settings, self.realism = build_configuration(values)
         self._pending_values: dict[str, Any] = values
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        #: Exit status for runtime.run_nodes: 3 gave up on a silent controller, 4 diverged.
+        self.exit_code = 0
+        self._schedule = Schedule()
+        if self.settings.mode == 'shadow':
+            # a twin of another arm: its own endpoints and state (timo_sim_node.shadow_node)
+            from timo_sim_node.shadow_node import ShadowMode
+            self.busy_wait = False
+            self.shadow = ShadowMode(self, values)
+            return
 
         self.plant = Plant(self.params, self.run.initial_state(self.params),
                            self.run.disturbance_function())
         self._new_realism()
         # Load the compiled kernel before t = 0: otherwise the first period pays for it.
         self.plant.warm_up()
-        #: Exit status for runtime.run_nodes: 3 gave up on a silent controller, 4 diverged.
-        self.exit_code = 0
         self.diverged: str | None = None
         self._period_index = 0
         self._progress_every = self._progress_interval()
@@ -303,7 +322,6 @@ class PlantNode(Node):
         self._latest_command: tuple[list[float], int] | None = None
         self._rate_mark = (time.monotonic(), 0)
         self._measured_rtf = 0.0
-        self._schedule = Schedule()
         self._published_at = 0.0
         self._grace_from: float | None = None
         #: runtime.spin polls for this node's periods instead of sleeping (see busy_wait)

@@ -1,0 +1,168 @@
+"""``timo shadow``: the shadow twin run offline on a recorded run, for CI regression of an
+arm's data.
+
+:func:`shadow_bag` reads a bag's ``boundary_state`` and the inputs the arm applied
+(``applied_command`` when the bag has it, else ``command``; ``events`` to mark them), runs
+the rows through :func:`timo_sim_node.core.shadow.run_shadow` (the compiled rows the plant
+node runs in ``mode: shadow``, a whole stretch of the recording per call) with the model of a
+scenario file (``calibrated.yaml``, or the arm's own parameters) and the noise of a
+``calibration.json``, and writes into the output directory:
+
+- ``shadow.json``: ``{"first_alarm_t": s or null, "alarms": [{"t": s, "level": "WARN" |
+  "ERROR", "channel": name}], "residual_rms": {channel: RMS of measured − predicted over the
+  tested rows, in the channel's unit}}``, then what produced them (rows, the stretches run,
+  the input source and hold, the noise and innovation σ per channel, the test's constants);
+- ``residuals.png``: measured − predicted per channel with the band ±3 √S_ii, the events and
+  the alarms marked;
+- ``cusum.png``: each channel's CUSUM against its WARN and ERROR levels.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import types
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from timo_msgs_py import layout
+from timo_msgs_py import topics as twin_topics
+from timo_recorder.bag_reader import BagError
+
+#: What a shadow run reads of a bag (relative names).
+SHADOW_TOPICS = (twin_topics.BOUNDARY_STATE, twin_topics.APPLIED_COMMAND, twin_topics.COMMAND,
+                 twin_topics.EVENTS)
+
+
+class ShadowError(ValueError):
+    """A model or settings the shadow cannot run (exit status 2, one line)."""
+
+    exit_code = 2
+
+
+@dataclass
+class ShadowReport:
+    """What :func:`shadow_bag` did: the run, the files it wrote and how long it took."""
+
+    run: object                                  # timo_sim_node.core.shadow.ShadowRun
+    out: Path
+    summary: dict
+    files: list[Path]
+    seconds_read: float
+    seconds_run: float
+
+    @property
+    def rows_per_s(self) -> float:
+        """Rows (control periods) per wall second, reading the bag included."""
+        return self.run.t.size / max(self.seconds_read + self.seconds_run, 1e-9)
+
+
+def shadow_inputs(arrays: dict, source: str) -> np.ndarray:
+    """(R, 3) inputs (u, γ1, γ2) of a run's arrays: the applied ones or the commands."""
+    prefix = ('u_applied', 'gamma1_applied', 'gamma2_applied') if source == 'applied_command' \
+        else ('u', 'gamma1', 'gamma2')
+    return np.column_stack([np.asarray(arrays[name], dtype=np.float64) for name in prefix])
+
+
+def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
+               out: str | Path | None = None, calibration: str | Path | None = None,
+               overrides: Sequence[str] = (), namespace: str | None = None,
+               plots: bool = True) -> ShadowReport:
+    """Run the shadow over a bag and write ``shadow.json`` and the plots (module docstring).
+
+    :param scenario: the model, a params file (default: the paper's scenario); its plant
+        section's ``shadow_*`` keys set the filter and the test, ``--set`` style
+        ``overrides`` change them.
+    :param calibration: a ``calibration.json`` whose ``noise_sigma`` gives the noise per
+        channel (default: the scenario's ``shadow_calibration``, else its sensor keys).
+    :raises ShadowError: a model or settings the shadow cannot run (exit status 2).
+    :raises BagError: a bag that fails its checks or holds no arm (exit status 1).
+    """
+    from timo_analysis.analysis import load_bag
+    from timo_offline.scenario import load_shadow_scenario
+    from timo_sim_node.core import shadow
+
+    model_scenario, settings = load_shadow_scenario(scenario, tuple(overrides))
+    if calibration is not None:
+        settings = dataclasses.replace(settings, calibration=str(calibration))
+    try:
+        model = shadow.build_model(model_scenario.plant, model_scenario.run,
+                                   model_scenario.realism.sensor, settings)
+    except ValueError as error:
+        raise ShadowError(str(error)) from None
+    start = time.perf_counter()
+    run = load_bag(bag, namespace=namespace, topics=SHADOW_TOPICS)
+    arrays = run.arrays()
+    source = settings.input_source
+    if source == 'auto':
+        source = ('applied_command' if len(run.joint_states.get(twin_topics.APPLIED_COMMAND, ()))
+                  else 'command')
+    if len(run.joint_states.get(source, ())) == 0:
+        raise BagError(f'{bag}: no {source} messages: the shadow needs the inputs the arm '
+                       'applied (applied_command, else command)')
+    stamps = run[twin_topics.BOUNDARY_STATE].stamp_ns
+    read = time.perf_counter() - start
+    start = time.perf_counter()
+    result = shadow.run_shadow(model, stamps, arrays['measurement'],
+                               shadow_inputs(arrays, source), source)
+    seconds = time.perf_counter() - start
+    out = Path(out) if out is not None else Path(bag) / 'shadow'
+    out.mkdir(parents=True, exist_ok=True)
+    summary = result.summary()
+    summary['bag'] = str(bag)
+    summary['scenario'] = str(scenario) if scenario is not None else 'paper'
+    path = out / 'shadow.json'
+    path.write_text(json.dumps(summary, indent=2) + '\n')
+    files = [path]
+    if plots:
+        files += write_plots(result, arrays, out)
+    return ShadowReport(result, out, summary, files, read, seconds)
+
+
+def write_plots(result, arrays: dict, out: Path) -> list[Path]:
+    """``residuals.png`` and ``cusum.png`` of a shadow run (module docstring)."""
+    from timo_analysis.report import _pyplot, _save_stacked, event_marks
+    from timo_sim_node.core import shadow
+
+    plt = _pyplot()
+    events = event_marks([types.SimpleNamespace(arrays=arrays)])
+    t = result.t
+    o = result.outputs
+    band = 3.0 * result.model.innovation_std
+    s = result.model.settings
+    units = _units()
+    files = []
+    for name, title in (('residuals', 'Shadow twin: measured − predicted, band ±3 √S'),
+                        ('cusum', 'Shadow twin: CUSUM of each channel (z²), WARN and ERROR')):
+        fig, axes = plt.subplots(layout.MEASUREMENT_SIZE, 1, figsize=(10, 16), sharex=True)
+        for i, (ax, channel) in enumerate(zip(axes, shadow.CHANNELS, strict=True)):
+            if name == 'residuals':
+                ax.plot(t, o.residual[:, i], linewidth=0.4, color='C0', label='residual',
+                        rasterized=True)
+                for sign in (1, -1):
+                    ax.axhline(sign * band[i], color='0.4', linestyle='--', linewidth=0.7,
+                               label='±3 √S' if sign > 0 else None)
+                ax.set_ylabel(f'{channel}\n({units[i]})', fontsize=7)
+            else:
+                ax.plot(t, o.cusum[:, i], linewidth=0.8, color='C0', label='CUSUM g')
+                ax.axhline(s.warn_threshold, color='orange', linestyle='--', linewidth=0.8,
+                           label='WARN')
+                ax.axhline(s.error_threshold, color='red', linestyle='--', linewidth=0.8,
+                           label='ERROR')
+                ax.set_ylabel(channel, fontsize=7)
+            for alarm in result.alarms:
+                if alarm.channel == channel:
+                    ax.axvline(alarm.t, color='red' if alarm.level == 'ERROR' else 'orange',
+                               linewidth=1.0, alpha=0.8)
+            ax.tick_params(labelsize=7)
+        path = out / f'{name}.png'
+        files.append(_save_stacked(plt, fig, axes, title, events, path))
+    return files
+
+
+def _units() -> tuple[str, ...]:
+    from timo_sim_node.core.realism import MEASUREMENT_UNITS
+    return MEASUREMENT_UNITS
