@@ -681,6 +681,7 @@ class BagWriter:
         self._channels: dict[str, int] = {}
 
     def write(self, topic: str, type_name: str, message: Any, log_time_ns: int) -> None:
+        """Write ``message`` (a message object, or its CDR bytes) at ``log_time_ns``."""
         from rclpy.serialization import serialize_message
 
         from timo_msgs_py import topics as contract
@@ -690,7 +691,8 @@ class BagWriter:
         if channel is None:
             qos = contract.TOPICS.get(full.rsplit('/', 1)[-1], (None, contract.CONTROL_QOS))[1]
             channel = self._channels[full] = self._bag.add_topic(full, type_name, qos)
-        self._bag.write(channel, serialize_message(message), log_time=int(log_time_ns))
+        data = message if isinstance(message, bytes) else serialize_message(message)
+        self._bag.write(channel, data, log_time=int(log_time_ns))
 
     def close(self) -> None:
         self._bag.close()
@@ -704,24 +706,25 @@ class BagWriter:
 
 def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
                   namespace: str = '/', controller: bool | None = None,
-                  frame_id: str = 'hub') -> Path:
+                  frame_id: str = 'hub', topics: Iterable[str] | None = None) -> Path:
     """Write an in-process run (``closed_loop.run_scenario``) as the bag the ROS graph records.
 
     The messages are those the plant and controller nodes publish, built with
-    :mod:`timo_msgs_py.convert`: boundary_state, disturbance and clock every period;
-    command and controller_state when ``controller`` (default: not ``record['open_loop']``);
-    boundary_state_true, applied_command and events when the record has them (an exact
-    measurement that differs from the given one, an applied input that differs from the
-    command, events), as the plant publishes them only with those options on;
+    :mod:`timo_msgs_py.convert` (the loop's own as the nodes write them, in fixed-layout CDR,
+    four times faster than serialising messages): boundary_state, disturbance and clock every
+    period; command and controller_state when ``controller`` (default: not
+    ``record['open_loop']``); boundary_state_true, applied_command and events when the record
+    has them (an exact measurement that differs from the given one, an applied input that
+    differs from the command, events), as the plant publishes them only with those options on;
     profiles, energy and link_marker at the rows of ``t_profile``; one diagnostics message
     per simulated second.  What a run record does not hold is written as zeros: the profile
-    rates and the seven energy parts.  Stamps are ``round(t * 1e9)`` ns.
+    rates and the seven energy parts.  Stamps are ``round(t * 1e9)`` ns.  ``topics``: only
+    these relative names (default: every one above), e.g. those a shadow twin reads.
 
     :return: the bag directory.
     """
     from builtin_interfaces.msg import Time  # noqa: F401  (ensures the message package loads)
     from diagnostic_msgs.msg import DiagnosticStatus
-    from sensor_msgs.msg import JointState
 
     from timo_msgs_py import convert
 
@@ -756,45 +759,61 @@ def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
         return T.TOPICS[topic][0]
 
     js = kind(T.BOUNDARY_STATE)
+    wanted = set(T.TOPICS) if topics is None else set(topics)
+    if truth is None:
+        wanted.discard(T.BOUNDARY_STATE_TRUE)
+    if applied is None:
+        wanted.discard(T.APPLIED_COMMAND)
+    if not controller:
+        wanted -= {T.COMMAND, T.CONTROLLER_STATE}
+    profiles = wanted & {T.DEFLECTION_PROFILE, T.ROTATION_PROFILE, T.ENERGY, T.LINK_MARKER}
     with BagWriter(directory, namespace) as bag:
         next_diagnostics = 0
         for k, stamp in enumerate(stamps.tolist()):
             e = event_rows.get(stamp)
-            if e is not None:
+            if e is not None and T.EVENTS in wanted:
                 bag.write(T.EVENTS, js, convert.events_to_msg(
                     record['event_values'][e].tolist(),
                     record['event_values_before'][e].tolist(), stamp), stamp)
-            if truth is not None:
+            if T.BOUNDARY_STATE_TRUE in wanted:
                 bag.write(T.BOUNDARY_STATE_TRUE, js,
-                          convert.measurement_to_msg(truth[k].tolist(), stamp), stamp)
-            bag.write(T.BOUNDARY_STATE, js,
-                      convert.measurement_to_msg(measurement[k].tolist(), stamp), stamp)
-            bag.write(T.DISTURBANCE, js,
-                      convert.disturbance_to_msg(record['disturbance'][k].tolist(), stamp),
-                      stamp)
-            bag.write(T.CLOCK, kind(T.CLOCK), convert.clock_to_msg(stamp), stamp)
-            p = profile_row.get(stamp)
+                          convert.measurement_to_cdr(truth[k].tolist(), stamp), stamp)
+            if T.BOUNDARY_STATE in wanted:
+                bag.write(T.BOUNDARY_STATE, js,
+                          convert.measurement_to_cdr(measurement[k].tolist(), stamp), stamp)
+            if T.DISTURBANCE in wanted:
+                bag.write(T.DISTURBANCE, js,
+                          convert.disturbance_to_cdr(record['disturbance'][k].tolist(), stamp),
+                          stamp)
+            if T.CLOCK in wanted:
+                bag.write(T.CLOCK, kind(T.CLOCK), convert.clock_to_cdr(stamp), stamp)
+            p = profile_row.get(stamp) if profiles else None
             if p is not None:
-                bag.write(T.DEFLECTION_PROFILE, js, convert.profile_to_msg(
-                    w_names, record['w_profile'][p].tolist(), zeros, stamp), stamp)
-                bag.write(T.ROTATION_PROFILE, js, convert.profile_to_msg(
-                    phi_names, record['phi_profile'][p].tolist(), zeros, stamp), stamp)
+                if T.DEFLECTION_PROFILE in wanted:
+                    bag.write(T.DEFLECTION_PROFILE, js, convert.profile_to_msg(
+                        w_names, record['w_profile'][p].tolist(), zeros, stamp), stamp)
+                if T.ROTATION_PROFILE in wanted:
+                    bag.write(T.ROTATION_PROFILE, js, convert.profile_to_msg(
+                        phi_names, record['phi_profile'][p].tolist(), zeros, stamp), stamp)
                 k_e = row_of_stamp.get(stamp, k)
-                bag.write(T.ENERGY, js, convert.energy_to_msg(
-                    float(record['energy'][k_e]), float(record['beam_energy'][k_e]),
-                    [0.0] * 7, stamp), stamp)
-                bag.write(T.LINK_MARKER, kind(T.LINK_MARKER), convert.link_marker(
-                    z.tolist(), record['w_profile'][p].tolist(), float(measurement[k, 0]),
-                    stamp, frame_id), stamp)
-            if applied is not None:
-                bag.write(T.APPLIED_COMMAND, js, convert.command_to_msg(
-                    applied[k].tolist(), stamp, JointState()), stamp)
-            if controller:
-                bag.write(T.COMMAND, js, convert.command_to_msg(command[k].tolist(), stamp,
-                                                                JointState()), stamp)
-                bag.write(T.CONTROLLER_STATE, js, convert.controller_state_to_msg(
+                if T.ENERGY in wanted:
+                    bag.write(T.ENERGY, js, convert.energy_to_msg(
+                        float(record['energy'][k_e]), float(record['beam_energy'][k_e]),
+                        [0.0] * 7, stamp), stamp)
+                if T.LINK_MARKER in wanted:
+                    bag.write(T.LINK_MARKER, kind(T.LINK_MARKER), convert.link_marker(
+                        z.tolist(), record['w_profile'][p].tolist(), float(measurement[k, 0]),
+                        stamp, frame_id), stamp)
+            if T.APPLIED_COMMAND in wanted:
+                bag.write(T.APPLIED_COMMAND, js, convert.applied_command_to_cdr(
+                    applied[k].tolist(), stamp), stamp)
+            if T.COMMAND in wanted:
+                bag.write(T.COMMAND, js, convert.command_to_cdr(command[k].tolist(), stamp),
+                          stamp)
+            if T.CONTROLLER_STATE in wanted:
+                bag.write(T.CONTROLLER_STATE, js, convert.controller_state_to_cdr(
                     estimates[k].tolist(), errors[k].tolist(), stamp), stamp)
-            if stamp >= next_diagnostics:
+            if stamp >= next_diagnostics and T.DIAGNOSTICS in wanted:
                 bag.write(T.DIAGNOSTICS, kind(T.DIAGNOSTICS),
                           convert.diagnostics_to_msg(
                               'timo_plant: loop', 'timo_twin', DiagnosticStatus.OK,
