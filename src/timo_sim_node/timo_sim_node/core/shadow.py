@@ -523,6 +523,7 @@ class ShadowFilter:
         self._inv_std = 1.0 / model.innovation_std
         self._s_inv = np.linalg.inv(model.innovation_covariance)
         self._use = np.array(model.settings.tested_channels())
+        self._function = shadow_rows_reference if backend == 'numpy' else _compiled()
         self.g = np.zeros(layout.MEASUREMENT_SIZE)
         self.level = np.zeros(layout.MEASUREMENT_SIZE, dtype=np.int64)
         self.started = False
@@ -549,8 +550,7 @@ class ShadowFilter:
         m, plant = self.model, self._plant
         p = m.params
         s = m.settings
-        function = shadow_rows_reference if self.backend == 'numpy' else _compiled()
-        function(plant.w, plant.phi, plant.v, plant.phid, plant.hub, plant.z, plant._inv_m,
+        self._function(plant.w, plant.phi, plant.v, plant.phid, plant.hub, plant.z, plant._inv_m,
                  plant._inv_j, plant._inv_hub, plant._dz, p.bending_stiffness,
                  p.shear_stiffness, p.hub_clamped, p.time_step, m.run.steps_per_period,
                  m.gain, m.bias, self._inv_std, self._s_inv, self._use, s.cusum_offset,
@@ -646,6 +646,8 @@ class Alarm:
 
 def rises(previous: NDArray[np.int64], current: NDArray[np.int64], t: float) -> list[Alarm]:
     """The alarms of one row: each channel whose level went up from ``previous``."""
+    if not (current > previous).any():
+        return []
     return [Alarm(t, LEVEL_NAMES[int(current[i])], CHANNELS[i])
             for i in np.flatnonzero(current > previous)]
 
@@ -772,6 +774,10 @@ def run_shadow(model: ShadowModel, stamps_ns: NDArray[np.int64], measurement: ND
 #: A row still missing after this many later measurements arrived is a gap: the stream
 #: restarts at the next complete row (the arm's writers keep 0.5 s, CONTROL_QOS).
 GAP_ROWS = 200
+#: Rows of disturbance samples the stream computes at a time (one numpy call for 0.5 s).
+DIST_BLOCK = 1000
+#: Inputs kept per source before the old ones are forgotten.
+PRUNE_AT = 64
 
 
 @dataclass
@@ -821,6 +827,8 @@ class ShadowStream:
         self._m2 = np.zeros((2, layout.MEASUREMENT_SIZE))
         self._a2 = np.zeros((2, 3))
         self._out = ShadowOutputs.empty(2)
+        self._dist = np.zeros((0, 3))                # disturbance samples from step _dist_from
+        self._dist_from = 0
         self.rows_run = 0
         self.restarts = 0
         self.dropped = 0
@@ -916,9 +924,19 @@ class ShadowStream:
         self._a2[0] = inputs[stamp - self._period]
         self._a2[1] = inputs.get(stamp, self._a2[0])
         step = step_of_stamp(stamp, self.model.run.time_step)
-        dist = disturbance_samples(self.model.run, step - self._steps, self._steps + 1)
-        shadow.rows(self._m2, self._a2, dist, 1, 2, True, self._alarm_from(1), self._out)
+        shadow.rows(self._m2, self._a2, self._disturbance(step - self._steps), 1, 2, True,
+                    self._alarm_from(1), self._out)
         return self._finish(stamp, 1)
+
+    def _disturbance(self, first: int) -> NDArray[np.float64]:
+        """d at steps first … first + steps, from blocks of DIST_BLOCK rows (elementwise the
+        values :func:`disturbance_samples` gives for any span, so the bits of one call)."""
+        offset = first - self._dist_from
+        if offset < 0 or offset + self._steps + 1 > self._dist.shape[0]:
+            self._dist_from, offset = first, 0
+            self._dist = disturbance_samples(self.model.run, first,
+                                             DIST_BLOCK * self._steps + 1)
+        return self._dist[offset:offset + self._steps + 1]
 
     def _alarm_from(self, row: int) -> int:
         """The row index from which :meth:`ShadowFilter.rows` tests: this row, or never."""
@@ -938,8 +956,9 @@ class ShadowStream:
                    levels, alarms)
 
     def _prune(self) -> None:
-        """Forget inputs older than the previous row's (measurements are popped as run)."""
-        if self._expected is None:
+        """Forget inputs older than the previous row's (measurements are popped as run), once
+        a table holds PRUNE_AT of them."""
+        if self._expected is None or max(map(len, self._inputs.values())) < PRUNE_AT:
             return
         keep = self._expected - self._period
         for table in self._inputs.values():
