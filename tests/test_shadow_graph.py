@@ -19,6 +19,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from graph_support import Probe, graph_domain, wait_for_text
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 
 from timo_analysis.shadow import shadow_bag
 from timo_bringup.twin import executable, popen, start_container
@@ -121,8 +122,32 @@ def test_a_shadow_plant_follows_an_arm_and_flags_its_payload(domain) -> None:
     assert float(values['first_alarm_t']) == pytest.approx(first, abs=1e-6)
     assert int(values['rows_run']) == rows and values['input_source'] == 'applied_command'
     assert values['restarts'] == '0'
+    # reset: the model rebuilt, waiting for the arm's next measurement (STALE again)
+    assert probe.call(Trigger, f'{SHADOW}/{topics.RESET_SERVICE}', Trigger.Request()).success
+    entries = probe.diagnostics[topics.PLANT_NODE]
+    seen = len(entries)
+    assert probe.spin_until(lambda: len(entries) > seen, 5.0)
+    level, message, values = entries[-1]
+    assert level == DiagnosticStatus.STALE and values['rows_run'] == '0', message
     shadow.send_signal(signal.SIGINT)
     assert shadow.wait(timeout=30) == 0
     text = log.read_text()
     assert 'Traceback' not in text and 'FATAL' not in text
     assert f'shadow: {offline.alarms[0].channel} {offline.alarms[0].level} at t = ' in text
+    assert "shadow mode: the model's actuator limits and lags are not used" in text
+
+
+def test_a_shadow_plant_refuses_a_model_without_sensor_noise(domain) -> None:
+    """mode shadow on the paper's scenario (no sensor noise, no calibration.json): the node
+    exits with status 2 and one line naming the parameter, before it follows anything."""
+    env, procs, tmp_path = domain
+    log = tmp_path / 'shadow.log'
+    proc = popen(executable('plant') + ['--ros-args', '--params-file',
+                                        str(CONFIG_DIR / 'paper_scenario.yaml'),
+                                        '-p', 'mode:=shadow'], open(log, 'w'), env)
+    procs.append(proc)
+    assert proc.wait(timeout=60) == 2
+    text = log.read_text()
+    assert 'invalid parameters: noise_hub_angle = 0.0: the shadow twin needs a noise level' \
+        in text, text
+    assert 'Traceback' not in text

@@ -114,6 +114,7 @@ def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
     summary = result.summary()
     summary['bag'] = str(bag)
     summary['scenario'] = str(scenario) if scenario is not None else 'paper'
+    summary['notes'] = shadow.unused_options(model_scenario.realism)
     path = out / 'shadow.json'
     path.write_text(json.dumps(summary, indent=2) + '\n')
     files = [path]

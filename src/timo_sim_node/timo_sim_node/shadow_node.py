@@ -89,12 +89,8 @@ class ShadowMode:
         node.create_service(Trigger, topics.RESET_SERVICE, self._on_reset)
         node.create_timer(1.0, self._publish_diagnostics)
         log = node.get_logger()
-        options = Realism.from_values(values)
-        unused = [what for what, on in (('actuator limits and lags', options.actuator.enabled),
-                                        ('events', bool(options.events))) if on]
-        if unused:
-            log.warn(f'shadow mode does not use the {" and ".join(unused)} of its parameters '
-                     '(it follows the arm\'s applied inputs, and models the healthy arm)')
+        for note in shadow.unused_options(Realism.from_values(values)):
+            log.warn(f'shadow mode: {note}')
         m = self.model
         log.info(f'shadow plant: N = {m.params.segments}, Tc = {m.run.control_period} s, '
                  f'noise from {m.settings.calibration or "the noise_<q> keys"}; filter built '

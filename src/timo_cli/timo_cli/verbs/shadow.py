@@ -42,6 +42,7 @@ ALARM_EXIT_CODE = 3
 
 
 def _run(args: argparse.Namespace) -> int:
+    import sys
     from pathlib import Path
 
     from timo_cli.cli import UsageError
@@ -56,6 +57,8 @@ def _run(args: argparse.Namespace) -> int:
                         calibration=args.calibration, overrides=args.overrides,
                         namespace=args.namespace, plots=not args.no_plots)
     s = report.summary
+    for note in s['notes']:
+        print(f'timo shadow: note: {note}', file=sys.stderr)
     first = s['first_alarm_t']
     rms = s['residual_rms']
     worst = max(rms, key=lambda n: (rms[n] or 0.0) / s['innovation_std'][n])

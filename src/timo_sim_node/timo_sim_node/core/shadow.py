@@ -85,7 +85,7 @@ from timo_sim_node.core.discretisation import lumped_masses
 from timo_sim_node.core.observers import measure_into
 from timo_sim_node.core.parameters import PlantParameters
 from timo_sim_node.core.plant import InitialState, Plant, rest_state
-from timo_sim_node.core.realism import SensorModel
+from timo_sim_node.core.realism import Realism, SensorModel
 from timo_sim_node.core.run import RunSettings
 
 #: The measured channels the shadow compares (``layout.MEASUREMENT_FIELDS`` order).
@@ -277,6 +277,19 @@ def read_calibration_noise(path: str | Path) -> dict[str, float]:
                              f'{list(CHANNELS)} needs a number')
         out[name] = float(value)
     return out
+
+
+def unused_options(options: Realism) -> list[str]:
+    """What of a model's realism options the shadow does not use (logged, and noted in
+    ``shadow.json``): the actuators (it follows the arm's applied inputs) and events (it
+    models the healthy arm)."""
+    notes = []
+    if options.actuator.enabled:
+        notes.append("the model's actuator limits and lags are not used: the shadow follows "
+                     "the arm's applied inputs")
+    if options.events:
+        notes.append("the model's events are not used: the shadow models the healthy arm")
+    return notes
 
 
 def noise_levels(sensor: SensorModel, calibration: Mapping[str, float] | None = None
@@ -970,4 +983,4 @@ __all__ = ['CHANNELS', 'ERROR', 'INPUT_HOLDS', 'INPUT_SOURCES', 'KEYS', 'LEVEL_N
            'MAX_SHADOW_SEGMENTS', 'OK', 'WARN', 'Alarm', 'Row', 'ShadowFilter', 'ShadowModel',
            'ShadowOutputs', 'ShadowRun', 'ShadowSettings', 'ShadowStream', 'build_model',
            'disturbance_samples', 'first_order_hold', 'noise_levels', 'read_calibration_noise',
-           'run_shadow', 'shadow_rows_reference', 'step_of_stamp']
+           'run_shadow', 'shadow_rows_reference', 'step_of_stamp', 'unused_options']
