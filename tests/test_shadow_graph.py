@@ -122,7 +122,11 @@ def test_a_shadow_plant_follows_an_arm_and_flags_its_payload(domain) -> None:
     assert float(values['first_alarm_t']) == pytest.approx(first, abs=1e-6)
     assert int(values['rows_run']) == rows and values['input_source'] == 'applied_command'
     assert values['restarts'] == '0'
-    # reset: the model rebuilt, waiting for the arm's next measurement (STALE again)
+    # a refused change names the parameter and keeps the running value; reset: the model
+    # rebuilt with the accepted ones, waiting for the arm's next measurement (STALE again)
+    refused = probe.set_parameter(topics.PLANT_NODE, 'shadow_warn_threshold', 500.0)
+    assert not refused.successful and 'shadow_error_threshold' in refused.reason
+    assert probe.set_parameter(topics.PLANT_NODE, 'shadow_settle_time', 1.0).successful
     assert probe.call(Trigger, f'{SHADOW}/{topics.RESET_SERVICE}', Trigger.Request()).success
     entries = probe.diagnostics[topics.PLANT_NODE]
     seen = len(entries)

@@ -152,12 +152,15 @@ class ShadowMode:
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response
                   ) -> Trigger.Response:
+        from timo_sim_node.plant_node import build_configuration
         node = self.node
         try:
-            model = build_shadow_model(node._pending_values, node.params, node.run)
-        except Exception as error:  # noqa: BLE001 - validated on set; kept for safety
+            params, run, _, _ = build_configuration(node._pending_values)
+            model = build_shadow_model(node._pending_values, params, run)
+        except Exception as error:  # noqa: BLE001 - a model the filter cannot run, say
             response.success, response.message = False, str(error)
             return response
+        node.params, node.run = params, run
         self.model = model
         self.stream = shadow.ShadowStream(model)
         self._last_stamp = None
