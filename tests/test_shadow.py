@@ -315,7 +315,7 @@ def bags(tmp_path_factory) -> dict[str, Path]:
 
 def test_timo_shadow_flags_the_payload_and_writes_json_and_plots(bags, tmp_path, capsys) -> None:
     """The payload bag: exit 0, shadow.json with the issue's keys (first_alarm_t within 0.5 s
-    of the event, alarms with t, level, channel; residual_rms per channel), the two PNGs;
+    of the event, alarms with t, level, channel; residual_rms per channel), the PNG;
     with --fail-on-alarm exit 3; the healthy bag: no alarm, residual RMS within 1.5 bands."""
     out = tmp_path / 'payload'
     assert timo(['shadow', str(bags['payload']), '--scenario', str(bags['model']), '--out',
@@ -329,8 +329,7 @@ def test_timo_shadow_flags_the_payload_and_writes_json_and_plots(bags, tmp_path,
     assert {a['level'] for a in summary['alarms']} <= {'WARN', 'ERROR'}
     assert set(summary['residual_rms']) == set(layout.MEASUREMENT_FIELDS)
     assert summary['input_source'] == 'applied_command' and summary['rows_run'] == 3201
-    for name in ('residuals.png', 'cusum.png'):
-        assert (out / name).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert (out / 'residuals.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert timo(['shadow', str(bags['payload']), '--scenario', str(bags['model']), '--out',
                  str(tmp_path / 'again'), '--no-plots', '--fail-on-alarm']) == 3
     healthy = tmp_path / 'healthy'

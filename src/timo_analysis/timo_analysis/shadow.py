@@ -12,9 +12,8 @@ scenario file (``calibrated.yaml``, or the arm's own parameters) and the noise o
   "ERROR", "channel": name}], "residual_rms": {channel: RMS of measured − predicted over the
   tested rows, in the channel's unit}}``, then what produced them (rows, the stretches run,
   the input source and hold, the noise and innovation σ per channel, the test's constants);
-- ``residuals.png``: measured − predicted per channel with the band ±3 √S_ii, the events and
-  the alarms marked;
-- ``cusum.png``: each channel's CUSUM against its WARN and ERROR levels.
+- ``residuals.png``: per channel, measured − predicted with the band ±3 √S_ii (left) and the
+  CUSUM against its WARN and ERROR levels (right), the events and the alarms marked.
 """
 from __future__ import annotations
 
@@ -124,8 +123,10 @@ def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
 
 
 def write_plots(result, arrays: dict, out: Path) -> list[Path]:
-    """``residuals.png`` and ``cusum.png`` of a shadow run (module docstring)."""
-    from timo_analysis.report import _pyplot, _save_stacked, event_marks
+    """``residuals.png`` of a shadow run (module docstring): per channel, measured − predicted
+    with its band (left) and the CUSUM with its WARN and ERROR levels (right); events and
+    alarms marked."""
+    from timo_analysis.report import _mark_events, _pyplot, event_marks
     from timo_sim_node.core import shadow
 
     plt = _pyplot()
@@ -135,33 +136,42 @@ def write_plots(result, arrays: dict, out: Path) -> list[Path]:
     band = 3.0 * result.model.innovation_std
     s = result.model.settings
     units = _units()
-    files = []
-    for name, title in (('residuals', 'Shadow twin: measured − predicted, band ±3 √S'),
-                        ('cusum', 'Shadow twin: CUSUM of each channel (z²), WARN and ERROR')):
-        fig, axes = plt.subplots(layout.MEASUREMENT_SIZE, 1, figsize=(10, 16), sharex=True)
-        for i, (ax, channel) in enumerate(zip(axes, shadow.CHANNELS, strict=True)):
-            if name == 'residuals':
-                ax.plot(t, o.residual[:, i], linewidth=0.4, color='C0', label='residual',
-                        rasterized=True)
-                for sign in (1, -1):
-                    ax.axhline(sign * band[i], color='0.4', linestyle='--', linewidth=0.7,
-                               label='±3 √S' if sign > 0 else None)
-                ax.set_ylabel(f'{channel}\n({units[i]})', fontsize=7)
-            else:
-                ax.plot(t, o.cusum[:, i], linewidth=0.8, color='C0', label='CUSUM g')
-                ax.axhline(s.warn_threshold, color='orange', linestyle='--', linewidth=0.8,
-                           label='WARN')
-                ax.axhline(s.error_threshold, color='red', linestyle='--', linewidth=0.8,
-                           label='ERROR')
-                ax.set_ylabel(channel, fontsize=7)
-            for alarm in result.alarms:
-                if alarm.channel == channel:
+    fig, axes = plt.subplots(layout.MEASUREMENT_SIZE, 2, figsize=(14, 16), sharex=True)
+    for i, channel in enumerate(shadow.CHANNELS):
+        left, right = axes[i]
+        left.plot(t, o.residual[:, i], linewidth=0.4, color='C0', label='measured − predicted',
+                  rasterized=True)
+        for sign in (1, -1):
+            left.axhline(sign * band[i], color='0.4', linestyle='--', linewidth=0.7,
+                         label='±3 √S' if sign > 0 else None)
+        left.set_ylabel(f'{channel}\n({units[i]})', fontsize=7)
+        right.plot(t, o.cusum[:, i], linewidth=0.8, color='C0', label='CUSUM g')
+        right.axhline(s.warn_threshold, color='orange', linestyle='--', linewidth=0.8,
+                      label='WARN')
+        right.axhline(s.error_threshold, color='red', linestyle='--', linewidth=0.8,
+                      label='ERROR')
+        for alarm in result.alarms:
+            if alarm.channel == channel:
+                for ax in (left, right):
                     ax.axvline(alarm.t, color='red' if alarm.level == 'ERROR' else 'orange',
                                linewidth=1.0, alpha=0.8)
+        for ax in (left, right):
             ax.tick_params(labelsize=7)
-        path = out / f'{name}.png'
-        files.append(_save_stacked(plt, fig, axes, title, events, path))
-    return files
+            ax.grid(True, alpha=0.3)
+            _mark_events(ax, events)
+    axes[0, 0].set_title('measured − predicted, band ±3 √S (alarms: orange WARN, red ERROR)')
+    axes[0, 1].set_title(f'CUSUM of z² (WARN {s.warn_threshold:g}, ERROR '
+                         f'{s.error_threshold:g})')
+    for ax in axes[0]:
+        ax.legend(fontsize=7, loc='upper right')
+    for ax in axes[-1]:
+        ax.set_xlabel('t (s)')
+    # fixed margins: tight_layout of 20 axes costs seconds
+    fig.subplots_adjust(left=0.08, right=0.99, top=0.97, bottom=0.04, hspace=0.25, wspace=0.15)
+    path = out / 'residuals.png'
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return [path]
 
 
 def _units() -> tuple[str, ...]:

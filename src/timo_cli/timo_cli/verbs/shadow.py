@@ -13,8 +13,9 @@ def add_shadow_parser(subparsers: argparse._SubParsersAction) -> None:
         'command), corrected by a steady-state Kalman filter, and a CUSUM on each '
         "channel's normalised innovation flags where the arm leaves the model's band "
         '(timo_sim_node.core.shadow). Writes DIR/shadow.json (first_alarm_t, alarms, '
-        'residual_rms, ...), DIR/residuals.png and DIR/cusum.png. Exit status 0 whether or '
-        'not it alarmed (read shadow.json); --fail-on-alarm makes an alarm exit 3, for CI.')
+        'residual_rms, ...) and DIR/residuals.png (residuals and CUSUMs). Exit status 0 '
+        'whether or not it alarmed (read shadow.json); --fail-on-alarm makes an alarm exit 3, '
+        'for CI.')
     parser.add_argument('bag', metavar='BAG', help='a bag directory or .mcap file of the arm')
     parser.add_argument('--scenario', metavar='FILE',
                         help='the model: a scenario / params file (default: the paper '

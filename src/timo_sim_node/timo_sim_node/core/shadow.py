@@ -69,6 +69,7 @@ Arrays: :func:`timo_sim_node.core.shadow_compiled.shadow_rows` (compiled, what t
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -396,13 +397,20 @@ class ShadowModel:
         return math.ceil(self.settings.settle_time / self.run.control_period - 1e-9)
 
 
+#: Models built in this process, by what they are built from (a few: the Riccati solution
+#: costs about a second, and an offline run or a test builds the same model several times).
+_MODELS: dict[tuple, ShadowModel] = {}
+_MODELS_KEPT = 8
+
+
 def build_model(params: PlantParameters, run: RunSettings, sensor: SensorModel,
                 settings: ShadowSettings, noise_sigma: NDArray[np.float64] | None = None
                 ) -> ShadowModel:
     """The model and its gain (module docstring); ``noise_sigma`` default: the settings'
     calibration file, else the sensor's keys.  ValueError (naming the parameter) for a model
     the shadow cannot run: a grid above :data:`MAX_SHADOW_SEGMENTS`, a sensor delay, no
-    noise on a channel, a Riccati equation without a stabilising solution."""
+    noise on a channel, a Riccati equation without a stabilising solution.  The same inputs
+    give the same model object (kept for the last few: do not change its arrays)."""
     if params.segments > MAX_SHADOW_SEGMENTS:
         raise ValueError(f'segments = {params.segments} is out of range for the shadow twin: '
                          f'must be 2 to {MAX_SHADOW_SEGMENTS} (its Riccati equation is solved '
@@ -415,6 +423,20 @@ def build_model(params: PlantParameters, run: RunSettings, sensor: SensorModel,
         calibration = (read_calibration_noise(settings.calibration) if settings.calibration
                        else None)
         noise_sigma = noise_levels(sensor, calibration)
+    key = (params, run, sensor.bias, dataclasses.replace(settings, calibration=''),
+           tuple(np.asarray(noise_sigma, dtype=float)))
+    model = _MODELS.get(key)
+    if model is None:
+        model = _solve(params, run, sensor, settings, np.asarray(noise_sigma, dtype=float))
+        if len(_MODELS) >= _MODELS_KEPT:
+            _MODELS.pop(next(iter(_MODELS)))
+        _MODELS[key] = model
+    return model
+
+
+def _solve(params: PlantParameters, run: RunSettings, sensor: SensorModel,
+           settings: ShadowSettings, noise_sigma: NDArray[np.float64]) -> ShadowModel:
+    """:func:`build_model` without the cache: the linear maps, Q, R, the Riccati equation."""
     plant = Plant(params, run.initial_state(params), 'zero')
     n = state_size(params)
     steps = run.steps_per_period
