@@ -1,6 +1,8 @@
-"""The one-process twin against the processes layout, in one run on one machine.
+"""The one-process twin against the processes layout, and real time against the machine's floor,
+in one run on one machine.
 
-``python bench/composed.py [--duration S] [--repeats R] [--realtime-duration S] [--budget]``
+``python bench/composed.py [--duration S] [--repeats R] [--realtime-duration S] [--budget]
+[--levers LIST] [--lever-study] [--skip-lockstep]``
 
 Interleaved, ``--repeats`` times (medians reported):
 
@@ -12,16 +14,36 @@ Interleaved, ``--repeats`` times (medians reported):
    JointState messages of the loop's sizes (5 names, 5 + 5 doubles; 3 names, 3 doubles) as
    Python message objects, lock-step, the transport's in-process limit;
 
-then once a real-time run at factor 1 of the whole scenario, composed, with the recorder.
-Loop wall times come from the plant's own log (``controller matched`` → ``run finished``),
-so process start-up is excluded.  ``--budget`` adds the per-period cost split (plant,
-controller, DDS and executor, recorder) from an instrumented in-process run.
+then real time against the machine's floor, each pair back to back, alone and beside a
+neighbour:
+
+4. the floor: a bare Python loop on the twin's schedule in a process of its own (period k due
+   at t0 + k·Tc, Tc = 0.5 ms, busy-polling, 100 µs of busy work a period, as long as the
+   real-time run); a period is missed when its work ends after the next one is due;
+5. the twin in real time at factor 1 of the whole scenario, composed, with the recorder in
+   the container, with the real-time levers of ``--levers`` (the plant's parameters:
+   ``realtime_priority``, ``realtime_cpu``, ``lock_memory``, ``freeze_gc``); its stale
+   fraction is the periods whose command did not answer their own measurement;
+6. both again beside a neighbour: a ``timo topic echo`` of ``boundary_state`` and ``clock``
+   (against the running twin; idle beside the floor, whose schedule is the same) and a CPU
+   hog at normal priority pinned to the last CPU.
+
+The steal time of the VM over each measured run is read from ``/proc/stat`` (the hypervisor's
+preemptions, which no lever inside the guest can remove), so a noisy run shows for what it
+is.  ``--lever-study`` runs the real-time twin once per lever on its own and all together,
+alone and with the neighbour, for bench/README.  Loop wall times come from the plant's own
+log (``controller matched`` → ``run finished``), so process start-up is excluded.
+``--budget`` adds the per-period cost split (plant, controller, DDS and executor, recorder)
+from an instrumented in-process run.
 
 Ends with ``RESULT composed_cycles_per_s=<x> processes_cycles_per_s=<y> speedup=<x/y>
 pingpong_inprocess_per_s=<z> ratio_inprocess=<x/z> composed_rtf=<19 s / composed wall>
-recorder_slowdown=<composed without / with recorder> realtime_stale_fraction=<f>``.
-Targets: speedup >= 3, composed_rtf >= 3, ratio_inprocess >= 0.5, recorder_slowdown <= 1.10,
-realtime_stale_fraction <= 0.001.
+recorder_slowdown=<composed without / with recorder> realtime_stale_fraction=<f>
+realtime_floor_fraction=<f> realtime_vs_floor=<stale / floor> steal_fraction=<f>
+realtime_neighbour_stale_fraction=<f> realtime_neighbour_floor_fraction=<f>
+realtime_neighbour_vs_floor=<x>``.  Targets: speedup >= 3, composed_rtf >= 3,
+ratio_inprocess >= 0.5, recorder_slowdown <= 1.10, realtime_vs_floor <= 1.0,
+realtime_neighbour_vs_floor <= 1.0.
 """
 from __future__ import annotations
 
@@ -82,6 +104,112 @@ print('PINGPONG', count / (time.perf_counter() - t0), flush=True)
 '''
 
 
+FLOOR = r'''
+import gc, sys, time
+duration, period, work = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+count = round(duration / period)
+clock = time.perf_counter
+late = []
+missed = 0
+t0 = clock() + 0.1
+for k in range(count):
+    due = t0 + k * period
+    while clock() < due:                    # busy-polling, as the twin's default
+        pass
+    start = clock()
+    while clock() - start < work:           # the period's work
+        pass
+    end = clock()
+    late.append(start - due)
+    if end > due + period:
+        missed += 1
+late.sort()
+print('FLOOR missed=%d periods=%d p99_us=%.0f max_us=%.0f' % (
+    missed, count, 1e6 * late[int(0.99 * (count - 1))], 1e6 * late[-1]), flush=True)
+'''
+
+
+def cpu_times() -> tuple[int, int]:
+    """(steal, total) jiffies of all CPUs so far (/proc/stat; (0, 0) where there is none)."""
+    try:
+        fields = [int(v) for v in Path('/proc/stat').read_text().split('\n', 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    # user nice system idle iowait irq softirq steal [guest guest_nice: already in user]
+    return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
+
+
+def steal_since(mark: tuple[int, int]) -> float:
+    steal, total = cpu_times()
+    return (steal - mark[0]) / max(total - mark[1], 1)
+
+
+def run_floor(duration: float) -> dict[str, float]:
+    """The machine's floor for real time (module docstring, 4): missed fraction, lateness
+    p99 and max (µs), the steal fraction over it."""
+    mark = cpu_times()
+    out = subprocess.run([sys.executable, '-c', FLOOR, str(duration), '0.0005', '0.0001'],
+                         capture_output=True, text=True, timeout=120 + 3 * duration)
+    match = re.search(r'FLOOR missed=(\d+) periods=(\d+) p99_us=(\d+) max_us=(\d+)', out.stdout)
+    if not match:
+        raise RuntimeError(out.stdout + out.stderr)
+    missed, count, p99, late_max = (int(g) for g in match.groups())
+    return {'fraction': missed / count, 'p99_us': p99, 'max_us': late_max,
+            'steal': steal_since(mark)}
+
+
+class Neighbour:
+    """What a user runs beside the twin (module docstring, 6): ``timo topic echo`` of two
+    topics and a CPU hog at normal priority on the last CPU; started and stopped here."""
+
+    def __init__(self, domain: int) -> None:
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+        timo = [sys.executable, '-m', 'timo_cli.cli', 'topic', 'echo']
+        cpu = max(os.sched_getaffinity(0))
+        self.procs = [subprocess.Popen(timo + [topic], env=env, stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.DEVNULL)
+                      for topic in ('/boundary_state', '/clock')]
+        self.procs.append(subprocess.Popen(
+            [sys.executable, '-c', f'import os\nos.sched_setaffinity(0, {{{cpu}}})\n'
+                                   'while True:\n    pass\n']))
+        self.cpu = cpu
+
+    def stop(self) -> None:
+        for proc in self.procs:
+            proc.kill()
+        for proc in self.procs:
+            proc.wait()
+
+
+def run_realtime(duration: float, domain: int, levers: dict[str, object]) -> dict[str, float]:
+    """The composed real-time twin with the recorder (module docstring, 5): stale fraction,
+    lateness p50/p99/max (µs), the steal fraction over it."""
+    mark = cpu_times()
+    wall, log = run_layout('composed', True, duration, domain, mode='realtime', extra=levers)
+    end = REALTIME_END.search(log)
+    if end is None:
+        raise RuntimeError(log[-3000:])
+    periods, stale, p50, p99, late_max = (int(g) for g in end.groups())
+    return {'fraction': stale / periods, 'stale': stale, 'periods': periods, 'p50_us': p50,
+            'p99_us': p99, 'max_us': late_max, 'steal': steal_since(mark), 'wall': wall,
+            'warnings': ' '.join(line.split(']: ', 1)[-1] for line in log.splitlines()
+                                 if '[WARN]' in line and 'realtime_' in line)}
+
+
+def parse_levers(text: str) -> dict[str, object]:
+    """``priority=50,cpu=1,lock_memory=1,freeze_gc=1`` → the plant's parameters."""
+    names = {'priority': 'realtime_priority', 'cpu': 'realtime_cpu',
+             'lock_memory': 'lock_memory', 'freeze_gc': 'freeze_gc'}
+    out: dict[str, object] = {}
+    for item in filter(None, text.split(',')):
+        key, _, value = item.partition('=')
+        if key not in names:
+            raise SystemExit(f'--levers: {key!r} is not a lever (one of {", ".join(names)})')
+        out[names[key]] = (value in ('1', 'true', 'True')) if key in ('lock_memory',
+                                                                      'freeze_gc') else int(value)
+    return out
+
+
 def _loop_wall(log: Path, timeout: float, proc: subprocess.Popen) -> float:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -95,15 +223,15 @@ def _loop_wall(log: Path, timeout: float, proc: subprocess.Popen) -> float:
     raise TimeoutError(f'no end of run in {log}')
 
 
-def run_layout(layout: str, record: bool, duration: float, domain: int, mode: str = 'lockstep'
-               ) -> tuple[float, str]:
-    """(loop wall s, the plant's log) of one run."""
+def run_layout(layout: str, record: bool, duration: float, domain: int, mode: str = 'lockstep',
+               extra: dict[str, object] | None = None) -> tuple[float, str]:
+    """(loop wall s, the plant's log) of one run; ``extra``: more plant parameters."""
     from timo_bringup.twin import executable, popen, start_container, start_node, stop_process
     from timo_offline.scenario import PAPER_SCENARIO
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
     tmp = Path(tempfile.mkdtemp(prefix='timo_bench_'))
-    plant = {'duration': duration, 'mode': mode}
+    plant = {'duration': duration, 'mode': mode, **(extra or {})}
     procs = []
     try:
         if layout == 'composed':
@@ -207,7 +335,16 @@ def main() -> int:
     parser.add_argument('--realtime-duration', type=float, default=19.0)
     parser.add_argument('--budget', action='store_true',
                         help='also the per-period cost split (an instrumented run)')
+    parser.add_argument('--levers', default=DEFAULT_LEVERS,
+                        help='real-time levers of the real-time runs (default '
+                        f'{DEFAULT_LEVERS!r}; names: priority, cpu, lock_memory, freeze_gc)')
+    parser.add_argument('--lever-study', action='store_true',
+                        help='also each lever on its own and all together, alone and with '
+                        'the neighbour')
+    parser.add_argument('--skip-lockstep', action='store_true',
+                        help='only the real-time part (no lock-step runs, no ping-pong)')
     args = parser.parse_args()
+    levers = parse_levers(args.levers)
     cpu = next((line.split(':', 1)[1].strip() for line in open('/proc/cpuinfo')
                 if line.startswith('model name')), platform.processor())
     print(f'machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, '
@@ -216,7 +353,7 @@ def main() -> int:
     periods = round(args.duration / 0.5e-3)
     domain = 200 + os.getpid() % 30
     runs: dict[str, list[float]] = {}
-    for repeat in range(args.repeats):
+    for repeat in range(0 if args.skip_lockstep else args.repeats):
         for layout in ('composed', 'processes'):
             for record in (False, True):
                 name = layout + ('+recorder' if record else '')
@@ -229,15 +366,9 @@ def main() -> int:
         print(f'[{repeat + 1}/{args.repeats}] in-process ping-pong {rate:7.0f} round trips/s',
               flush=True)
     median = {name: statistics.median(rates) for name, rates in runs.items()}
-    wall, log = run_layout('composed', True, args.realtime_duration, domain, mode='realtime')
-    end = REALTIME_END.search(log)
-    if end is None:
-        raise RuntimeError(log[-3000:])
-    rt_periods, stale, p50, p99, late_max = (int(g) for g in end.groups())
-    stale_fraction = stale / rt_periods
-    print(f'real time, factor 1, composed + recorder: {rt_periods} periods in {wall:.2f} s '
-          f'wall, {stale} stale ({100 * stale_fraction:.3f} %); period start lateness p50 '
-          f'{p50} µs, p99 {p99} µs, max {late_max} µs', flush=True)
+    realtime = realtime_against_floor(args.realtime_duration, domain, levers)
+    if args.lever_study:
+        lever_study(args.realtime_duration, domain)
     if args.budget:
         os.environ['SCENARIO'] = str(Path(__file__).resolve().parent.parent / 'src' /
                                      'timo_bringup' / 'config' / 'paper_scenario.yaml')
@@ -248,28 +379,98 @@ def main() -> int:
                   + ', '.join(f'{k} {v:.1f}' for k, v in parts.items())
                   + f"; executor and DDS dispatch {rest:.1f}",
                   flush=True)
-    composed, processes = median['composed'], median['processes']
-    result = {
-        'composed_cycles_per_s': round(composed),
-        'processes_cycles_per_s': round(processes),
-        'speedup': round(composed / processes, 2),
-        'pingpong_inprocess_per_s': round(median['pingpong']),
-        'ratio_inprocess': round(composed / median['pingpong'], 2),
-        'composed_rtf': round(composed * 0.5e-3, 2),
-        'recorder_slowdown': round(composed / median['composed+recorder'], 3),
-        'realtime_stale_fraction': round(stale_fraction, 5),
-    }
-    print('medians (cycles/s): ' + ', '.join(f'{k} {v:.0f}' for k, v in median.items())
-          + f"; processes recorder slowdown {processes / median['processes+recorder']:.3f}")
-    targets = {'speedup': 3, 'composed_rtf': 3, 'ratio_inprocess': 0.5}
-    checks = [f'{k} >= {v}: {"PASS" if result[k] >= v else "MISS"}' for k, v in targets.items()]
-    checks.append(f'recorder_slowdown <= 1.10: '
-                  f'{"PASS" if result["recorder_slowdown"] <= 1.10 else "MISS"}')
-    checks.append(f'realtime_stale_fraction <= 0.001: '
-                  f'{"PASS" if stale_fraction <= 0.001 else "MISS"}')
+    result: dict[str, object] = {}
+    if not args.skip_lockstep:
+        composed, processes = median['composed'], median['processes']
+        result.update({
+            'composed_cycles_per_s': round(composed),
+            'processes_cycles_per_s': round(processes),
+            'speedup': round(composed / processes, 2),
+            'pingpong_inprocess_per_s': round(median['pingpong']),
+            'ratio_inprocess': round(composed / median['pingpong'], 2),
+            'composed_rtf': round(composed * 0.5e-3, 2),
+            'recorder_slowdown': round(composed / median['composed+recorder'], 3),
+        })
+        print('medians (cycles/s): ' + ', '.join(f'{k} {v:.0f}' for k, v in median.items())
+              + f"; processes recorder slowdown {processes / median['processes+recorder']:.3f}")
+    result.update(realtime)
+    checks = []
+    if not args.skip_lockstep:
+        targets = {'speedup': 3, 'composed_rtf': 3, 'ratio_inprocess': 0.5}
+        checks = [f'{k} >= {v}: {"PASS" if result[k] >= v else "MISS"}'
+                  for k, v in targets.items()]
+        checks.append(f'recorder_slowdown <= 1.10: '
+                      f'{"PASS" if result["recorder_slowdown"] <= 1.10 else "MISS"}')
+    for key in ('realtime_vs_floor', 'realtime_neighbour_vs_floor'):
+        checks.append(f'{key} <= 1.0: {"PASS" if result[key] <= 1.0 else "MISS"}')
     print('CHECK ' + '; '.join(checks))
     print('RESULT ' + ' '.join(f'{k}={v}' for k, v in result.items()), flush=True)
     return 0
+
+
+#: The levers of the real-time runs unless --levers says otherwise (what bench/README's lever
+#: study kept): see timo_msgs_py.realtime.
+DEFAULT_LEVERS = 'priority=50,cpu=1,lock_memory=1,freeze_gc=1'
+#: Each lever on its own, and all together (--lever-study).
+STUDY = (('none', 'freeze_gc=0'), ('freeze_gc', 'freeze_gc=1'),
+         ('cpu', 'cpu=1,freeze_gc=0'), ('priority', 'priority=50,freeze_gc=0'),
+         ('lock_memory', 'lock_memory=1,freeze_gc=0'),
+         ('all', 'priority=50,cpu=1,lock_memory=1,freeze_gc=1'))
+
+
+def _ratio(stale: float, floor: float) -> float:
+    """stale / floor, with a floor of 0 read as one missed period (no division by zero)."""
+    return round(stale / max(floor, 1e-9), 2)
+
+
+def realtime_against_floor(duration: float, domain: int, levers: dict[str, object]
+                           ) -> dict[str, object]:
+    """Floor then twin, alone, then both beside the neighbour (module docstring, 4-6)."""
+    out: dict[str, object] = {}
+    for label, key in (('alone', 'realtime'), ('neighbour', 'realtime_neighbour')):
+        neighbour = Neighbour(domain) if label == 'neighbour' else None
+        try:
+            floor = run_floor(duration)
+            twin = run_realtime(duration, domain, levers)
+        finally:
+            if neighbour is not None:
+                neighbour.stop()
+        print(f'real time {label}: floor missed {100 * floor["fraction"]:.3f} % (lateness p99 '
+              f'{floor["p99_us"]:.0f} µs, max {floor["max_us"]:.0f} µs; steal '
+              f'{100 * floor["steal"]:.1f} %); twin {twin["stale"]} of {twin["periods"]} stale '
+              f'({100 * twin["fraction"]:.3f} %; lateness p50 {twin["p50_us"]:.0f} µs, p99 '
+              f'{twin["p99_us"]:.0f} µs, max {twin["max_us"]:.0f} µs; steal '
+              f'{100 * twin["steal"]:.1f} %)' + (f'; {twin["warnings"]}' if twin['warnings']
+                                                  else ''), flush=True)
+        out[f'{key}_stale_fraction'] = round(twin['fraction'], 5)
+        if label == 'alone':
+            out['realtime_floor_fraction'] = round(floor['fraction'], 5)
+            out['realtime_vs_floor'] = _ratio(twin['fraction'], floor['fraction'])
+            out['steal_fraction'] = round(max(floor['steal'], twin['steal']), 4)
+        else:
+            out['realtime_neighbour_floor_fraction'] = round(floor['fraction'], 5)
+            out['realtime_neighbour_vs_floor'] = _ratio(twin['fraction'], floor['fraction'])
+            out['neighbour_steal_fraction'] = round(max(floor['steal'], twin['steal']), 4)
+    return out
+
+
+def lever_study(duration: float, domain: int) -> None:
+    """Each lever on its own and all together, alone and beside the neighbour; a floor run
+    beside each pair (bench/README)."""
+    for label in ('alone', 'neighbour'):
+        neighbour = Neighbour(domain) if label == 'neighbour' else None
+        try:
+            for name, text in STUDY:
+                floor = run_floor(duration)
+                twin = run_realtime(duration, domain, parse_levers(text))
+                print(f'lever study, {label}, {name:11s}: stale {100 * twin["fraction"]:.3f} % '
+                      f'(p99 {twin["p99_us"]:.0f} µs, max {twin["max_us"]:.0f} µs, steal '
+                      f'{100 * twin["steal"]:.1f} %) against floor '
+                      f'{100 * floor["fraction"]:.3f} % (steal {100 * floor["steal"]:.1f} %): '
+                      f'ratio {_ratio(twin["fraction"], floor["fraction"])}', flush=True)
+        finally:
+            if neighbour is not None:
+                neighbour.stop()
 
 
 if __name__ == '__main__':

@@ -259,20 +259,25 @@ def test_killed_controller_is_reported_and_a_new_one_resumes_realtime(domain) ->
 
 
 def test_realtime_mode_paced_and_converging(domain) -> None:
-    """3 s at real-time factor 1: paced by the wall clock, stale commands counted and
-    reported, and the tip deflection still falls."""
+    """3 s at real-time factor 1: paced by the wall clock (never ahead of it, and behind it
+    by no more than the stalls it reports: a loaded machine may stall the plant, and its
+    schedule then restarts instead of bursting), stale commands counted and reported, and
+    the tip deflection still falls."""
     _, env, procs, tmp_path = domain
     path = _scenario_file(tmp_path, timo_plant__duration=3.0)
     probe = Probe()
     _launch(probe, path, env, tmp_path, procs, mode='realtime')
     assert probe.spin_until(lambda: len(probe.measurements) > 0, 30.0)
     start = time.monotonic()
-    assert probe.spin_until(lambda: round(3.0e9) in probe.measurements, 30.0)
+    assert probe.spin_until(lambda: round(3.0e9) in probe.measurements, 60.0)
     wall = time.monotonic() - start
-    assert 2.5 < wall < 6.0
-    probe.spin(1.5)
+    assert probe.spin_until(lambda: (probe.last_diagnostics(topics.PLANT_NODE) or (
+        0, '', {}))[2].get('finished') == 'True', 30.0)
     level, message, values = probe.last_diagnostics(topics.PLANT_NODE)
-    assert values['finished'] == 'True'
+    skipped = float(values['schedule_skipped_s'])
+    # ahead by at most the first measurement's trip to the probe; behind by the stalls (the
+    # last period's own lateness below the restart threshold, and the probe's reaction)
+    assert 2.5 < wall < 3.0 + skipped + 1.5, (wall, skipped, values['schedule_restarts'])
     periods = int(values['periods_done'])
     stale = int(values['stale_commands'])
     answered = int(values['answered'])

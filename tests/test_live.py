@@ -359,8 +359,9 @@ def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
     # control queue of the same bound (server time at 100 Hz of simulation time, ~300/s in
     # lock-step) would take >10 s, after which the SDK disconnects the client (a backlog of
     # 64 did that inside the measurement on a CI machine).
+    # (normal priority: at its default SCHED_IDLE two CPU hogs starve it of its diagnostics)
     bridge, _, url = start_bridge(env, tmp_path, procs, max_rate=0.0, message_backlog_size=4096,
-                                  diagnostics_period=0.5)
+                                  diagnostics_period=0.5, cpu_priority='normal')
     probe = Probe()
     launch_twin(probe, env, tmp_path, procs, readers=3, duration=60.0)
     assert probe.spin_until(lambda: probe.latest_stamp() > 0.5e9, 60.0)

@@ -496,6 +496,8 @@ def test_cpu_priority_normal_by_default_idle_on_request_bad_value_named(tmp_path
         params = {'cpu_priority': value} if value == 'idle' else {}
         recorder = _start_recorder(tmp_path / value, env, log, **params)
         try:
+            # the priority is applied after the node is made ('recording' is logged before)
+            assert wait_for_text(log, 'CPU priority', 30.0, recorder), log.read_text()
             seen[value] = _thread_policies(recorder.pid)
             assert len(os.listdir(f'/proc/{recorder.pid}/task')) > 3      # rmw/DDS threads
         finally:

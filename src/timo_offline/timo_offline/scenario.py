@@ -197,6 +197,8 @@ PLANT_DECLARATIONS = _declarations(
     params.integer('profile_decimation', 1, 1000000), params.string('mode'),
     params.double('real_time_factor', 0.001, 1000.0), params.boolean('busy_wait'),
     params.double('answer_grace', 0.0, 1.0),
+    params.integer('realtime_priority', 0, 99), params.integer('realtime_cpu', -1, 1023),
+    params.boolean('lock_memory'), params.boolean('freeze_gc'),
     params.double('controller_timeout', 0.001, 3600.0),
     params.double('resend_interval', 0.001, 60.0), params.double('give_up_timeout', 0.0, 1e7),
     params.string('frame_id'), params.double('divergence_bound', 1.0, 1e300),

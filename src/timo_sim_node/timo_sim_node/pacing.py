@@ -58,6 +58,10 @@ class Schedule:
 
     def __init__(self) -> None:
         self.due: float | None = None
+        #: How often the schedule restarted after a stall, and the wall time it gave up (s):
+        #: a run takes its simulated time over the factor plus this.
+        self.restarts = 0
+        self.skipped_s = 0.0
 
     def start(self, now: float, interval: float) -> None:
         """The first period is due one ``interval`` after ``now``."""
@@ -71,5 +75,10 @@ class Schedule:
         the next due time (restarting the schedule after a stall of > RESYNC_S)."""
         assert self.due is not None
         late = now - self.due
-        self.due = (now if late > RESYNC_S else self.due) + interval
+        if late > RESYNC_S:
+            self.restarts += 1
+            self.skipped_s += late
+            self.due = now + interval
+        else:
+            self.due += interval
         return late

@@ -95,7 +95,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker
 
-from timo_msgs_py import convert, intra, runtime, topics
+from timo_msgs_py import convert, intra, realtime, runtime, topics
 from timo_sim_node.core import Plant, PlantParameters, realism, shadow
 from timo_sim_node.core.realism import Actuators, Realism, Sensor
 from timo_sim_node.core.run import RunSettings
@@ -180,6 +180,18 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
                      'measurement has been on its way for less than this fraction of a control '
                      'period waits for it (the plant\'s own lateness is not charged to the '
                      'controller)', _float_range(0.0, 1.0)),
+    'realtime_priority': (0, 'realtime mode: SCHED_FIFO priority (1-99) of the thread that '
+                          'runs the periods, opt-in (0: normal scheduling); then the periods '
+                          'are waited for by sleeping, not polling (Linux throttles a FIFO '
+                          'thread to 95 % of a CPU); a warning and normal priority where it is '
+                          'not permitted', [IntegerRange(from_value=0, to_value=99, step=1)]),
+    'realtime_cpu': (-1, 'realtime mode: the CPU of the thread that runs the periods, every '
+                     'other thread of the process (DDS) on the others (-1: off)',
+                     [IntegerRange(from_value=-1, to_value=1023, step=1)]),
+    'lock_memory': (False, 'realtime mode: mlockall the process for the run (a warning where '
+                    'it is not permitted)', None),
+    'freeze_gc': (True, 'realtime mode: gc.freeze() at the start of the run and no cyclic '
+                  'garbage collection during it (its pauses outlast a period)', None),
     'controller_timeout': (2.0, 'wall s without a command before the controller is reported '
                            'silent (lockstep) or the input falls back to zero (realtime)',
                            _float_range(0.001, 3600.0)),
@@ -203,7 +215,8 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     # shadow mode (timo_sim_node.core.shadow): process noise, the CUSUM, inputs, calibration
     **_shadow_parameters(),
 }
-READ_ONLY = ('mode', 'busy_wait', runtime.CPU_AFFINITY)
+READ_ONLY = ('mode', 'busy_wait', runtime.CPU_AFFINITY, 'realtime_priority', 'realtime_cpu',
+             'lock_memory', 'freeze_gc')
 #: Parameters that take a string or a list of strings (a CPU list may also be an integer).
 DYNAMIC_TYPING = (runtime.CPU_AFFINITY, realism.EVENTS)
 PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
@@ -226,10 +239,15 @@ class NodeSettings:
     start_subscribers: int = 1
     start_listeners: int = 0
     cpu_affinity: str = ''
+    realtime_priority: int = 0
+    realtime_cpu: int = -1
+    lock_memory: bool = False
+    freeze_gc: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'cpu_affinity', runtime.cpu_list_text(self.cpu_affinity))
         runtime.parse_cpu_list(self.cpu_affinity)
+        self.levers()                           # ValueError naming a lever out of range
         if self.mode not in MODES:
             raise ValueError(f'mode = {self.mode!r} is not known: must be one of {list(MODES)}')
         for name in ('real_time_factor', 'controller_timeout', 'resend_interval'):
@@ -245,6 +263,12 @@ class NodeSettings:
         if not (math.isfinite(self.give_up_timeout) and self.give_up_timeout >= 0):
             raise ValueError(f'give_up_timeout = {self.give_up_timeout!r} is out of range: '
                              'must be >= 0 (0: never)')
+
+
+    def levers(self) -> realtime.Levers:
+        """The real-time levers of :mod:`timo_msgs_py.realtime` these settings ask for."""
+        return realtime.Levers(priority=self.realtime_priority, cpu=self.realtime_cpu,
+                               lock_memory=self.lock_memory, freeze_gc=self.freeze_gc)
 
 
 def build_configuration(values: dict[str, Any]
@@ -329,8 +353,10 @@ class PlantNode(Node):
         self._measured_rtf = 0.0
         self._published_at = 0.0
         self._grace_from: float | None = None
-        #: runtime.spin polls for this node's periods instead of sleeping (see busy_wait)
-        self.busy_wait = self.settings.busy_wait
+        #: runtime.spin polls for this node's periods instead of sleeping (see busy_wait;
+        #: never at SCHED_FIFO, which Linux would throttle)
+        self.busy_wait = self.settings.busy_wait and not self.settings.levers().sleeps
+        self._levers: realtime.Levers | None = None   # pulled for the real-time run under way
         self.lateness = LatenessHistogram()
         self._last_state_cdr = b''
 
@@ -502,6 +528,7 @@ class PlantNode(Node):
             + ', '.join(f'{name} = {getattr(p, name)!r}' for name in PLANT_FIELDS))
         self._finished = True
         self._schedule.stop()
+        self._release_levers()
         self.exit_code = DIVERGED_EXIT_CODE
         self.get_logger().error(self.diverged)
         self._publish_diagnostics()
@@ -528,6 +555,7 @@ class PlantNode(Node):
         self._publish_sample()
         if self._finished and self.diverged is None:
             self._schedule.stop()
+            self._release_levers()
             self.get_logger().info(self._end_of_run_summary())
             self._publish_diagnostics()
 
@@ -541,16 +569,38 @@ class PlantNode(Node):
                      f'periods), {c["fallback_periods"]} periods on zero-input fallback; '
                      f'period start lateness p50 {late["p50"]:.0f} µs, p99 {late["p99"]:.0f} µs,'
                      f' max {late["max"]:.0f} µs')
+            if self._schedule.restarts:
+                text += (f'; the schedule restarted {self._schedule.restarts} times after a '
+                         f'stall, {self._schedule.skipped_s:.3f} s of wall time given up')
         return text
 
     def _start_run(self) -> None:
         self._started = True
         self._last_command_wall = time.monotonic()
         self.get_logger().info('controller matched: starting the run')
+        if self.settings.mode == 'realtime':
+            self._pull_levers()                # before t = 0 (mlockall takes a while)
         self._publish_sample()
         self._publish_diagnostics()            # the run's span, from its first sample
         if self.settings.mode == 'realtime' and not self._finished:
             self._schedule.start(time.monotonic(), self._interval())
+
+    def _pull_levers(self) -> None:
+        """The real-time levers for the thread that runs the periods (this one: the periods
+        run between this thread's callbacks), once per run."""
+        if self._levers is not None:
+            return
+        self._levers = self.settings.levers()
+        applied, warnings = realtime.apply(self._levers)
+        for warning in warnings:
+            self.get_logger().warning(warning)
+        if applied:
+            self.get_logger().info('real time: ' + '; '.join(applied))
+
+    def _release_levers(self) -> None:
+        if self._levers is not None:
+            realtime.release(self._levers)
+            self._levers = None
 
     def published_counts(self) -> dict[str, int]:
         """Samples of this run on each periodic plant topic (:data:`topics.CADENCE`), derived
@@ -771,10 +821,12 @@ class PlantNode(Node):
         self._latest_command = None
         self._last_command_wall = time.monotonic()
         self._schedule.stop()
+        self._schedule.restarts, self._schedule.skipped_s = 0, 0.0
         if self._started:
             self._publish_sample()
             self._publish_diagnostics()        # the span of the new run
             if self.settings.mode == 'realtime' and not self._paused:
+                self._pull_levers()
                 self._schedule.start(time.monotonic(), self._interval())
         response.success = True
         response.message = (f'reset to t = 0 ({self.run.periods} periods)' if self.run.periods
@@ -809,6 +861,7 @@ class PlantNode(Node):
         is final.  (A shadow twin runs no run of its own: nothing to announce.)"""
         if self.settings.mode == 'shadow':
             return
+        self._release_levers()
         self._stopped = True
         self._publish_diagnostics()
 
@@ -851,7 +904,9 @@ class PlantNode(Node):
             late = self.lateness.summary_us()
             stale = self._counts['stale_commands'] / max(self._period_index, 1)
             values.update(lateness_p50_us=late['p50'], lateness_p99_us=late['p99'],
-                          lateness_max_us=late['max'], stale_fraction=f'{stale:.6f}')
+                          lateness_max_us=late['max'], stale_fraction=f'{stale:.6f}',
+                          schedule_restarts=self._schedule.restarts,
+                          schedule_skipped_s=f'{self._schedule.skipped_s:.6f}')
         return values
 
     def _publish_diagnostics(self) -> None:

@@ -17,7 +17,8 @@ INITIAL_SHAPES = ('paper', 'rest')
 #: scenario loader accepts them in the plant section and the one-process runner ignores them.
 NODE_ONLY_KEYS = ('mode', 'real_time_factor', 'busy_wait', 'answer_grace', 'controller_timeout',
                   'resend_interval', 'give_up_timeout', 'frame_id', 'divergence_bound',
-                  'start_subscribers', 'start_listeners', 'cpu_affinity')
+                  'start_subscribers', 'start_listeners', 'cpu_affinity', 'realtime_priority',
+                  'realtime_cpu', 'lock_memory', 'freeze_gc')
 
 
 @dataclass(frozen=True)
