@@ -16,6 +16,11 @@ Same layout, same run, ``--repeats`` times interleaved (medians):
   controller: no DDS reader on the handed-off topics), as in ``twin_container plant
   controller live``.  This is the composed layout of the target.
 
+The bridge thins as it does by default: every periodic topic at most ``max_rate_hz`` = 60
+messages a second of wall time, the newest (``--thinning simulation`` for the simulation-time
+grid of 60 Hz instead, as before issue 18, with which the client gets several hundred
+messages a second per topic in lock-step).
+
 The loop's rate: the plant log's "starting the run" → "run finished" (processes), or the wall
 time from the plant's start to its last period (composed).  The client's drops: messages the
 bridge sent towards the client (its per-subscription count) minus messages the client
@@ -47,6 +52,11 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 STAMP = re.compile(r'\[(\d+\.\d+)\]')
 URL = re.compile(r'Foxglove live view: (ws://\S+)')
 LAYOUTS = ('processes', 'composed_dds', 'composed_intra')
+
+
+def _thinning() -> str:
+    """The bridge's thinning of this run (``--thinning``, handed to subprocesses)."""
+    return os.environ.get('BENCH_LIVE_THINNING', 'wall')
 
 
 def _env(domain: int) -> dict:
@@ -128,7 +138,8 @@ def processes_run(tmp: Path, domain: int, duration: float, live: bool) -> dict:
     try:
         if live:
             exe = shutil.which('live_bridge') or str(Path(sys.executable).parent / 'live_bridge')
-            bridge = subprocess.Popen([exe, '--ros-args', '-r', f'__ns:={ns}', '-p', 'port:=0'],
+            bridge = subprocess.Popen([exe, '--ros-args', '-r', f'__ns:={ns}', '-p', 'port:=0',
+                                       '-p', f'thinning:={_thinning()}'],
                                       stdout=open(tmp / 'bridge.log', 'w'),
                                       stderr=subprocess.STDOUT, env=env)
             line = _wait(tmp / 'bridge.log', URL, 30)
@@ -181,9 +192,12 @@ def composed_main(duration: float, live: bool, intra: bool, tmp: Path) -> int:
     executor = EventsExecutor()
     bridge = client = None
     if live:
+        from rclpy.parameter import Parameter
+
         from timo_live.bridge import start
         bridge = start(None, executor=executor, port=0, announce=None,
-                       in_process_roles=('plant', 'controller') if intra else ())
+                       in_process_roles=('plant', 'controller') if intra else (),
+                       parameter_overrides=[Parameter('thinning', value=_thinning())])
         # The client connects before the loop exists, so it sees the whole run.
         import threading
         box: dict = {}
@@ -246,7 +260,11 @@ def main() -> int:
     parser.add_argument('--duration', type=float, default=6.0)
     parser.add_argument('--repeats', type=int, default=3)
     parser.add_argument('--layouts', nargs='+', choices=LAYOUTS, default=list(LAYOUTS))
+    parser.add_argument('--thinning', choices=('wall', 'simulation'), default='wall',
+                        help="the bridge's thinning (default wall: 60 messages a wall second "
+                        'per topic, the newest)')
     args = parser.parse_args()
+    os.environ['BENCH_LIVE_THINNING'] = args.thinning
     base_domain = int(os.environ.get('BENCH_DOMAIN_BASE', '190'))
     results: dict[str, dict[bool, list[dict]]] = {k: {False: [], True: []} for k in args.layouts}
     with tempfile.TemporaryDirectory(prefix='timo_live_bench_') as folder:

@@ -15,6 +15,7 @@ import re
 import resource
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -108,17 +109,18 @@ def _rss_mb() -> float:
 # --- the server alone ---------------------------------------------------------------------------
 
 def test_server_thins_on_the_simulation_time_grid_with_the_recorders_schema() -> None:
-    """2001 samples 0.5 ms apart (1 s of simulation) thinned to 100 Hz reach the client as
-    exactly the 101 samples on the 10 ms grid, bytes untouched, log time = stamp; a second
-    topic at 0 Hz passes whole; the clock channel feeds the server time; a stamp that goes
-    back (a reset) restarts the grid; channel schemas are the recorder's text, service
+    """thinning='simulation': 2001 samples 0.5 ms apart (1 s of simulation) thinned to
+    100 Hz reach the client as exactly the 101 samples on the 10 ms grid, bytes untouched, log
+    time = stamp; a second topic at 0 Hz passes whole, each stamp once (every clock is sent
+    twice here, as a re-send would be); the clock channel feeds the server time; a stamp that
+    goes back (a reset) restarts the grid; channel schemas are the recorder's text, service
     schemas the halves of the .srv file."""
     server = LiveServer(host='127.0.0.1', port=0)
     try:
         server.add_topic('boundary_state', '/boundary_state', 'sensor_msgs/msg/JointState',
-                         rate_hz=100.0)
+                         rate_hz=100.0, thinning='simulation')
         server.add_topic('clock', '/clock', 'rosgraph_msgs/msg/Clock', rate_hz=0.0,
-                         is_clock=True)
+                         is_clock=True, thinning='simulation')
         client = connect(server.url, channels=2)
         schema = client.channel_by_topic('/boundary_state')
         assert schema['schema'] == message_definition('sensor_msgs/msg/JointState')
@@ -132,6 +134,7 @@ def test_server_thins_on_the_simulation_time_grid_with_the_recorders_schema() ->
             sent[stamp] = serialize_message(_state(stamp))
             server.forward('boundary_state', sent[stamp])
             server.forward('clock', serialize_message(_clock(stamp)))
+            server.forward('clock', serialize_message(_clock(stamp)))      # a repeat
         for k in range(3):                                   # a reset: t = 0 again
             server.forward('boundary_state', serialize_message(_state(k * PERIOD_NS)))
         got = client.messages
@@ -143,8 +146,10 @@ def test_server_thins_on_the_simulation_time_grid_with_the_recorders_schema() ->
         assert all(data == sent[t] for t, data in kept[:101])
         assert kept[101][0] == 0                             # the grid restarted
         assert client.wait(lambda: client.times and client.times[-1] == 1_000_000_000, 20.0)
-        counts = server.stats()['topics']['boundary_state']
-        assert counts == {'forwarded': 102, 'thinned': 2001 + 3 - 102}
+        counts = server.stats()['topics']
+        assert counts['boundary_state'] == {'forwarded': 102, 'thinned': 2001 + 3 - 102,
+                                            'repeats': 0}
+        assert counts['clock'] == {'forwarded': 2001, 'thinned': 0, 'repeats': 2001}
         assert server.stats()['clients'][next(iter(server.stats()['clients']))]['sent'] == (
             102 + 2001)
         client.close()
@@ -153,6 +158,65 @@ def test_server_thins_on_the_simulation_time_grid_with_the_recorders_schema() ->
     request, response = service_definitions('std_srvs/srv/SetBool')
     assert request.split('#')[0].split() == ['bool', 'data']
     assert response.split()[:2] == ['bool', 'success']
+
+
+def test_server_thins_on_the_wall_clock_to_the_newest_sample() -> None:
+    """thinning='wall' at 60 Hz, flushed at given wall times (no real clock involved): a
+    flush forwards each topic's newest message if 1/60 s passed since its previous one, never
+    an older one, never a stamp twice; between flushes nothing goes out; the server time is
+    the newest clock forwarded.  Over any run the count forwarded is at most the rate times
+    the wall time it spans, plus one."""
+    server = LiveServer(host='127.0.0.1', port=0)
+    try:
+        feed = server.add_topic('boundary_state', '/boundary_state',
+                                'sensor_msgs/msg/JointState', rate_hz=60.0)
+        clock = server.add_topic('clock', '/clock', 'rosgraph_msgs/msg/Clock', rate_hz=60.0,
+                                 is_clock=True)
+        assert server.flush_interval_s == 1 / 60
+        client = connect(server.url, channels=2)
+        subs = client.subscribe()
+        assert client.wait(lambda: server.stats()['subscribed_clients'] == 1, 20.0)
+        sent = {}
+        k = 0
+
+        def publish(count: int) -> int:
+            nonlocal k
+            for _ in range(count):
+                stamp = k * PERIOD_NS
+                sent[stamp] = serialize_message(_state(stamp))
+                feed(sent[stamp])
+                clock(serialize_message(_clock(stamp)))
+                k += 1
+            return (k - 1) * PERIOD_NS                   # the newest stamp
+
+        newest = [publish(100)]
+        assert server.flush(now=0.0) == 2                # the newest of each topic
+        publish(100)
+        assert server.flush(now=0.010) == 0              # 10 ms < 1/60 s: nothing
+        newest.append(publish(100))
+        assert server.flush(now=0.017) == 2              # not the one of 10 ms, the newest
+        feed(sent[newest[-1]])                           # a repeat of the stamp forwarded
+        assert server.flush(now=0.040) == 0
+        wall = [0.017]
+        for step in range(1, 40):                        # 2 kHz of samples, flushed at 1 kHz
+            publish(2)
+            if server.flush(now=0.017 + step * 0.001):
+                wall.append(0.017 + step * 0.001)
+        newest.append(publish(1))
+        server.flush(now=1.0)
+        got = client.messages[subs['/boundary_state']]
+        forwarded = server.stats()['topics']['boundary_state']['forwarded']
+        assert client.wait(lambda: len(got) == forwarded, 20.0), (len(got), forwarded)
+        stamps = [t for t, _ in got]
+        assert stamps[:2] == newest[:2] and stamps[-1] == newest[-1]
+        assert stamps == sorted(set(stamps))             # each stamp once, in order
+        assert all(data == sent[t] for t, data in got)
+        assert forwarded - 2 <= (wall[-1] - wall[0]) * 60 + 1   # the 40 ms of fast flushes
+        assert server.stats()['topics']['boundary_state']['repeats'] == 1
+        assert client.wait(lambda: client.times and client.times[-1] == newest[-1], 20.0)
+        client.close()
+    finally:
+        server.close()
 
 
 def test_a_stalled_client_costs_bounded_memory_and_is_reported() -> None:
@@ -171,11 +235,14 @@ def test_a_stalled_client_costs_bounded_memory_and_is_reported() -> None:
         reader = connect(server.url, channels=1, keep=False)
         reader_subs = reader.subscribe()
         assert reader.wait(lambda: server.stats()['subscribed_clients'] == 2, 20.0)
-        payload = serialize_message(_state(0)) + bytes(1000)   # trailing bytes: still CDR
+        # trailing bytes: still CDR; a stamp of its own each (a repeated one is not forwarded)
+        payload = bytearray(serialize_message(_state(0)) + bytes(1000))
+        stamp_at = struct.Struct('<iI').pack_into
         before = _rss_mb()
         start = time.perf_counter()
-        for _ in range(200_000):
-            sink(payload)
+        for k in range(200_000):
+            stamp_at(payload, 4, k // 2000, (k % 2000) * PERIOD_NS)
+            sink(bytes(payload))
         per_message_us = (time.perf_counter() - start) / 200_000 * 1e6
         growth = _rss_mb() - before
         assert growth < 40.0, f'RSS grew {growth:.1f} MB for 200 MB forwarded'
@@ -193,16 +260,18 @@ def test_a_stalled_client_costs_bounded_memory_and_is_reported() -> None:
 
 @pytest.mark.ros
 def test_a_client_sees_the_running_twin(domain) -> None:
-    """Lock-step, 1 s of simulation: serverInfo lists the capabilities, the channels are the
-    twin's topics with the recorder's schema text; boundary_state (100 Hz default) and command
-    (50 Hz, its own parameter) reach the client as the samples on their simulation-time grid,
-    log time = stamp, and decode to what the DDS probe heard at that stamp; the profiles pass
-    whole; the server time follows the clock to t = 1 s."""
+    """Lock-step, 1 s of simulation, thinned on the wall clock: serverInfo lists the
+    capabilities, the channels are the twin's topics with the recorder's schema text; every
+    periodic topic reaches the client at most at its wall rate (60 Hz default, command 20 Hz
+    by its own parameter: the bridge's counts against its lifetime), each stamp once and in
+    order, log time = stamp, decoding to what the DDS probe heard at that stamp, and the
+    newest sample (t = 1 s) of each in the end; the server time follows the clock to t = 1 s."""
     env, procs, tmp_path = domain
     # Normal priority: the test is about content; under SCHED_IDLE on a loaded machine the
-    # bridge may be starved past its readers' depth (a live view then skips samples).
+    # bridge may be starved past its readers' depth.
+    started = time.monotonic()
     _, log, url = start_bridge(env, tmp_path, procs, cpu_priority='normal',
-                               **{'topic_rates.command': 50.0})
+                               **{'topic_rates.command': 20.0})
     probe = Probe()
     client = connect(url)
     assert {'parameters', 'parametersSubscribe', 'services', 'time'} <= set(
@@ -224,19 +293,20 @@ def test_a_client_sees_the_running_twin(domain) -> None:
     assert client.wait(lambda: any(t == final for t, _ in got[subs['/command']])
                        and any(t == final for t, _ in got[subs['/boundary_state']])
                        and any(t == final for t, _ in got[subs['/link_marker']]), 20.0)
+    lifetime = time.monotonic() - started
     for topic, rate, oracle, decode in (
-            ('/boundary_state', 100.0, probe.measurements, convert.measurement_from_msg),
-            ('/command', 50.0, probe.commands, convert.command_from_msg)):
+            ('/boundary_state', 60.0, probe.measurements, convert.measurement_from_msg),
+            ('/command', 20.0, probe.commands, convert.command_from_msg)):
         stamps = [t for t, _ in got[subs[topic]]]
-        expected = round(rate) + 1                         # t = 0 ... 1 s inclusive
-        assert abs(len(stamps) - expected) <= 0.1 * expected, (topic, len(stamps))
-        assert stamps == [round(k * 1e9 / rate) for k in range(expected)], topic
+        assert stamps == sorted(set(stamps)) and stamps[-1] == final, topic
+        assert len(stamps) <= lifetime * rate + 1, (topic, len(stamps), lifetime)
         for log_time, data in got[subs[topic]]:
             values, stamp = decode(deserialize_message(data, JointState))
             assert stamp == log_time
             assert values == oracle[stamp]
-    assert len(got[subs['/deflection_profile']]) == 101     # every 20 periods, not thinned
-    assert len(got[subs['/link_marker']]) == 101
+    for topic in ('/deflection_profile', '/clock', '/controller_state'):
+        stamps = [t for t, _ in got[subs[topic]]]
+        assert stamps == sorted(set(stamps)) and len(stamps) <= lifetime * 60.0 + 1, topic
     assert client.wait(lambda: client.times and max(client.times) == final, 20.0)
     assert client.times == sorted(client.times)
     assert got[subs['/diagnostics']], 'no diagnostics forwarded'
@@ -266,9 +336,7 @@ def test_parameters_and_services_from_a_client(domain) -> None:
     assert client.wait(lambda: {theta, k1, '/timo_plant.duration'} <= names(), 30.0), names()
     assert next(p for p in client.get_parameters([k1]))['value'] == 50.0
     client.subscribe_parameters([theta, k1, k2])
-    # a request answered after the subscription (the server handles a client's messages in
-    # order): the subscription is in place before the first change
-    client.get_parameters([theta])
+    client.sync()                    # the subscription is in place before the first change
 
     client.set_parameters([{'name': theta, 'value': 0.8, 'type': 'float64'}])
     assert probe.spin_until(lambda: probe.get_parameter(topics.CONTROLLER_NODE,
@@ -310,7 +378,8 @@ def test_parameters_and_services_from_a_client(domain) -> None:
 def test_in_process_handoff_feeds_the_bridge_without_a_dds_reader(domain) -> None:
     """A node in this process publishing boundary_state and clock through intra.Publisher; a
     bridge started in the same process with in_process_roles=('plant',) has no DDS reader on
-    those topics and still forwards them (thinned, bytes as published)."""
+    those topics and still forwards them (thinned on the wall clock, bytes as published,
+    the newest in the end, at most 60 a second of the bridge's life)."""
     import rclpy
 
     from timo_live.bridge import start
@@ -327,6 +396,7 @@ def test_in_process_handoff_feeds_the_bridge_without_a_dds_reader(domain) -> Non
         client = connect(bridge.url)
         subs = client.subscribe(['/boundary_state', '/clock'])
         assert client.wait(lambda: bridge.stats()['subscribed_clients'] == 1, 20.0)
+        started = time.monotonic()
         sent = {}
         for k in range(2001):
             stamp = k * PERIOD_NS
@@ -334,11 +404,14 @@ def test_in_process_handoff_feeds_the_bridge_without_a_dds_reader(domain) -> Non
             state.publish_bytes(sent[stamp])
             clock.publish_bytes(convert.clock_to_cdr(stamp))
         got = client.messages[subs['/boundary_state']]
-        assert client.wait(lambda: len(got) == 101 and client.times
+        assert client.wait(lambda: got and got[-1][0] == 1_000_000_000 and client.times
                            and client.times[-1] == 1_000_000_000, 30.0), len(got)
+        lifetime = time.monotonic() - started
         assert all(data == sent[t] for t, data in got)
-        assert bridge.stats()['topics']['boundary_state'] == {'forwarded': 101,
-                                                              'thinned': 1900}
+        assert [t for t, _ in got] == sorted({t for t, _ in got})
+        counts = bridge.stats()['topics']['boundary_state']
+        assert counts['forwarded'] == len(got) <= lifetime * 60.0 + 1
+        assert counts['forwarded'] + counts['thinned'] == 2001
         client.close()
     finally:
         bridge.close()
@@ -348,19 +421,20 @@ def test_in_process_handoff_feeds_the_bridge_without_a_dds_reader(domain) -> Non
 @pytest.mark.ros
 def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
     """The loop's rate (simulation seconds per wall second, from the DDS probe) while a client
-    subscribed to every channel (everything forwarded, max_rate 0) has stopped reading is
+    subscribed to every channel (everything forwarded, max_rate_hz 0) has stopped reading is
     within the allowance of the rate before it connected, the bridge reports the slow client,
-    and its memory (RSS) stays bounded while it keeps forwarding.  The allowance is 2: on two
-    cores shared with other twins the rate of one 2-3 s window moved by 1.5x from the next
-    with nothing changed here; a client able to hold the loop would stop it (rate ~0), and
-    bench/live.py measures the real cost."""
+    and its memory (RSS) stays bounded while it keeps forwarding.  The allowance is 4: on two
+    cores shared with other twins (or CPU hogs, make test-stress) the rate of one 2-3 s window
+    moved by 1.5-2x from the next with nothing changed here; a client able to hold the loop
+    would stop it (rate ~0), and bench/live.py measures the real cost."""
     env, procs, tmp_path = domain
     # A data queue of 4096 fills within 0.2 s at the ~40k messages/s forwarded here; the
     # control queue of the same bound (server time at 100 Hz of simulation time, ~300/s in
     # lock-step) would take >10 s, after which the SDK disconnects the client (a backlog of
     # 64 did that inside the measurement on a CI machine).
     # (normal priority: at its default SCHED_IDLE two CPU hogs starve it of its diagnostics)
-    bridge, _, url = start_bridge(env, tmp_path, procs, max_rate=0.0, message_backlog_size=4096,
+    bridge, _, url = start_bridge(env, tmp_path, procs, max_rate_hz=0.0,
+                                  message_backlog_size=4096,
                                   diagnostics_period=0.5, cpu_priority='normal')
     probe = Probe()
     launch_twin(probe, env, tmp_path, procs, readers=3, duration=60.0)
@@ -390,29 +464,33 @@ def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
     while live_status()['clients subscribed'] != '1':
         assert time.monotonic() < deadline, 'the bridge never saw the client subscribe'
     client.stall()
-    probe.spin(1.0)                             # the queues fill
+    # the stalled client's queue fills, which the SDK reports: waited for, however slowly the
+    # loop runs on this machine
+    deadline = time.monotonic() + 120.0
+    while int(live_status()['slow-client reports (outbox full)']) < 1:
+        assert time.monotonic() < deadline, 'the stalled client never filled its queue'
     rss_start = rss_mb()
     sent_start = sum(int(v) for k, v in live_status().items() if k.endswith(' sent'))
     during = rate(3.0)
     rss_growth = rss_mb() - rss_start
     status = live_status()
     sent = sum(int(v) for k, v in status.items() if k.endswith(' sent')) - sent_start
-    assert during >= before / 2.0, (before, during)
+    assert during >= before / 4.0, (before, during)
     assert sent > 3000, status
     assert rss_growth < 20.0, (rss_growth, sent)
-    assert int(status['slow-client reports (outbox full)']) >= 1, status
     client.close()
 
 
 @pytest.mark.ros
 @pytest.mark.parametrize('stop_signal', [signal.SIGINT, signal.SIGTERM])
 def test_the_bridge_stops_cleanly_on_a_signal_while_forwarding(domain, stop_signal) -> None:
-    """SIGINT or SIGTERM reaching live_bridge while it forwards everything (max_rate 0, so the
+    """SIGINT or SIGTERM reaching live_bridge while it forwards everything (max_rate_hz 0, so the
     signal lands in a subscription callback as often as not) ends it with status 0, its
     report, and no FATAL or traceback in its log (rclpy's own handlers raised
     KeyboardInterrupt inside the callback: "[FATAL] Exception in 'subscriptions' callback")."""
     env, procs, tmp_path = domain
-    bridge, log, url = start_bridge(env, tmp_path, procs, max_rate=0.0, cpu_priority='normal')
+    bridge, log, url = start_bridge(env, tmp_path, procs, max_rate_hz=0.0,
+                                    cpu_priority='normal')
     probe = Probe()
     launch_twin(probe, env, tmp_path, procs, readers=3, duration=60.0)
     assert probe.spin_until(lambda: probe.latest_stamp() > 0.3e9, 60.0)
@@ -428,8 +506,9 @@ def test_the_bridge_stops_cleanly_on_a_signal_while_forwarding(domain, stop_sign
 @pytest.mark.ros
 def test_play_live_serves_a_bag_with_its_simulation_time(domain) -> None:
     """A bag of 1 s of boundary_state and clock (0.5 ms apart) and wall-stamped diagnostics,
-    played with ``timo play --live``: the client gets boundary_state on the 10 ms grid with
-    the recorded bytes and log times, and the server time follows the bag's clock."""
+    played with ``timo play --live --live-thinning simulation --live-rate 100``: the client
+    gets boundary_state on the 10 ms grid of simulation time with the recorded bytes and log
+    times, and the server time follows the bag's clock."""
     env, procs, tmp_path = domain
     bag = BagWriter(tmp_path / 'run')
     state_id = bag.add_topic('/boundary_state', 'sensor_msgs/msg/JointState',
@@ -445,13 +524,14 @@ def test_play_live_serves_a_bag_with_its_simulation_time(domain) -> None:
     timo = shutil.which('timo') or str(Path(sys.executable).parent / 'timo')
     log = tmp_path / 'play.log'
     proc = subprocess.Popen([timo, 'play', str(bag.directory), '--live', '--live-port', '0',
+                             '--live-thinning', 'simulation', '--live-rate', '100',
                              '--start-paused', '--quiet'], stdout=open(log, 'w'),
                             stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL)
     procs.append(proc)
     assert _wait_text(log, URL, 30.0, proc), log.read_text()
     client = connect(URL.search(log.read_text()).group(1), channels=2)
     subs = client.subscribe()
-    time.sleep(1.0)                                  # the server takes the subscription
+    client.sync()                                    # the server took the subscription
     proc.send_signal(signal.SIGUSR1)                 # resume
     got = client.messages[subs['/boundary_state']]
     assert client.wait(lambda: len(got) == 101, 20.0), len(got)
@@ -492,7 +572,9 @@ def test_live_layout_shows_the_twin_the_parameters_and_the_services() -> None:
     assert {'/boundary_state.position[0]', '/controller_state.position[8]',
             '/boundary_state.position[1]', '/boundary_state.position[3]', '/command.effort[0]',
             '/command.effort[1]', '/command.effort[2]', '/controller_state.position[0]',
-            '/energy.position[0]'} <= paths
+            '/energy.position[0]', '/boundary_state_true.position[1]',
+            '/applied_command.effort[0]'} <= paths                    # the realism topics too
+    assert any(panel.get('topicPath') == '/events' for panel in config.values())
     named = {re.split(r'[.\[]', p, maxsplit=1)[0].lstrip('/') for p in paths}
     assert named <= set(topics.TOPICS)
     assert {panel['serviceName'] for panel in config.values() if 'serviceName' in panel} == {

@@ -358,6 +358,9 @@ def test_foxglove_layout_references_only_twin_topics():
     assert {'Plot', '3D', 'RawMessages'} <= kinds
     assert any('/link_marker' in panel.get('topics', {}) for panel in config.values())
     assert any(panel.get('topicPath') == '/diagnostics' for panel in config.values())
+    # the realism options' topics: the exact measurement, the applied inputs, the events
+    assert {'/boundary_state_true.position[0]', '/applied_command.effort[0]'} <= paths
+    assert any(panel.get('topicPath') == '/events' for panel in config.values())
 
     def leaves(node):
         if isinstance(node, str):

@@ -2,7 +2,7 @@
 
 Run alone::
 
-    live_bridge [--ros-args -r __ns:=/arm2 -p port:=8765 -p max_rate:=100.0]
+    live_bridge [--ros-args -r __ns:=/arm2 -p port:=8765 -p max_rate_hz:=60.0]
     ros2 run timo_live live_bridge
 
 or in a process that already runs the plant and/or the controller (the one-process container)
@@ -10,8 +10,10 @@ through :func:`start`.  It serves (:mod:`timo_live.server`):
 
 * every twin topic of its namespace (:data:`timo_msgs_py.topics.TOPICS`) as a Foxglove channel
   (``ros2msg`` schema = the recorder's definition text, ``cdr`` bytes undecoded, simulation-time
-  log times, the Time capability fed from ``clock``), the control-rate topics thinned to
-  ``max_rate`` Hz of simulation time (per topic: ``topic_rates.<topic>``; 0 = everything);
+  log times, the Time capability fed from ``clock``), every periodic topic thinned to at
+  most ``max_rate_hz`` messages a second of wall time, always the newest (per topic:
+  ``topic_rates.<topic>``; 0 = everything; ``thinning:=simulation``: the control-rate topics
+  on a grid of ``max_rate_hz`` of simulation time instead), each stamp once;
 * the parameters of ``timo_plant`` and ``timo_controller`` in its namespace, named as
   ``foxglove_bridge`` names them (``/timo_controller.theta_desired``,
   ``/arm2/timo_plant.duration``), through the nodes' own parameter services;
@@ -58,6 +60,7 @@ from timo_live.server import (
     DEFAULT_HOST,
     DEFAULT_MAX_RATE,
     DEFAULT_PORT,
+    THINNINGS,
     LiveServer,
     ParameterBackend,
     ServiceSpec,
@@ -66,6 +69,25 @@ from timo_live.server import (
 )
 
 NODE_NAME = 'timo_live'
+
+
+def thinned_topics(thinning: str) -> tuple[str, ...]:
+    """The topics thinned: on the wall clock every periodic one (:data:`timo_msgs_py.topics.
+    CADENCE`: no screen draws 2 kHz, nor the profiles' 100 Hz of simulation time at several
+    times real time); on the simulation-time grid the control-rate ones.  Events and
+    diagnostics always pass whole."""
+    from timo_msgs_py import topics
+    return tuple(topics.CADENCE) if thinning == 'wall' else control_rate_topics()
+
+
+def _counting(sink: Callable[[bytes], None], received: list[int]) -> Callable[[bytes], None]:
+    """A DDS callback that counts what it gives a wall-thinned topic's sink."""
+    def on_message(data: bytes) -> None:
+        received[0] += 1
+        sink(data)
+    return on_message
+
+
 def control_rate_topics() -> tuple[str, ...]:
     """The twin topics published every control period (2 kHz sim): thinned for the live view.
     Profiles, energy and the marker (every profile_decimation periods) pass as they are."""
@@ -408,12 +430,25 @@ class LiveBridge:
             "machine only; '0.0.0.0' or an interface address exposes it to the network)")
         port = int(port if port is not None else declare(
             'port', DEFAULT_PORT, 'TCP port of the WebSocket server (0: any free port)'))
-        max_rate = float(declare('max_rate', DEFAULT_MAX_RATE, 'Hz of simulation time: live '
-                                 'rate of the control-rate topics (0: every message)'))
+        thinning = str(declare('thinning', 'wall', "'wall': at most max_rate_hz messages "
+                               'per topic per wall second, the newest (a screen\'s rate '
+                               "whatever the loop's speed); 'simulation': the control-rate "
+                               'topics on a grid of max_rate_hz of simulation time'))
+        if thinning not in THINNINGS:
+            raise ValueError(f'thinning = {thinning!r} is not known: must be one of '
+                             f'{", ".join(THINNINGS)}')
+        max_rate = float(declare('max_rate_hz', DEFAULT_MAX_RATE, 'live rate of the periodic '
+                                 'topics, messages a second (of wall time, or of simulation '
+                                 'time with thinning:=simulation; 0: every message)'))
         rates = {topic: float(declare(f'topic_rates.{topic}', max_rate,
-                                      f'Hz of simulation time: live rate of {topic} '
-                                      '(default max_rate; 0: every message)'))
-                 for topic in control_rate_topics()}
+                                      f'live rate of {topic} (default max_rate_hz; 0: every '
+                                      'message)'))
+                 for topic in thinned_topics(thinning)}
+        for name, rate in {'max_rate_hz': max_rate, **rates}.items():
+            if not (rate >= 0.0 and rate < float('inf')):
+                raise ValueError(f'{name} = {rate!r} is out of range: must be >= 0 (0: every '
+                                 'message)')
+        self.thinning = thinning
         backlog = int(declare('message_backlog_size', 1024, 'messages queued per client '
                               'before its oldest is dropped (bounds its memory)'))
         roles = in_process_roles if in_process_roles is not None else declare(
@@ -454,20 +489,31 @@ class LiveBridge:
         self.in_process_topics = topics.in_process_topics(self.in_process_roles)
         self.subscriptions = []
         self.intra_subscriptions = []
+        #: wall-thinned topics fed by the hand-off: relative → (resolved, published at start)
+        self._intra_arrivals: dict[str, tuple[str, int]] = {}
         for relative, (type_name, topic_qos) in topics.TOPICS.items():
             resolved = node.resolve_topic_name(relative)
             sink = self.server.add_topic(relative, resolved, type_name,
                                          rate_hz=rates.get(relative, 0.0),
                                          wall_stamped=relative in WALL_STAMPED_TOPICS,
-                                         is_clock=relative == topics.CLOCK)
+                                         is_clock=relative == topics.CLOCK, thinning=thinning)
+            received = self.server.held_received(relative)
             if relative in self.in_process_topics:
+                if received is not None:
+                    self._intra_arrivals[relative] = (
+                        resolved, intra.published(resolved, node.context))
                 self.intra_subscriptions.append(intra.subscribe(resolved, sink, node.context))
             else:
                 qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH,
                                  reliability=topic_qos.reliability,
                                  durability=topic_qos.durability)
+                callback = sink if received is None else _counting(sink, received)
                 self.subscriptions.append(node.create_subscription(
-                    _message_class(type_name), relative, sink, qos, raw=True))
+                    _message_class(type_name), relative, callback, qos, raw=True))
+        if self.server.flush_interval_s > 0:
+            # the wall-rate thinning's clock: in the executor's thread, as the hand-off fills
+            # the topics it flushes in the container
+            node.create_timer(self.server.flush_interval_s, self.server.flush)
         from diagnostic_msgs.msg import DiagnosticArray
         self._diagnostics = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
                                                   topics.DIAGNOSTICS_QOS)
@@ -481,7 +527,8 @@ class LiveBridge:
                    + ('in-process: ' + ', '.join(self.in_process_topics) + '; '
                       if self.in_process_topics else '')
                    + ', '.join(f'{t} {r:g} Hz' for t, r in rates.items())
-                   + ' of simulation time)')
+                   + (' of wall time, the newest' if thinning == 'wall'
+                      else ' of simulation time') + ')')
 
     # --- addresses ---------------------------------------------------------------------------
 
@@ -548,6 +595,11 @@ class LiveBridge:
 
     def stats(self) -> dict:
         """The server's counts plus the parameter counts."""
+        from timo_msgs_py import intra
+        if self.server is not None:
+            for relative, (resolved, base) in self._intra_arrivals.items():
+                received = self.server.held_received(relative)
+                received[0] = intra.published(resolved, self.node.context) - base
         out = self.server.stats() if self.server is not None else {}
         out.update(parameters_loaded=sorted(self.parameters.loaded),
                    parameters_accepted=self.parameters.accepted,

@@ -160,6 +160,18 @@ class ProbeClient:
         self._send({'op': 'subscribe', 'subscriptions': subscriptions})
         return out
 
+    def sync(self, timeout: float = 10.0) -> None:
+        """Return once the server handled every message this client sent before: a server
+        handles one client's messages in order, and answers a subscription to a channel that
+        does not exist with a status (the marker waited for here)."""
+        marker = 0xFFFF0000 + self._next_id
+        self._next_id += 1
+        count = len(self.statuses)
+        self._send({'op': 'subscribe', 'subscriptions': [{'id': marker, 'channelId': marker}]})
+        if not self.wait(lambda: any(str(marker) in s.get('message', '')
+                                     for s in self.statuses[count:]), timeout):
+            raise TimeoutError('the server did not answer the marker subscription')
+
     def get_parameters(self, names: list[str], timeout: float = 10.0) -> list[dict]:
         request_id = f'get-{self._next_id}'
         self._next_id += 1

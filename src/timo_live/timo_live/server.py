@@ -16,12 +16,23 @@ plugin speak) in a :class:`foxglove.Context` of its own, so that two bridges in 
   fed from the ``clock`` channel (``broadcast_time`` of the first forwarded clock of each
   :data:`TIME_PERIOD_NS` = 10 ms of simulation time), so Foxglove's timeline follows
   simulation time.
-* **Thinning**: a topic added with ``rate_hz > 0`` keeps one message per ``1/rate_hz`` of
-  *simulation* time, the first whose stamp reaches the next multiple of the period (so a
-  100 Hz view of a 2 kHz topic holds exactly the samples at t = 0, 10 ms, 20 ms, ... and lines
-  up with the 100 Hz profiles); a stamp that goes back (a ``reset``) restarts the grid.  In
-  real time at factor 1 that is also the wall rate; in lock-step the view runs as fast as the
-  loop (~3x real time here), and so does its message rate.
+* **Thinning on the wall clock** (``thinning='wall'``, the default): a topic added with
+  ``rate_hz > 0`` holds only its newest message (a ``deque(maxlen=1).append`` as its sink: no
+  Python frame in the publisher's thread), and :meth:`LiveServer.flush`, called at the
+  highest rate (the bridge's timer), forwards it when ``1/rate_hz`` of *wall* time has passed
+  since that topic's previous one: at most ``rate_hz`` messages a second, always the newest,
+  whatever the loop's speed (a screen draws ~60 frames a second; in lock-step the loop runs
+  several times faster than real time, and a grid of simulation time would put hundreds of
+  messages a second per topic on the wire).  The clock too: the server time a client shows
+  is the newest stamp, broadcast at each flush that forwards one.
+* **Thinning on the simulation-time grid** (``thinning='simulation'``, ``timo play --live
+  --live-thinning simulation``): one message per ``1/rate_hz`` of *simulation* time, the first
+  whose stamp reaches the next multiple of the period (so a 100 Hz view of a 2 kHz topic
+  holds exactly the samples at t = 0, 10 ms, 20 ms, ... and lines up with the 100 Hz
+  profiles); a stamp that goes back (a ``reset``) restarts the grid.
+* **Each stamp once**: a message whose stamp equals the last one forwarded on its topic (a
+  lock-step plant's re-send, a controller's answer to it) is not forwarded again, in either
+  thinning, nor with ``rate_hz = 0`` (everything else forwarded); counted as ``repeats``.
 * **Slow clients**: ``channel.log`` never waits: the SDK puts each message into a bounded
   per-client queue (``message_backlog_size`` messages, default 1024) and drops that client's
   oldest data message when it is full, so a stalled client costs neither time nor unbounded
@@ -41,9 +52,11 @@ a bag being replayed (:meth:`LiveServer.forward_at`, with the recorded log time)
 """
 from __future__ import annotations
 
+import collections
 import logging
 import tempfile
 import threading
+import time
 import urllib.parse
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -53,8 +66,11 @@ from timo_recorder.bag_writer import cdr_stamp_ns, message_definition, stamp_is_
 
 DEFAULT_HOST = '127.0.0.1'
 DEFAULT_PORT = 8765
-#: Default live rate (Hz of simulation time) of the control-rate topics.
-DEFAULT_MAX_RATE = 100.0
+#: Default live rate of the periodic topics: messages per topic per second of wall time
+#: (``thinning='wall'``), or per second of simulation time (``'simulation'``).
+DEFAULT_MAX_RATE = 60.0
+#: The ways to thin a topic (see the module docstring).
+THINNINGS = ('wall', 'simulation')
 #: Simulation time between two broadcasts of the server time (the Time capability), whatever
 #: the clock channel's rate: the SDK queues time messages on each client's control plane and
 #: disconnects a client whose control queue is full, so 2 kHz of them would drop a merely slow
@@ -118,10 +134,28 @@ def service_definitions(service_type: str) -> tuple[str, str]:
 
 @dataclass
 class TopicCounts:
-    """Per topic: messages forwarded to the channel, messages thinned out."""
+    """Per topic: messages forwarded to the channel, messages thinned out, repeated stamps
+    not forwarded again."""
 
     forwarded: int = 0
     thinned: int = 0
+    repeats: int = 0
+
+
+@dataclass
+class _Held:
+    """A wall-thinned topic: its newest message, waiting for :meth:`LiveServer.flush`."""
+
+    newest: collections.deque
+    log: Callable
+    counts: TopicCounts
+    stamped: bool
+    interval_s: float
+    broadcasts_time: bool
+    #: messages given to the sink (counted where they arrive: DDS callbacks, or by the caller)
+    received: list[int] = field(default_factory=lambda: [0])
+    sent_at: float = -1e300
+    last_stamp: int = -1
 
 
 @dataclass
@@ -219,6 +253,10 @@ class LiveServer:
         #: [latest simulation stamp forwarded] (the log time of wall-stamped topics).
         self._now = [0]
         self._time_grid = [0, -1]       # [next time broadcast due, last stamp broadcast]
+        self._held: list[_Held] = []    # the wall-thinned topics, flushed by flush()
+        self.flush_interval_s = 0.0     # 1 / the highest wall rate (0: nothing to flush)
+        self._flusher: threading.Thread | None = None
+        self._flusher_stop = threading.Event()
         self.time_from_any = time_from_any
         self.message_backlog_size = int(message_backlog_size)
         capabilities = [Capability.Time]
@@ -253,14 +291,19 @@ class LiveServer:
 
     def add_topic(self, relative: str, resolved: str, type_name: str,
                   rate_hz: float = 0.0, wall_stamped: bool = False,
-                  is_clock: bool = False) -> Sink:
+                  is_clock: bool = False, thinning: str = 'wall') -> Sink:
         """Advertise ``resolved`` (type ``pkg/msg/Type``) and return its sink
         ``sink(data: bytes)``, also reachable as ``forward(relative, data)``.
 
-        :param rate_hz: thin to this rate of simulation time (0: forward everything).
+        :param rate_hz: thin to this rate (0: forward everything, each stamp once).
         :param wall_stamped: log at the latest simulation stamp instead of the message's own.
-        :param is_clock: broadcast each forwarded stamp as the server time.
+        :param is_clock: broadcast the forwarded stamps as the server time.
+        :param thinning: ``'wall'`` (at most ``rate_hz`` a wall second, the newest; the caller
+            calls :meth:`flush`) or ``'simulation'`` (one per ``1/rate_hz`` of simulation time).
         """
+        if thinning not in THINNINGS:
+            raise ValueError(f'thinning = {thinning!r} is not known: must be one of '
+                             f'{", ".join(THINNINGS)}')
         definition = message_definition(type_name)
         channel = self._foxglove.Channel(
             resolved, message_encoding='cdr', context=self.context,
@@ -269,11 +312,73 @@ class LiveServer:
         counts = self.counts.setdefault(relative, TopicCounts())
         self.channels[relative] = channel
         self._channel_topic[channel.id()] = relative
-        sink = self._sink(channel.base.log, counts, stamped,
-                          round(1e9 / rate_hz) if rate_hz > 0 else 0,
-                          is_clock or (self.time_from_any and stamped))
+        broadcasts_time = is_clock or (self.time_from_any and stamped)
+        if rate_hz > 0 and thinning == 'wall':
+            held = _Held(collections.deque(maxlen=1), channel.base.log, counts, stamped,
+                         1.0 / rate_hz, broadcasts_time)
+            self._held.append(held)
+            self.flush_interval_s = min(self.flush_interval_s or held.interval_s,
+                                        held.interval_s)
+            sink = held.newest.append
+        else:
+            sink = self._sink(channel.base.log, counts, stamped,
+                              round(1e9 / rate_hz) if rate_hz > 0 else 0, broadcasts_time)
         self.sinks[relative] = sink
         return sink
+
+    def held_received(self, relative: str) -> list[int] | None:
+        """The arrival counter of a wall-thinned topic (``[n]``, for a caller whose callback
+        counts what it gives the sink), None for another topic."""
+        sink = self.sinks.get(relative)
+        return next((h.received for h in self._held if h.newest.append == sink), None)
+
+    def flush(self, now: float | None = None) -> int:
+        """Forward the newest message of each wall-thinned topic whose interval has passed
+        since its previous one (never a stamp twice); returns how many went out.  Call it at
+        least every :attr:`flush_interval_s` (the bridge's timer does, in the executor's
+        thread: the sinks are filled in the same process)."""
+        now = time.monotonic() if now is None else now
+        sim_now = self._now
+        sent = 0
+        newest_clock = None
+        for held in self._held:
+            if not held.newest or now - held.sent_at < held.interval_s * 0.999:
+                continue
+            data = held.newest.pop()
+            if held.stamped:
+                stamp = cdr_stamp_ns(data)
+                if stamp is None:
+                    stamp = sim_now[0]
+                elif stamp == held.last_stamp:
+                    held.counts.repeats += 1
+                    continue
+                if stamp > sim_now[0]:
+                    sim_now[0] = stamp
+            else:
+                stamp = sim_now[0]
+            held.log(data, stamp)
+            held.last_stamp = stamp
+            held.sent_at = now
+            held.counts.forwarded += 1
+            sent += 1
+            if held.broadcasts_time:
+                newest_clock = stamp
+        if newest_clock is not None and self.server is not None:
+            self.server.broadcast_time(newest_clock)
+        return sent
+
+    def flush_in_background(self) -> None:
+        """Call :meth:`flush` from a thread of its own every :attr:`flush_interval_s` until
+        :meth:`close` (for a process with no executor to time it: ``timo play --live``)."""
+        if self.flush_interval_s <= 0 or self._flusher is not None:
+            return
+        stop = self._flusher_stop = threading.Event()
+
+        def run() -> None:
+            while not stop.wait(self.flush_interval_s):
+                self.flush()
+        self._flusher = threading.Thread(target=run, name='timo_live-flush', daemon=True)
+        self._flusher.start()
 
     def _sink(self, log, counts: TopicCounts, stamped: bool, period: int,
               broadcasts_time: bool) -> Sink:
@@ -288,13 +393,16 @@ class LiveServer:
                 stamp = stamp_of(data)
                 if stamp is None:
                     stamp = now[0]
+                elif stamp == grid[1]:                        # the stamp just forwarded
+                    counts.repeats += 1
+                    return
                 elif period:
                     if stamp >= grid[0] or stamp < grid[1]:   # due, or time went back (reset)
                         grid[0] = (stamp // period + 1) * period
-                        grid[1] = stamp
                     else:
                         counts.thinned += 1
                         return
+                grid[1] = stamp
                 if stamp > now[0]:
                     now[0] = stamp
             else:
@@ -352,11 +460,16 @@ class LiveServer:
             clients = {client_id: {'subscriptions': len(c.subscriptions),
                                    'sent': self.sent_to(c)}
                        for client_id, c in self.clients.items()}
+        for held in self._held:                  # what the newest replaced, not forwarded
+            held.counts.thinned = max(0, held.received[0] - held.counts.forwarded
+                                      - held.counts.repeats - len(held.newest))
         return {
             'url': self.url,
             'forwarded': sum(c.forwarded for c in self.counts.values()),
             'thinned': sum(c.thinned for c in self.counts.values()),
-            'topics': {t: {'forwarded': c.forwarded, 'thinned': c.thinned}
+            'repeats': sum(c.repeats for c in self.counts.values()),
+            'topics': {t: {'forwarded': c.forwarded, 'thinned': c.thinned,
+                           'repeats': c.repeats}
                        for t, c in self.counts.items()},
             'clients': clients,
             'subscribed_clients': sum(1 for c in clients.values() if c['subscriptions']),
@@ -387,6 +500,10 @@ class LiveServer:
         """Stop the server (clients are disconnected); safe to call twice.  The SDK's stop
         waits for each client's closing handshake, which took 45 s for a client that stopped
         reading: it is given ``timeout`` s in a thread of its own, then left to finish."""
+        self._flusher_stop.set()
+        if self._flusher is not None:
+            self._flusher.join(timeout)
+            self.flush()                        # the newest of each topic, as it stopped
         server, self.server = self.server, None
         self.sinks = {}
         if server is not None:

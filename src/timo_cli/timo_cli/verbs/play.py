@@ -57,6 +57,13 @@ def add_play_parser(subparsers: argparse._SubParsersAction) -> None:
                         help='port of --live (default 8765; 0: any free port)')
     parser.add_argument('--live-host', default='127.0.0.1', metavar='ADDR',
                         help='address --live binds (default 127.0.0.1: this machine only)')
+    parser.add_argument('--live-thinning', choices=('wall', 'simulation'), default='wall',
+                        help="--live: 'wall' (default): at most --live-rate messages per topic "
+                        "a wall second, the newest; 'simulation': the control-rate topics on "
+                        'a grid of --live-rate of simulation time (the exact samples)')
+    parser.add_argument('--live-rate', type=float, default=60.0, metavar='HZ',
+                        help='--live: the rate of --live-thinning (default 60; 0: every '
+                        'message)')
     parser.set_defaults(func=_run)
 
 
@@ -120,8 +127,13 @@ def _run(args: argparse.Namespace) -> int:
         if args.live:
             from timo_live.replay_live import bag_server
             from timo_live.server import address_text
+            if not args.live_rate >= 0:
+                print(f'timo play: --live-rate = {args.live_rate} is out of range: must be '
+                      '>= 0 (0: every message)', file=sys.stderr)
+                return 2
             live, player.tap = bag_server(bag, host=args.live_host, port=args.live_port,
-                                          topics=player.selected)
+                                          topics=player.selected, max_rate=args.live_rate,
+                                          thinning=args.live_thinning)
             print(address_text(live.url), flush=True)
         print(f'timo play: {bag.path}: {bag.message_count} messages on {len(bag.topics)} '
               f'topics, {bag.duration_ns * 1e-9:.6f} s; playing {len(player.selected)} topics '
