@@ -64,7 +64,8 @@ def test_composed_lockstep_paper_scenario_equals_the_in_process_loop(domain) -> 
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 0, log.read_text()[-3000:]
     report = read_report(bag)
-    assert report['drops'] == 0 and report['in_process_topics'] == 10   # 8 + the realism pair
+    # 8, the realism pair and the shadow's residual
+    assert report['drops'] == 0 and report['in_process_topics'] == 11
     arrays = load_bag(bag).arrays()
     for name in ('measurement', 'u', 'gamma1', 'gamma2', 'K_hat', 'M_hat', 'EI_hat', 'J_hat',
                  'Ih_hat', 'D_hat', 'disturbance', 'w_profile', 'phi_profile'):
