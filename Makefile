@@ -1,7 +1,7 @@
 # Entry points for people and CI. Everything runs from the repo's own .venv (make setup).
 #
 #   make setup   create/update .venv (idempotent; a stamp makes the second run instant)
-#   make test    setup + ruff check + the whole pytest suite, with the ament index pointed at .venv
+#   make test    setup + ruff check + the whole pytest suite (2 workers), the ament index at .venv
 #   make test-stress  the timing-sensitive modules beside a CPU hog on every core, 3 times
 #   make lint    ruff check
 #   make format  ruff format
@@ -34,9 +34,12 @@ help:
 setup:
 	@bash scripts/setup_env.sh
 
+# Two workers (pytest-xdist, a module per worker at a time), then the `serial` tests alone.
+TEST_WORKERS ?= 2
 test: setup
 	$(VENV)/bin/ruff check --quiet .
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m 'not serial' $(PYTEST_ARGS)
+	$(PY) -m pytest -m serial $(PYTEST_ARGS)
 
 # STRESS_RUNS=1 for one run (CI); scripts/stress.py --help for the modules and the hogs.
 test-stress: setup

@@ -24,14 +24,19 @@ from timo_msgs_py import runtime, topics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 #: Domain ids of this test session: from $TIMO_TEST_DOMAIN_BASE if set (so that two suites run
-#: side by side on one machine keep apart), else from the pid.
-_DOMAINS = itertools.count(int(os.environ.get('TIMO_TEST_DOMAIN_BASE')
-                               or 10 + (os.getpid() % 8) * 25))
+#: side by side on one machine keep apart), else from the pid.  Under pytest-xdist each worker
+#: (gw0, gw1, ...) draws from a range of its own, so two tests running at once never share one.
+_BASE = int(os.environ.get('TIMO_TEST_DOMAIN_BASE') or 10 + (os.getpid() % 8) * 25)
+_WORKER = os.environ.get('PYTEST_XDIST_WORKER', 'gw0')
+_WORKERS = max(1, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
+_SPAN = 230 // _WORKERS
+_DOMAINS = itertools.count(0)
 
 
 def next_domain_id() -> int:
     """A ROS_DOMAIN_ID of its own for each test (valid ids are 0..232)."""
-    return next(_DOMAINS) % 230 + 1
+    index = int(_WORKER[2:]) if _WORKER[2:].isdigit() else 0
+    return (_BASE + index * _SPAN + next(_DOMAINS) % _SPAN) % 230 + 1
 
 
 def graph_env(domain_id: int) -> dict[str, str]:

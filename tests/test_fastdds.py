@@ -147,6 +147,7 @@ rclpy.shutdown()
 
 
 @pytest.mark.ros
+@pytest.mark.serial          # it diffs /dev/shm: another test's processes must not write there
 def test_a_killed_process_leaves_zombies_a_live_one_does_not() -> None:
     """Real Fast DDS processes: the files a SIGKILLed participant leaves are found, those of a
     live one are not."""
