@@ -458,7 +458,9 @@ def test_a_client_that_never_reads_does_not_slow_the_loop(domain) -> None:
         return entries[-1][2]
 
     before = rate(2.0)
-    client = connect(url)
+    # a small receive buffer: the kernel takes in a few kB before TCP pushes back, so the
+    # SDK's queue fills after a few thousand messages however slowly the loop runs
+    client = connect(url, receive_buffer=4096)
     client.subscribe()
     deadline = time.monotonic() + 30.0
     while live_status()['clients subscribed'] != '1':

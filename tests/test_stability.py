@@ -3,7 +3,6 @@ closed loop. Expected numbers are worked out by hand from the printed formulas."
 import dataclasses
 import json
 import math
-import time
 import types
 
 import numpy as np
@@ -86,9 +85,7 @@ def test_sigma8_variants():
 def test_conforming_gains_satisfy_every_condition():
     g = conforming_gains()
     assert (g.k1, g.k3, g.k4, g.k5) == (50.0, 800.0, 1.0, 10.0)
-    start = time.perf_counter()
-    r = check_conditions(PAPER_PLANT, g)
-    assert time.perf_counter() - start < 2.0
+    r = check_conditions(PAPER_PLANT, g)          # (its speed: bench/sweep.py, not a test)
     assert r.all_hold and r.worst_relative_margin > 0
     assert 0 < r.decay_rate < math.inf and 0 < r.c < math.inf
     assert 0 < r.lambda1 < 1 and r.lambda2 == pytest.approx(2 - r.lambda1)

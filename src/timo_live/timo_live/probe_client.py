@@ -25,13 +25,17 @@ SUBPROTOCOL = 'foxglove.sdk.v1'
 
 
 class ProbeClient:
-    """Connect to ``url``; ``read=False`` connects and never reads (a stalled client)."""
+    """Connect to ``url``; ``read=False`` connects and never reads (a stalled client);
+    ``receive_buffer``: the socket's receive buffer in bytes (set before it connects: a small
+    one makes a client that stops reading push back on the server after a few kB instead of
+    the megabytes the kernel's autotuning would take in first)."""
 
     def __init__(self, url: str, *, keep: bool = True, read: bool = True,
-                 timeout: float = 10.0) -> None:
+                 timeout: float = 10.0, receive_buffer: int | None = None) -> None:
         self.url = url
         self.keep = keep
         self.read = read
+        self.receive_buffer = receive_buffer
         self.server_info: dict | None = None
         self.channels: dict[int, dict] = {}
         self.services: dict[str, dict] = {}
@@ -65,9 +69,19 @@ class ProbeClient:
     async def _main(self) -> None:
         import websockets
         try:
+            sock = None
+            if self.receive_buffer:
+                import socket
+                import urllib.parse
+                address = urllib.parse.urlsplit(self.url)
+                sock = socket.socket(socket.AF_INET6 if ':' in (address.hostname or '')
+                                     else socket.AF_INET, socket.SOCK_STREAM)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.receive_buffer)
+                sock.setblocking(False)
+                await self._loop.sock_connect(sock, (address.hostname, address.port))
             self._ws = await websockets.connect(self.url, subprotocols=[SUBPROTOCOL],
                                                 max_size=None, max_queue=16 if self.read
-                                                else 1)
+                                                else 1, sock=sock)
         except Exception as error:  # noqa: BLE001 - reported by the constructor
             self.errors.append(repr(error))
             self._ready.set()
