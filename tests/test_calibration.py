@@ -336,6 +336,47 @@ def test_shear_and_rotary_inertia_are_weak_for_a_slender_link() -> None:
         assert p.constrained == 'well' and abs(p.estimate / truth[key] - 1) < 0.02, (key, p)
 
 
+@pytest.mark.parametrize('guess', [0.5, 2.0], ids=['jacobian-too-narrow', 'jacobian-too-wide'])
+def test_profile_interval_of_a_linear_model_is_exact(guess: float) -> None:
+    """For a model linear in its parameters the cost is exactly quadratic and the
+    profile-likelihood interval is, analytically, x_i ± q·sd_i: the search finds it to 1e-9
+    on both sides whether the covariance it starts from is too small or too large (the
+    interval's ends are the crossing of √Δχ², not the middle of the last bracket, which was up
+    to half the interval short)."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(300, 3))
+    a[:, 1] += 0.8 * a[:, 0]                                  # correlated parameters
+    b = a @ np.array([0.3, -0.2, 0.1]) + rng.normal(size=300)
+
+    class Linear:
+        @staticmethod
+        def bounds():
+            return np.full(3, -10.0), np.full(3, 10.0)
+
+        @staticmethod
+        def fit_fixed(x0, index, value, max_nfev):
+            keep = np.arange(3) != index
+            x = np.empty(3)
+            x[index] = value
+            x[keep] = np.linalg.lstsq(a[:, keep], b - a[:, index] * value, rcond=None)[0]
+            r = a @ x - b
+            return SimpleNamespace(x=x, cost=0.5 * float(r @ r))
+
+    x = np.linalg.lstsq(a, b, rcond=None)[0]
+    r = a @ x - b
+    cost = 0.5 * float(r @ r)
+    s2 = 2.0 * cost / (300 - 3)
+    cov = s2 * np.linalg.inv(a.T @ a)
+    for i in range(3):
+        half = 1.96 * math.sqrt(cov[i, i])
+        low, high, opened = cal._profile_interval(Linear(), x, guess * cov, i, 1.96, cost, s2)
+        assert not opened
+        assert low == pytest.approx(x[i] - half, abs=1e-9 * half)
+        assert high == pytest.approx(x[i] + half, abs=1e-9 * half)
+
+
 # --- bad input -------------------------------------------------------------------------------
 
 @pytest.fixture(scope='module')

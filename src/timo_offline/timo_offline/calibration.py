@@ -699,7 +699,7 @@ def _latin_starts(count: int, size: int, spread: float, seed: int = 0) -> NDArra
 
 def calibrate(recordings: Sequence[Recording], scenario: Scenario,
               keys: Sequence[str] = PHYSICAL_KEYS, holdout: Recording | None = None,
-              progress: Progress | None = None) -> Calibration:
+              progress: Progress | None = None, profile: Sequence[str] = ()) -> Calibration:
     """Fit ``keys`` of ``scenario`` to ``recordings`` (module docstring: how).
 
     Runs with one BLAS thread: the fit's linear algebra is SVDs of tall, thin Jacobians
@@ -711,16 +711,20 @@ def calibrate(recordings: Sequence[Recording], scenario: Scenario,
         disturbance shape the model's.
     :param holdout: a run not fitted, for the RMSE before and after.
     :param progress: called with one line per stage.
+    :param profile: keys whose profile-likelihood interval is computed too (``profile_ci95``;
+        the "weak" ones always get one): a check of the Jacobian's interval, ~10-20 s a key
+        on a 19 s run.
     :raises CalibrationError: a key the scenario cannot start from (a log parameter at 0).
     """
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api='blas'):
-        return _calibrate(recordings, scenario, keys, holdout, progress)
+        return _calibrate(recordings, scenario, keys, holdout, progress, tuple(profile))
 
 
 def _calibrate(recordings: Sequence[Recording], scenario: Scenario, keys: Sequence[str],
-               holdout: Recording | None, progress: Progress | None) -> Calibration:
+               holdout: Recording | None, progress: Progress | None,
+               profile: tuple[str, ...] = ()) -> Calibration:
     start_time = time.perf_counter()
     say = progress or (lambda text: None)
     keys = tuple(k for k in CALIBRATABLE if k in keys)
@@ -810,7 +814,7 @@ def _calibrate(recordings: Sequence[Recording], scenario: Scenario, keys: Sequen
     problem.window(_window_rows(problem, duration, period))
     solution = _final(problem, x)
     result = _result(problem, solution, scenario, keys, prior, recordings, holdout, replay,
-                     stages, delay_profile)
+                     stages, delay_profile, profile)
     result.seconds = time.perf_counter() - start_time
     result.evaluations = replay.evaluations
     return result
@@ -859,7 +863,8 @@ def _profile_interval(problem: _Problem, x: NDArray, cov: NDArray, index: int,
 
     Searched from the Jacobian's interval (doubling while the profile stays below the
     threshold, then interpolating √Δχ², which is linear in the parameter for a quadratic
-    cost), each refit starting where the linear model puts the others.  It stops at the first
+    cost, twice within the bracket and once more for the end), each refit starting where the
+    linear model puts the others.  It stops at the first
     crossing: on a rippled cost (undamped fast modes) that is the first ripple, not the
     interval (README, "Limits").
     """
@@ -890,17 +895,26 @@ def _profile_interval(problem: _Problem, x: NDArray, cov: NDArray, index: int,
             ends.append(x[index] + sign * limit)
             opened = True
             continue
-        for _ in range(2):                       # interpolate √Δχ² between the bracket
-            root_below, root_above = math.sqrt(chi_below), math.sqrt(value)
-            guess = below + (step - below) * (math.sqrt(target) - root_below) / (
-                root_above - root_below)
+        for _ in range(2):
+            guess = _crossing(below, chi_below, step, value, target)
             trial = chi(guess)
             if trial < target:
                 below, chi_below = guess, trial
             else:
                 step, value = guess, trial
-        ends.append(x[index] + sign * 0.5 * (below + step))
+        # the crossing in the last bracket (its midpoint was up to half the interval short
+        # when every trial landed above the threshold and the bracket kept its end at 0)
+        ends.append(x[index] + sign * _crossing(below, chi_below, step, value, target))
     return ends[0], ends[1], opened
+
+
+def _crossing(below: float, chi_below: float, above: float, chi_above: float,
+              target: float) -> float:
+    """Where √Δχ², linear between (below, √chi_below) and (above, √chi_above), reaches
+    √target (chi_below < target <= chi_above): exact for a quadratic cost."""
+    root_below, root_above = math.sqrt(chi_below), math.sqrt(chi_above)
+    return below + (above - below) * (math.sqrt(target) - root_below) / (
+        root_above - root_below)
 
 
 def _scan_delay(problem: _Problem, x: NDArray, first: float, period: float,
@@ -963,8 +977,8 @@ def _profile_delay(problem: _Problem, x: NDArray, solution, run_stage, duration:
 
 def _result(problem: _Problem, solution, scenario: Scenario, keys: tuple[str, ...],
             prior: dict[str, float], recordings: list[Recording], holdout: Recording | None,
-            replay: Replay, stages: list[Stage], delay_profile: dict[int, float]
-            ) -> Calibration:
+            replay: Replay, stages: list[Stage], delay_profile: dict[int, float],
+            profile: tuple[str, ...] = ()) -> Calibration:
     from scipy.special import stdtrit
 
     x = solution.x
@@ -1010,7 +1024,7 @@ def _result(problem: _Problem, solution, scenario: Scenario, keys: tuple[str, ..
             float(relative), float(vif[i]), curvature=curvature[i])
     for i, k in enumerate(problem.keys):
         result = parameters[k]
-        if result.constrained != 'weak' or not math.isfinite(sd[i]):
+        if (result.constrained != 'weak' and k not in profile) or not math.isfinite(sd[i]):
             continue
         low, high, opened = _profile_interval(problem, x, cov, i, quantile, solution.cost, s2)
         if problem.log[i]:
