@@ -9,6 +9,7 @@ Real processes over DDS; nothing mocked.
 """
 from __future__ import annotations
 
+import json
 import signal
 from pathlib import Path
 
@@ -143,15 +144,26 @@ def test_a_shadow_plant_follows_an_arm_and_flags_its_payload(domain) -> None:
 
 def test_a_shadow_plant_refuses_a_model_without_sensor_noise(domain) -> None:
     """mode shadow on the paper's scenario (no sensor noise, no calibration.json): the node
-    exits with status 2 and one line naming the parameter, before it follows anything."""
+    exits with status 2 and one line naming the parameter, before it follows anything; with
+    ``shadow_calibration:=DIR`` (a calibration directory: its noise read, so that check
+    passes) whose fitted tip mass the node's parameters do not have, status 2 naming it."""
     env, procs, tmp_path = domain
-    log = tmp_path / 'shadow.log'
-    proc = popen(executable('plant') + ['--ros-args', '--params-file',
-                                        str(CONFIG_DIR / 'paper_scenario.yaml'),
-                                        '-p', 'mode:=shadow'], open(log, 'w'), env)
-    procs.append(proc)
-    assert proc.wait(timeout=60) == 2
-    text = log.read_text()
-    assert 'invalid parameters: noise_hub_angle = 0.0: the shadow twin needs a noise level' \
-        in text, text
-    assert 'Traceback' not in text
+    calibration = tmp_path / 'calibration'
+    calibration.mkdir()
+    (calibration / 'calibration.json').write_text(json.dumps({
+        'parameters': {'timo_plant.tip_mass': {'estimate': 1.9}},
+        'noise_sigma': {name: 1e-3 for name in layout.MEASUREMENT_FIELDS}}))
+    for extra, text in (
+            ([], 'invalid parameters: noise_hub_angle = 0.0: the shadow twin needs a noise '
+                 'level'),
+            (['-p', f'shadow_calibration:={calibration}'],
+             "the model is not this calibration's: tip_mass = 2.0 (calibration: 1.9)")):
+        log = tmp_path / 'shadow.log'
+        proc = popen(executable('plant') + ['--ros-args', '--params-file',
+                                            str(CONFIG_DIR / 'paper_scenario.yaml'),
+                                            '-p', 'mode:=shadow', *extra], open(log, 'w'), env)
+        procs.append(proc)
+        assert proc.wait(timeout=60) == 2
+        logged = log.read_text()
+        assert text in logged, logged
+        assert 'Traceback' not in logged

@@ -76,7 +76,9 @@ def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
         section's ``shadow_*`` keys set the filter and the test, ``--set`` style
         ``overrides`` change them.
     :param calibration: a ``calibration.json`` whose ``noise_sigma`` gives the noise per
-        channel (default: the scenario's ``shadow_calibration``, else its sensor keys).
+        channel (default: the scenario's ``shadow_calibration``, else its sensor keys), or
+        the output directory of ``timo calibrate``: its ``calibrated.yaml`` is then the model
+        (``scenario`` must be None) and its ``calibration.json`` the noise.
     :raises ShadowError: a model or settings the shadow cannot run (exit status 2).
     :raises BagError: a bag that fails its checks or holds no arm (exit status 1).
     """
@@ -84,12 +86,16 @@ def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
     from timo_offline.scenario import load_shadow_scenario
     from timo_sim_node.core import shadow
 
+    if calibration is not None and Path(calibration).is_dir():
+        scenario = calibrated_model(calibration, scenario)
     model_scenario, settings = load_shadow_scenario(scenario, tuple(overrides))
     if calibration is not None:
         settings = dataclasses.replace(settings, calibration=str(calibration))
     try:
         model = shadow.build_model(model_scenario.plant, model_scenario.run,
                                    model_scenario.realism.sensor, settings)
+        notes = shadow.calibration_notes(settings, model_scenario.plant, model_scenario.run,
+                                         model_scenario.realism.sensor)
     except ValueError as error:
         raise ShadowError(str(error)) from None
     start = time.perf_counter()
@@ -113,13 +119,35 @@ def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
     summary = result.summary()
     summary['bag'] = str(bag)
     summary['scenario'] = str(scenario) if scenario is not None else 'paper'
-    summary['notes'] = shadow.unused_options(model_scenario.realism)
+    summary['calibration'] = settings.calibration or None
+    summary['notes'] = notes + shadow.unused_options(model_scenario.realism)
     path = out / 'shadow.json'
     path.write_text(json.dumps(summary, indent=2) + '\n')
     files = [path]
     if plots:
         files += write_plots(result, arrays, out)
     return ShadowReport(result, out, summary, files, read, seconds)
+
+
+def calibrated_model(directory: str | Path, scenario: str | Path | None) -> Path:
+    """The model of a ``timo calibrate`` output directory, its ``calibrated.yaml``
+    (ShadowError when it has none, or when a ``scenario`` is given too: two models)."""
+    from timo_sim_node.core import shadow
+
+    directory = Path(directory)
+    if scenario is not None:
+        raise ShadowError(
+            f'--scenario {scenario} and --calibration {directory} (a calibration directory) '
+            f'both give the model: give --calibration {directory} alone (its '
+            f'{shadow.CALIBRATED_MODEL_FILE} is the model; --set changes the shadow_* keys) '
+            f'or --calibration {directory / shadow.CALIBRATION_FILE} for its noise alone')
+    missing = [name for name in (shadow.CALIBRATED_MODEL_FILE, shadow.CALIBRATION_FILE)
+               if not (directory / name).is_file()]
+    if missing:
+        raise ShadowError(f'--calibration {directory}: a directory without '
+                          f'{" and ".join(missing)}: give the output directory of timo '
+                          f'calibrate (or a {shadow.CALIBRATION_FILE} with --scenario)')
+    return directory / shadow.CALIBRATED_MODEL_FILE
 
 
 def write_plots(result, arrays: dict, out: Path) -> list[Path]:

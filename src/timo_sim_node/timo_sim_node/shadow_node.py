@@ -3,11 +3,14 @@
 A thin ROS shell around :mod:`timo_sim_node.core.shadow` (the numerics, no ROS): the plant
 node ``timo_plant`` started with ``-p mode:=shadow`` builds a :class:`ShadowMode` instead of
 its lock-step or real-time loop.  Its own parameters are the model (the plant section of a
-params file: ``calibrated.yaml``, or for now the arm's true parameters) and the ``shadow_*``
-settings; the arm it follows is reached by remapping::
+params file: ``calibrated.yaml`` of ``timo calibrate``, or an arm's known parameters) and the
+``shadow_*`` settings; ``shadow_calibration`` names the output directory ``DIR`` of ``timo
+calibrate`` (the noise of its ``calibration.json``; the node's parameters must be its
+``calibrated.yaml``, checked at start) or a ``calibration.json`` alone; the arm it follows is
+reached by remapping::
 
-    plant_node --ros-args -r __ns:=/shadow --params-file calibrated.yaml -p mode:=shadow \\
-        -p shadow_calibration:=calibration.json \\
+    plant_node --ros-args -r __ns:=/shadow --params-file DIR/calibrated.yaml -p mode:=shadow \\
+        -p shadow_calibration:=DIR \\
         -r real/boundary_state:=/arm/boundary_state \\
         -r real/applied_command:=/arm/applied_command -r real/command:=/arm/command
 
@@ -89,7 +92,10 @@ class ShadowMode:
         node.create_service(Trigger, topics.RESET_SERVICE, self._on_reset)
         node.create_timer(1.0, self._publish_diagnostics)
         log = node.get_logger()
-        for note in shadow.unused_options(Realism.from_values(values)):
+        options = Realism.from_values(values)
+        for note in (shadow.calibration_notes(self.model.settings, node.params, node.run,
+                                              options.sensor)
+                     + shadow.unused_options(options)):
             log.warn(f'shadow mode: {note}')
         m = self.model
         log.info(f'shadow plant: N = {m.params.segments}, Tc = {m.run.control_period} s, '

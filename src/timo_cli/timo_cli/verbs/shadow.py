@@ -8,7 +8,8 @@ def add_shadow_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         'shadow', help="run the shadow twin over a recorded arm and flag where it departs",
         description='Run the shadow twin (a plant in mode: shadow, offline and faster than '
-        'real time) over a bag of an arm: the model of --scenario (e.g. calibrated.yaml) '
+        'real time) over a bag of an arm: the model of --calibration (the output '
+        'directory of timo calibrate) or of --scenario '
         'follows the recorded boundary_state and applied inputs (applied_command, else '
         'command), corrected by a steady-state Kalman filter, and a CUSUM on each '
         "channel's normalised innovation flags where the arm leaves the model's band "
@@ -22,10 +23,12 @@ def add_shadow_parser(subparsers: argparse._SubParsersAction) -> None:
                         "scenario); its plant section's shadow_* keys tune the filter and "
                         'the test')
     parser.add_argument('--out', metavar='DIR', help='output directory (default: BAG/shadow)')
-    parser.add_argument('--calibration', metavar='FILE',
-                        help="calibration.json whose noise_sigma gives each channel's noise "
-                        "(default: the scenario's shadow_calibration, else its noise_<q> "
-                        'keys)')
+    parser.add_argument('--calibration', metavar='DIR|FILE',
+                        help='the output directory of timo calibrate: its calibrated.yaml is '
+                        "the model and its calibration.json's noise_sigma each channel's "
+                        'noise (then no --scenario); or a calibration.json alone, for the '
+                        "noise of the --scenario model (default: the scenario's "
+                        'shadow_calibration, else its noise_<q> keys)')
     parser.add_argument('--set', dest='overrides', action='append', default=[],
                         metavar='SECTION.NAME=VALUE',
                         help='override one scenario value, e.g. '

@@ -128,7 +128,9 @@ class ShadowSettings:
     :param channels: the channels tested, names separated by spaces or commas ('' : all ten;
         every channel is still used for the correction).
     :param calibration: path of a ``calibration.json`` whose ``noise_sigma`` gives the noise
-        per channel ('' : the model's own ``noise_<q>`` and ``quantisation_<q>``).
+        per channel, or of a ``timo calibrate`` output directory (its ``calibration.json``;
+        the model must then be its ``calibrated.yaml``: checked) ('' : the model's own
+        ``noise_<q>`` and ``quantisation_<q>``).
     """
 
     tip_force_noise: float = 0.01
@@ -232,8 +234,10 @@ def _key_docs() -> dict[str, tuple[Any, str, tuple[type, Any, Any] | None]]:
                       "inputs, zero order on commands), 'zero_order' or 'first_order'",
         'channels': "shadow: the channels tested, e.g. 'hub_angle_rate tip_deflection_rate' "
                     "('' : all ten)",
-        'calibration': "shadow: calibration.json whose noise_sigma sets each channel's noise "
-                       "('' : the noise_<q> and quantisation_<q> keys)",
+        'calibration': "shadow: calibration.json whose noise_sigma sets each channel's noise, "
+                       'or the output directory of timo calibrate (its calibration.json; the '
+                       "model must be its calibrated.yaml) ('' : the noise_<q> and "
+                       'quantisation_<q> keys)',
     }
     out: dict[str, tuple[Any, str, tuple[type, Any, Any] | None]] = {}
     defaults = ShadowSettings()
@@ -255,10 +259,27 @@ KEYS: dict[str, tuple[Any, str, tuple[type, Any, Any] | None]] = _key_docs()
 
 # --- noise levels -----------------------------------------------------------------------
 
-def read_calibration_noise(path: str | Path) -> dict[str, float]:
-    """``noise_sigma`` of a ``calibration.json`` (issue 20's layout: channel name → σ in the
-    channel's unit); ValueError naming the file and what is wrong."""
+#: The files of a ``timo calibrate`` output directory the shadow reads.
+CALIBRATION_FILE = 'calibration.json'
+CALIBRATED_MODEL_FILE = 'calibrated.yaml'
+
+
+def calibration_file(path: str | Path) -> Path:
+    """The ``calibration.json`` that ``path`` names: the file itself, or the one in a
+    ``timo calibrate`` output directory (ValueError when that directory has none)."""
     path = Path(path)
+    if path.is_dir():
+        if not (path / CALIBRATION_FILE).is_file():
+            raise ValueError(f'{path}: a directory without {CALIBRATION_FILE}: give the '
+                             f'output directory of timo calibrate or a {CALIBRATION_FILE}')
+        return path / CALIBRATION_FILE
+    return path
+
+
+def read_calibration(path: str | Path) -> dict[str, Any]:
+    """The document of a ``calibration.json`` (or of the one in a ``timo calibrate`` output
+    directory); ValueError naming the file and what is wrong."""
+    path = calibration_file(path)
     try:
         document = json.loads(path.read_text())
     except FileNotFoundError:
@@ -267,7 +288,18 @@ def read_calibration_noise(path: str | Path) -> dict[str, float]:
         raise ValueError(f'{path}: cannot be read ({error})') from None
     except json.JSONDecodeError as error:
         raise ValueError(f'{path}: not JSON ({error.msg} at line {error.lineno})') from None
-    sigma = document.get('noise_sigma') if isinstance(document, dict) else None
+    if not isinstance(document, dict):
+        raise ValueError(f'{path}: not a calibration (a JSON object with "noise_sigma")')
+    return document
+
+
+def read_calibration_noise(path: str | Path) -> dict[str, float]:
+    """``noise_sigma`` of a ``calibration.json`` or of a ``timo calibrate`` output directory
+    (issue 20's layout: channel name → σ in the channel's unit); ValueError naming the file
+    and what is wrong."""
+    document = read_calibration(path)
+    path = calibration_file(path)
+    sigma = document.get('noise_sigma')
     if not isinstance(sigma, dict):
         raise ValueError(f'{path}: has no "noise_sigma" object (channel name → σ)')
     out = {}
@@ -278,6 +310,69 @@ def read_calibration_noise(path: str | Path) -> dict[str, float]:
                              f'{list(CHANNELS)} needs a number')
         out[name] = float(value)
     return out
+
+
+def calibration_mismatches(document: Mapping[str, Any], params: PlantParameters,
+                           run: RunSettings, sensor: SensorModel) -> list[str]:
+    """The keys of a calibration's ``parameters`` (``timo_plant.<key>``: ``estimate``) whose
+    value in the model is not the estimate, as ``'key = model value (calibration:
+    estimate)'``: a shadow given a calibration's noise with another model than the one it
+    calibrated.  Keys the shadow does not model (unknown names) are left out."""
+    from timo_sim_node.core.realism import BIAS_KEYS, SENSOR_DELAY
+
+    entries = document.get('parameters')
+    out = []
+    for qualified, entry in (entries.items() if isinstance(entries, dict) else ()):
+        key = str(qualified).rpartition('.')[2]
+        estimate = entry.get('estimate') if isinstance(entry, dict) else None
+        if isinstance(estimate, bool) or not isinstance(estimate, (int, float)):
+            continue
+        if key in PlantParameters.__dataclass_fields__:
+            value = getattr(params, key)
+        elif key == 'disturbance_scale':
+            value = run.disturbance_scale
+        elif key in BIAS_KEYS:
+            value = sensor.bias[BIAS_KEYS.index(key)]
+        elif key == SENSOR_DELAY:
+            value = sensor.delay
+        else:
+            continue
+        if not math.isclose(float(value), float(estimate), rel_tol=1e-9, abs_tol=1e-15):
+            out.append(f'{key} = {value!r} (calibration: {estimate!r})')
+    return out
+
+
+def check_calibrated_model(directory: str | Path, params: PlantParameters, run: RunSettings,
+                           sensor: SensorModel) -> None:
+    """A shadow given a ``timo calibrate`` output directory models that calibration: its
+    plant and sensor must have the fitted values (those of the directory's
+    ``calibrated.yaml``).  ValueError naming the first keys that differ and how to start it."""
+    mismatches = calibration_mismatches(read_calibration(directory), params, run, sensor)
+    if mismatches:
+        shown = ', '.join(mismatches[:3]) + (f' and {len(mismatches) - 3} more'
+                                             if len(mismatches) > 3 else '')
+        raise ValueError(
+            f'{PREFIX}calibration = {str(directory)!r}: the model is not this calibration\'s: '
+            f'{shown}; a shadow of a calibration directory runs on its '
+            f'{CALIBRATED_MODEL_FILE} (plant_node --params-file '
+            f'{Path(directory) / CALIBRATED_MODEL_FILE}; timo shadow --calibration DIR without '
+            f'--scenario), or give {CALIBRATION_FILE} itself for its noise alone')
+
+
+def calibration_notes(settings: ShadowSettings, params: PlantParameters, run: RunSettings,
+                      sensor: SensorModel) -> list[str]:
+    """Notes (logged, and in ``shadow.json``) on a ``calibration.json`` given for its noise
+    whose fitted values the model does not have (a directory refuses that instead)."""
+    if not settings.calibration or Path(settings.calibration).is_dir():
+        return []
+    mismatches = calibration_mismatches(read_calibration(settings.calibration), params, run,
+                                        sensor)
+    if not mismatches:
+        return []
+    return [f'the model is not the one {settings.calibration} calibrated ('
+            + ', '.join(mismatches[:3]) + (f' and {len(mismatches) - 3} more'
+                                           if len(mismatches) > 3 else '')
+            + '): only its noise_sigma is used']
 
 
 def unused_options(options: Realism) -> list[str]:
@@ -409,7 +504,9 @@ def build_model(params: PlantParameters, run: RunSettings, sensor: SensorModel,
     """The model and its gain (module docstring); ``noise_sigma`` default: the settings'
     calibration file, else the sensor's keys.  ValueError (naming the parameter) for a model
     the shadow cannot run: a grid above :data:`MAX_SHADOW_SEGMENTS`, a sensor delay, no
-    noise on a channel, a Riccati equation without a stabilising solution.  The same inputs
+    noise on a channel, a Riccati equation without a stabilising solution, a calibration
+    directory (``shadow_calibration`` naming ``timo calibrate``'s output) whose fitted values
+    the model does not have (:func:`check_calibrated_model`).  The same inputs
     give the same model object (kept for the last few: do not change its arrays)."""
     if params.segments > MAX_SHADOW_SEGMENTS:
         raise ValueError(f'segments = {params.segments} is out of range for the shadow twin: '
@@ -420,8 +517,11 @@ def build_model(params: PlantParameters, run: RunSettings, sensor: SensorModel,
                          'it compares each measurement with the prediction of its own stamp '
                          '(0 only)')
     if noise_sigma is None:
-        calibration = (read_calibration_noise(settings.calibration) if settings.calibration
-                       else None)
+        calibration = None
+        if settings.calibration:
+            calibration = read_calibration_noise(settings.calibration)
+            if Path(settings.calibration).is_dir():
+                check_calibrated_model(settings.calibration, params, run, sensor)
         noise_sigma = noise_levels(sensor, calibration)
     key = (params, run, sensor.bias, dataclasses.replace(settings, calibration=''),
            tuple(np.asarray(noise_sigma, dtype=float)))
@@ -1004,5 +1104,7 @@ class ShadowStream:
 __all__ = ['CHANNELS', 'ERROR', 'INPUT_HOLDS', 'INPUT_SOURCES', 'KEYS', 'LEVEL_NAMES',
            'MAX_SHADOW_SEGMENTS', 'OK', 'WARN', 'Alarm', 'Row', 'ShadowFilter', 'ShadowModel',
            'ShadowOutputs', 'ShadowRun', 'ShadowSettings', 'ShadowStream', 'build_model',
-           'disturbance_samples', 'first_order_hold', 'noise_levels', 'read_calibration_noise',
+           'calibration_file', 'calibration_mismatches', 'calibration_notes',
+           'check_calibrated_model', 'disturbance_samples', 'first_order_hold', 'noise_levels',
+           'read_calibration', 'read_calibration_noise',
            'run_shadow', 'shadow_rows_reference', 'step_of_stamp', 'unused_options']
