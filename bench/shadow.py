@@ -6,7 +6,10 @@ controller with noise on all ten measured channels, an 18-bit hub encoder, a tip
 and 2 ms actuator lags), run through the compiled loop (``timo_offline.batch_loop``) and
 written as a bag (``timo_analysis.analysis.write_run_bag``, the topics a shadow reads).  The
 shadow is ``timo shadow`` (``timo_analysis.shadow.shadow_bag``, default settings) with the
-arm's own parameters as its model (the calibrated ones come with ``timo calibrate``).
+arm's own parameters as its model: the shadow's own study, its tolerance to a model a few
+percent off beside it.  The pipeline issue 20 asks for (a hidden arm recorded, ``timo
+calibrate``, then the shadow on ``calibrated.yaml`` and ``calibration.json``) is
+``bench/calibrate.py``, which runs :func:`healthy_runs` and :func:`event_runs` of this file.
 
 * **healthy**: seeds 101-110, 60 s each: every alarm is a false alarm; the largest CUSUM
   seen is printed beside the WARN level.
@@ -37,10 +40,14 @@ Run from the repo: ``.venv/bin/python bench/shadow.py [--figure docs/figures]``.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import tempfile
 import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,12 +61,20 @@ PAYLOAD_SEEDS = range(201, 211)
 PLANT_KEYS = ('mass_per_length', 'tip_mass', 'bending_stiffness', 'rotary_inertia',
               'tip_inertia', 'hub_inertia', 'shear_stiffness')
 SHADOW_TOPICS = ('boundary_state', 'applied_command', 'command', 'events')
+#: An arm: (duration s, noise seed, --set overrides...) -> Scenario.
+Arm = Callable[..., object]
 
 
-def arm(duration: float, seed: int, *extra: str):
-    from timo_offline.scenario import load_scenario
-    return load_scenario(ARM, (f'timo_plant.duration={duration!r}',
-                               f'timo_plant.noise_seed={seed}', *extra))
+def arm_of(path: Path) -> Arm:
+    """The arm of a scenario file, as ``arm(duration, seed, *overrides)``."""
+    def arm(duration: float, seed: int, *extra: str):
+        from timo_offline.scenario import load_scenario
+        return load_scenario(path, (f'timo_plant.duration={duration!r}',
+                                    f'timo_plant.noise_seed={seed}', *extra))
+    return arm
+
+
+arm = arm_of(ARM)
 
 
 def inputs(record) -> np.ndarray:
@@ -67,12 +82,114 @@ def inputs(record) -> np.ndarray:
                             record['gamma2_applied']])
 
 
-def main() -> int:
-    import yaml
+@dataclass
+class Healthy:
+    """What :func:`healthy_runs` measured: every alarm is a false one."""
 
+    false_alarms: int = 0
+    rates: list[float] = field(default_factory=list)       # rows/s of shadow_bag, read incl.
+    core_rates: list[float] = field(default_factory=list)  # rows/s of the compiled rows alone
+    peaks: list[float] = field(default_factory=list)       # largest CUSUM of each run
+    warn: float = math.nan
+    records: dict = field(default_factory=dict)            # the first three runs' arrays
+
+    @property
+    def rate(self) -> float:
+        return statistics.median(self.rates)
+
+
+@dataclass
+class Detection:
+    """What :func:`event_runs` measured: delays of the first alarm after the event."""
+
+    name: str
+    event_t: float
+    seeds: int = 0
+    delays: list[float] = field(default_factory=list)
+    missed: int = 0
+    early_alarms: int = 0                                  # before the event: false alarms
+    channels: list[str] = field(default_factory=list)
+    records: dict = field(default_factory=dict)
+
+    @property
+    def worst(self) -> float:
+        return max(self.delays) if not self.missed else math.inf
+
+    def line(self) -> str:
+        median = statistics.median(self.delays) if self.delays else math.nan
+        return (f'{self.name}: delay median {median:.4f} s, worst {self.worst:.4f} s, '
+                f'{self.missed} of {self.seeds} missed, {self.early_alarms} alarms before '
+                f't = {self.event_t:g} s; first channels {dict(Counter(self.channels))}')
+
+
+def healthy_runs(arm: Arm, seeds, root: Path, model: dict, duration: float = 60.0
+                 ) -> Healthy:
+    """Healthy runs of ``arm`` (``duration`` s each, one noise seed each) written as bags and
+    run through ``timo shadow`` (``shadow_bag``) with ``model`` (its ``scenario`` and
+    ``calibration`` arguments)."""
     from timo_analysis.analysis import write_run_bag
     from timo_analysis.shadow import shadow_bag
     from timo_offline.batch_loop import run_compiled
+
+    out = Healthy()
+    for seed in seeds:
+        record = run_compiled(arm(duration, seed))
+        bag = write_run_bag(root / f'healthy_{seed}', record, topics=SHADOW_TOPICS)
+        report = shadow_bag(bag, out=root / f'healthy_{seed}_shadow', plots=False, **model)
+        run = report.run
+        out.warn = run.model.settings.warn_threshold
+        out.false_alarms += len(run.alarms)
+        out.rates.append(report.rows_per_s)
+        out.core_rates.append(run.t.size / report.seconds_run)
+        out.peaks.append(float(np.nanmax(run.outputs.cusum)))
+        if len(out.records) < 3:
+            out.records[seed] = record
+        print(f'healthy seed {seed}: {run.t.size} rows, {len(run.alarms)} alarms, largest '
+              f'CUSUM {out.peaks[-1]:.1f} (WARN {out.warn:g}); {report.rows_per_s:,.0f} rows/s '
+              f'(read {report.seconds_read:.2f} s, rows {report.seconds_run:.3f} s)',
+              flush=True)
+    return out
+
+
+def event_runs(arm: Arm, seeds, root: Path, model: dict, name: str, event_t: float,
+               overrides: tuple[str, ...] = (), change: Callable | None = None,
+               duration: float = 12.0) -> Detection:
+    """Runs of ``arm`` with an event at ``event_t`` (``overrides``, e.g. the realism
+    ``events``; or ``change(record)``, which alters the recorded arrays in place), written as
+    bags and run through ``timo shadow`` with ``model``: the delay of the first alarm after
+    the event (none within 0.5 s: a miss), alarms before it (false alarms)."""
+    from timo_analysis.analysis import write_run_bag
+    from timo_analysis.shadow import shadow_bag
+    from timo_offline.batch_loop import run_compiled
+
+    out = Detection(name, event_t)
+    for seed in seeds:
+        record = run_compiled(arm(duration, seed, *overrides))
+        if change is not None:
+            change(record)
+        bag = write_run_bag(root / f'{name}_{seed}', record, topics=SHADOW_TOPICS)
+        run = shadow_bag(bag, out=root / f'{name}_{seed}_shadow', plots=False, **model).run
+        early = [a for a in run.alarms if a.t < event_t]
+        late = [a for a in run.alarms if a.t >= event_t]
+        out.seeds += 1
+        out.early_alarms += len(early)
+        if late and late[0].t - event_t <= 0.5:
+            out.delays.append(late[0].t - event_t)
+            out.channels.append(late[0].channel)
+        else:
+            out.missed += 1
+        if len(out.records) < 3:
+            out.records[seed] = record
+        first = late[0] if late else None
+        print(f'{name} seed {seed}: {len(early)} alarms before t = {event_t:g} s; first '
+              + (f'{first.channel} {first.level} at +{first.t - event_t:.4f} s'
+                 if first else 'none'), flush=True)
+    return out
+
+
+def main() -> int:
+    import yaml
+
     from timo_sim_node.core import shadow
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -89,59 +206,24 @@ def main() -> int:
         root = Path(tempfile.mkdtemp(prefix='timo_shadow_bench_'))
     model_file = root / 'model.yaml'
     model_file.write_text(yaml.safe_dump(arm(60.0, 1).to_yaml_dict()))
+    model = {'scenario': model_file}
     start = time.perf_counter()
     shadow.warm_up()
     print(f'warm-up (load or compile the shadow rows): {time.perf_counter() - start:.2f} s')
 
-    false_alarms = 0
-    rates, core_rates, peaks = [], [], []
-    records = {}
-    warn = None
-    for seed in HEALTHY_SEEDS:
-        record = run_compiled(arm(60.0, seed))
-        bag = write_run_bag(root / f'healthy_{seed}', record, topics=SHADOW_TOPICS)
-        report = shadow_bag(bag, model_file, root / f'healthy_{seed}_shadow', plots=False)
-        run = report.run
-        warn = run.model.settings.warn_threshold
-        false_alarms += len(run.alarms)
-        rates.append(report.rows_per_s)
-        core_rates.append(run.t.size / report.seconds_run)
-        peaks.append(float(np.nanmax(run.outputs.cusum)))
-        if len(records) < 3:
-            records[seed] = record
-        print(f'healthy seed {seed}: {run.t.size} rows, {len(run.alarms)} alarms, largest '
-              f'CUSUM {peaks[-1]:.1f} (WARN {warn:g}); {report.rows_per_s:,.0f} rows/s '
-              f'(read {report.seconds_read:.2f} s, rows {report.seconds_run:.3f} s)')
-    delays, missed = [], 0
-    payload_records = {}
-    for seed in PAYLOAD_SEEDS:
-        record = run_compiled(arm(12.0, seed, f'timo_plant.events={PAYLOAD}'))
-        bag = write_run_bag(root / f'payload_{seed}', record, topics=SHADOW_TOPICS)
-        run = shadow_bag(bag, model_file, root / f'payload_{seed}_shadow', plots=False).run
-        early = [a for a in run.alarms if a.t < PAYLOAD_T]
-        false_alarms += len(early)
-        late = [a for a in run.alarms if a.t >= PAYLOAD_T]
-        if late and late[0].t - PAYLOAD_T <= 0.5:
-            delays.append(late[0].t - PAYLOAD_T)
-        else:
-            missed += 1
-        if len(payload_records) < 3:
-            payload_records[seed] = record
-        first = late[0] if late else None
-        print(f'payload seed {seed}: {len(early)} alarms before t = {PAYLOAD_T:g} s; first '
-              + (f'{first.channel} {first.level} at +{first.t - PAYLOAD_T:.4f} s'
-                 if first else 'none'))
-    rate = statistics.median(rates)
-    delay = max(delays) if not missed else float('inf')
+    healthy = healthy_runs(arm, HEALTHY_SEEDS, root, model)
+    payload = event_runs(arm, PAYLOAD_SEEDS, root, model, 'payload', PAYLOAD_T,
+                         (f'timo_plant.events={PAYLOAD}',))
+    rate = healthy.rate
+    delay = payload.worst
+    false_alarms = healthy.false_alarms + payload.early_alarms
     print(f'rate: median {rate:,.0f} rows/s through timo shadow (x{rate * 5e-4:.1f} real time), '
-          f'rows alone {statistics.median(core_rates):,.0f}/s; largest healthy CUSUM '
-          f'{max(peaks):.1f} against WARN {warn:g}')
-    print(f'payload: delay median {statistics.median(delays) if delays else float("nan"):.4f} s,'
-          f' worst {delay:.4f} s, {missed} of {len(PAYLOAD_SEEDS)} missed; false alarms '
-          f'{false_alarms} over {len(HEALTHY_SEEDS)} x 60 s healthy and '
-          f'{len(PAYLOAD_SEEDS)} x {PAYLOAD_T:g} s before the payload')
-    stream(records)
-    tolerance(records, payload_records)
+          f'rows alone {statistics.median(healthy.core_rates):,.0f}/s; largest healthy CUSUM '
+          f'{max(healthy.peaks):.1f} against WARN {healthy.warn:g}')
+    print(f'{payload.line()}; false alarms {false_alarms} over {len(HEALTHY_SEEDS)} x 60 s '
+          f'healthy and {len(PAYLOAD_SEEDS)} x {PAYLOAD_T:g} s before the payload')
+    stream(healthy.records)
+    tolerance(healthy.records, payload.records)
     if args.figure:
         print(f'wrote {figure(Path(args.figure))}')
     for name, ok in (('shadow_cycles_per_s >= 4000', rate >= 4000),
