@@ -20,7 +20,8 @@ measurement, is logged and published on ``events``.  The node calls the same obj
 one-process loop, in the same order, so the graph stays bit for bit equal to it; the noise is
 drawn from the seeded generator period by period as the offline loops draw it.
 
-Modes (parameter ``mode``, read-only):
+Modes (parameter ``mode``, read-only; ``shadow``, a twin that follows another arm, is in
+:mod:`timo_sim_node.shadow_node`):
 
 * ``lockstep`` (default): deterministic and as fast as the graph allows.  The node waits until
   a controller is matched on both topics, publishes the measurement of t_0 and integrates the
@@ -94,13 +95,13 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker
 
-from timo_msgs_py import convert, intra, runtime, topics
-from timo_sim_node.core import Plant, PlantParameters, realism
+from timo_msgs_py import convert, intra, realtime, runtime, topics
+from timo_sim_node.core import Plant, PlantParameters, realism, shadow
 from timo_sim_node.core.realism import Actuators, Realism, Sensor
 from timo_sim_node.core.run import RunSettings
 from timo_sim_node.pacing import LatenessHistogram, Schedule
 
-MODES = ('lockstep', 'realtime')
+MODES = ('lockstep', 'realtime', 'shadow')
 GIVE_UP_EXIT_CODE = 3
 #: Exit status of a plant whose closed loop diverged (state not finite or beyond the bound).
 DIVERGED_EXIT_CODE = 4
@@ -117,19 +118,27 @@ def _float_range(low: float, high: float) -> list[FloatingPointRange]:
     return [FloatingPointRange(from_value=low, to_value=high, step=0.0)]
 
 
+def _descriptor_range(declared: tuple[type, Any, Any] | None) -> list | None:
+    """A descriptor range of a declared (int or float, low, high), or None."""
+    if declared is None:
+        return None
+    if declared[0] is int:
+        return [IntegerRange(from_value=declared[1], to_value=declared[2], step=1)]
+    return _float_range(declared[1], declared[2])
+
+
 def _realism_parameters() -> dict[str, tuple[Any, str, list | None]]:
     """The realism keys of :data:`timo_sim_node.core.realism.KEYS` with their ranges."""
     out: dict[str, tuple[Any, str, list | None]] = {}
     for name, (default, description) in realism.KEYS.items():
-        declared = realism.declared_range(name)
-        if declared is None:
-            value_range = None
-        elif declared[0] is int:
-            value_range = [IntegerRange(from_value=declared[1], to_value=declared[2], step=1)]
-        else:
-            value_range = _float_range(declared[1], declared[2])
-        out[name] = (default, description, value_range)
+        out[name] = (default, description, _descriptor_range(realism.declared_range(name)))
     return out
+
+
+def _shadow_parameters() -> dict[str, tuple[Any, str, list | None]]:
+    """The shadow keys of :data:`timo_sim_node.core.shadow.KEYS` (``mode: shadow``)."""
+    return {name: (default, description, _descriptor_range(declared))
+            for name, (default, description, declared) in shadow.KEYS.items()}
 
 
 #: name → (default, description, range); one block, in the order of the scenario YAML.
@@ -160,8 +169,8 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
                           _float_range(0.0, 1e6)),
     'profile_decimation': (20, 'profiles, energy and marker every this many control periods',
                            [IntegerRange(from_value=1, to_value=1000000, step=1)]),
-    'mode': ('lockstep', "'lockstep' (deterministic, waits for each command) or 'realtime'",
-             None),
+    'mode': ('lockstep', "'lockstep' (deterministic, waits for each command), 'realtime' or "
+             "'shadow' (follows another arm: timo_sim_node.shadow_node)", None),
     'real_time_factor': (1.0, 'realtime mode: simulated seconds per wall second',
                          _float_range(0.001, 1000.0)),
     'busy_wait': (True, 'realtime mode: poll for the next period instead of sleeping (one '
@@ -171,6 +180,18 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
                      'measurement has been on its way for less than this fraction of a control '
                      'period waits for it (the plant\'s own lateness is not charged to the '
                      'controller)', _float_range(0.0, 1.0)),
+    'realtime_priority': (0, 'realtime mode: SCHED_FIFO priority (1-99) of the thread that '
+                          'runs the periods, opt-in (0: normal scheduling); then the periods '
+                          'are waited for by sleeping, not polling (Linux throttles a FIFO '
+                          'thread to 95 % of a CPU); a warning and normal priority where it is '
+                          'not permitted', [IntegerRange(from_value=0, to_value=99, step=1)]),
+    'realtime_cpu': (-1, 'realtime mode: the CPU of the thread that runs the periods, every '
+                     'other thread of the process (DDS) on the others (-1: off)',
+                     [IntegerRange(from_value=-1, to_value=1023, step=1)]),
+    'lock_memory': (False, 'realtime mode: mlockall the process for the run (a warning where '
+                    'it is not permitted)', None),
+    'freeze_gc': (True, 'realtime mode: gc.freeze() at the start of the run and no cyclic '
+                  'garbage collection during it (its pauses outlast a period)', None),
     'controller_timeout': (2.0, 'wall s without a command before the controller is reported '
                            'silent (lockstep) or the input falls back to zero (realtime)',
                            _float_range(0.001, 3600.0)),
@@ -191,8 +212,11 @@ PARAMETERS: dict[str, tuple[Any, str, list | None]] = {
     runtime.CPU_AFFINITY: ('', runtime.CPU_AFFINITY_DESCRIPTION, None),
     # realism (timo_sim_node.core.realism): actuator limits and lags, the sensor model, events
     **_realism_parameters(),
+    # shadow mode (timo_sim_node.core.shadow): process noise, the CUSUM, inputs, calibration
+    **_shadow_parameters(),
 }
-READ_ONLY = ('mode', 'busy_wait', runtime.CPU_AFFINITY)
+READ_ONLY = ('mode', 'busy_wait', runtime.CPU_AFFINITY, 'realtime_priority', 'realtime_cpu',
+             'lock_memory', 'freeze_gc')
 #: Parameters that take a string or a list of strings (a CPU list may also be an integer).
 DYNAMIC_TYPING = (runtime.CPU_AFFINITY, realism.EVENTS)
 PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
@@ -215,10 +239,15 @@ class NodeSettings:
     start_subscribers: int = 1
     start_listeners: int = 0
     cpu_affinity: str = ''
+    realtime_priority: int = 0
+    realtime_cpu: int = -1
+    lock_memory: bool = False
+    freeze_gc: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'cpu_affinity', runtime.cpu_list_text(self.cpu_affinity))
         runtime.parse_cpu_list(self.cpu_affinity)
+        self.levers()                           # ValueError naming a lever out of range
         if self.mode not in MODES:
             raise ValueError(f'mode = {self.mode!r} is not known: must be one of {list(MODES)}')
         for name in ('real_time_factor', 'controller_timeout', 'resend_interval'):
@@ -234,6 +263,12 @@ class NodeSettings:
         if not (math.isfinite(self.give_up_timeout) and self.give_up_timeout >= 0):
             raise ValueError(f'give_up_timeout = {self.give_up_timeout!r} is out of range: '
                              'must be >= 0 (0: never)')
+
+
+    def levers(self) -> realtime.Levers:
+        """The real-time levers of :mod:`timo_msgs_py.realtime` these settings ask for."""
+        return realtime.Levers(priority=self.realtime_priority, cpu=self.realtime_cpu,
+                               lock_memory=self.lock_memory, freeze_gc=self.freeze_gc)
 
 
 def build_configuration(values: dict[str, Any]
@@ -252,6 +287,7 @@ def build_configuration(values: dict[str, Any]
     node = NodeSettings(**{k: values[k] for k in fields_of(NodeSettings)})
     options = Realism.from_values({k: values[k] for k in realism.KEYS})
     options.schedule(plant, run.disturbance_scale, run.control_period, run.duration)
+    shadow.ShadowSettings.from_values(values)
     return plant, run, node, options
 
 
@@ -278,14 +314,21 @@ class PlantNode(Node):
         self.params, self.run, self.settings, self.realism = build_configuration(values)
         self._pending_values: dict[str, Any] = values
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        #: Exit status for runtime.run_nodes: 3 gave up on a silent controller, 4 diverged.
+        self.exit_code = 0
+        self._schedule = Schedule()
+        if self.settings.mode == 'shadow':
+            # a twin of another arm: its own endpoints and state (timo_sim_node.shadow_node)
+            from timo_sim_node.shadow_node import ShadowMode
+            self.busy_wait = False
+            self.shadow = ShadowMode(self, values)
+            return
 
         self.plant = Plant(self.params, self.run.initial_state(self.params),
                            self.run.disturbance_function())
         self._new_realism()
         # Load the compiled kernel before t = 0: otherwise the first period pays for it.
         self.plant.warm_up()
-        #: Exit status for runtime.run_nodes: 3 gave up on a silent controller, 4 diverged.
-        self.exit_code = 0
         self.diverged: str | None = None
         self._period_index = 0
         self._run_index = 0               # runs since start-up: each reset begins the next
@@ -308,11 +351,12 @@ class PlantNode(Node):
         self._latest_command: tuple[list[float], int] | None = None
         self._rate_mark = (time.monotonic(), 0)
         self._measured_rtf = 0.0
-        self._schedule = Schedule()
         self._published_at = 0.0
         self._grace_from: float | None = None
-        #: runtime.spin polls for this node's periods instead of sleeping (see busy_wait)
-        self.busy_wait = self.settings.busy_wait
+        #: runtime.spin polls for this node's periods instead of sleeping (see busy_wait;
+        #: never at SCHED_FIFO, which Linux would throttle)
+        self.busy_wait = self.settings.busy_wait and not self.settings.levers().sleeps
+        self._levers: realtime.Levers | None = None   # pulled for the real-time run under way
         self.lateness = LatenessHistogram()
         self._last_state_cdr = b''
 
@@ -484,6 +528,7 @@ class PlantNode(Node):
             + ', '.join(f'{name} = {getattr(p, name)!r}' for name in PLANT_FIELDS))
         self._finished = True
         self._schedule.stop()
+        self._release_levers()
         self.exit_code = DIVERGED_EXIT_CODE
         self.get_logger().error(self.diverged)
         self._publish_diagnostics()
@@ -510,6 +555,7 @@ class PlantNode(Node):
         self._publish_sample()
         if self._finished and self.diverged is None:
             self._schedule.stop()
+            self._release_levers()
             self.get_logger().info(self._end_of_run_summary())
             self._publish_diagnostics()
 
@@ -523,16 +569,38 @@ class PlantNode(Node):
                      f'periods), {c["fallback_periods"]} periods on zero-input fallback; '
                      f'period start lateness p50 {late["p50"]:.0f} µs, p99 {late["p99"]:.0f} µs,'
                      f' max {late["max"]:.0f} µs')
+            if self._schedule.restarts:
+                text += (f'; the schedule restarted {self._schedule.restarts} times after a '
+                         f'stall, {self._schedule.skipped_s:.3f} s of wall time given up')
         return text
 
     def _start_run(self) -> None:
         self._started = True
         self._last_command_wall = time.monotonic()
         self.get_logger().info('controller matched: starting the run')
+        if self.settings.mode == 'realtime':
+            self._pull_levers()                # before t = 0 (mlockall takes a while)
         self._publish_sample()
         self._publish_diagnostics()            # the run's span, from its first sample
         if self.settings.mode == 'realtime' and not self._finished:
             self._schedule.start(time.monotonic(), self._interval())
+
+    def _pull_levers(self) -> None:
+        """The real-time levers for the thread that runs the periods (this one: the periods
+        run between this thread's callbacks), once per run."""
+        if self._levers is not None:
+            return
+        self._levers = self.settings.levers()
+        applied, warnings = realtime.apply(self._levers)
+        for warning in warnings:
+            self.get_logger().warning(warning)
+        if applied:
+            self.get_logger().info('real time: ' + '; '.join(applied))
+
+    def _release_levers(self) -> None:
+        if self._levers is not None:
+            realtime.release(self._levers)
+            self._levers = None
 
     def published_counts(self) -> dict[str, int]:
         """Samples of this run on each periodic plant topic (:data:`topics.CADENCE`), derived
@@ -753,10 +821,12 @@ class PlantNode(Node):
         self._latest_command = None
         self._last_command_wall = time.monotonic()
         self._schedule.stop()
+        self._schedule.restarts, self._schedule.skipped_s = 0, 0.0
         if self._started:
             self._publish_sample()
             self._publish_diagnostics()        # the span of the new run
             if self.settings.mode == 'realtime' and not self._paused:
+                self._pull_levers()
                 self._schedule.start(time.monotonic(), self._interval())
         response.success = True
         response.message = (f'reset to t = 0 ({self.run.periods} periods)' if self.run.periods
@@ -788,7 +858,10 @@ class PlantNode(Node):
     def on_stop(self) -> None:
         """The node is being stopped (:func:`timo_msgs_py.runtime.stopping`): a final status
         with ``stopped`` true, so that a recorder knows the span of a run that had not finished
-        is final."""
+        is final.  (A shadow twin runs no run of its own: nothing to announce.)"""
+        if self.settings.mode == 'shadow':
+            return
+        self._release_levers()
         self._stopped = True
         self._publish_diagnostics()
 
@@ -831,7 +904,9 @@ class PlantNode(Node):
             late = self.lateness.summary_us()
             stale = self._counts['stale_commands'] / max(self._period_index, 1)
             values.update(lateness_p50_us=late['p50'], lateness_p99_us=late['p99'],
-                          lateness_max_us=late['max'], stale_fraction=f'{stale:.6f}')
+                          lateness_max_us=late['max'], stale_fraction=f'{stale:.6f}',
+                          schedule_restarts=self._schedule.restarts,
+                          schedule_skipped_s=f'{self._schedule.skipped_s:.6f}')
         return values
 
     def _publish_diagnostics(self) -> None:
