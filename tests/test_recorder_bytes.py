@@ -91,7 +91,8 @@ def test_a_composed_run_holds_the_bytes_the_previous_writer_records(tmp_path) ->
     assert 'TAPPED' in result.stdout
     ours, previous = _messages(bag / 'bag_0.mcap'), _messages(old)
     tapped = {'/' + name for name in topics.in_process_topics(['plant', 'controller'])}
-    assert set(previous) <= tapped and len(previous) == len(tapped) - 1   # no actuator model
+    # no actuator model (applied_command) and not a shadow run (residual)
+    assert set(previous) == tapped - {'/applied_command', '/residual'}
     for topic in sorted(tapped):
         assert ours.get(topic, []) == previous.get(topic, []), topic
     assert len(ours['/boundary_state']) == len(ours['/command']) == 1001
