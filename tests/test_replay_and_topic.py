@@ -350,14 +350,17 @@ def _lines_until(proc: subprocess.Popen, pattern: str, timeout: float) -> list[s
     return lines
 
 
-def _topic_list(env, *options: str, timeout: float = 20.0) -> str:
-    """``timo topic list`` until it shows the plant's topics (discovery may take a while for
-    a new participant: a retry as a user would retry)."""
+def _topic_list(env, *options: str, expected: tuple[str, ...] = ('/boundary_state',),
+                timeout: float = 60.0) -> str:
+    """``timo topic list`` until it shows every name in ``expected`` (discovery of a new
+    participant's endpoints arrives in pieces, slowly on a loaded machine: a retry as a user
+    would retry)."""
     listing = ''
     deadline = time.monotonic() + timeout
-    while '/boundary_state' not in listing and time.monotonic() < deadline:
+    while (not all(name in listing for name in expected)
+           and time.monotonic() < deadline):
         listing = subprocess.run(TIMO + ['topic', 'list', *options], env=env,
-                                 capture_output=True, text=True, timeout=30).stdout
+                                 capture_output=True, text=True, timeout=60).stdout
     return listing
 
 
@@ -365,12 +368,13 @@ def test_topic_list_echo_hz_on_a_running_twin(domain) -> None:
     env, procs, tmp_path = domain
     plant, _ = start_node('plant', PAPER_SCENARIO, env=env, log_dir=tmp_path)
     procs.append(plant)
-    listing = _topic_list(env, '-t')
+    names = ('/boundary_state [sensor_msgs/msg/JointState]',
+             '/command [sensor_msgs/msg/JointState]',
+             '/clock [rosgraph_msgs/msg/Clock]',
+             '/diagnostics [diagnostic_msgs/msg/DiagnosticArray]')
+    listing = _topic_list(env, '-t', expected=names)
     lines = listing.splitlines()
-    for expected in ('/boundary_state [sensor_msgs/msg/JointState]',
-                     '/command [sensor_msgs/msg/JointState]',
-                     '/clock [rosgraph_msgs/msg/Clock]',
-                     '/diagnostics [diagnostic_msgs/msg/DiagnosticArray]'):
+    for expected in names:
         assert expected in lines, listing
     assert lines == sorted(lines)
     plain = _topic_list(env).splitlines()
@@ -407,7 +411,7 @@ def test_topic_list_echo_hz_on_a_running_twin(domain) -> None:
     assert '\nname:\n- hub_angle\n- tip_deflection\n' in out
     assert out.startswith('header:\n  stamp:\n    sec: ')
 
-    lines = _lines_until(hz, r'window: \d+', 20.0)
+    lines = _lines_until(hz, r'window: \d+', 60.0)
     hz.send_signal(signal.SIGINT)
     hz.wait(timeout=10)
     text = '\n'.join(lines)
