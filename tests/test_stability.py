@@ -1,5 +1,7 @@
 """The paper's sufficient conditions (44)-(53), the bounds of (54)-(60), and the linearised
-closed loop. Expected numbers are worked out by hand from the printed formulas."""
+closed loop. Expected numbers are worked out by hand from the printed formulas; the compiled
+search of the free constants is compared with the Python reference search, and its SLSQP with
+SciPy's C SLSQP (the code it ports)."""
 import dataclasses
 import json
 import math
@@ -8,7 +10,10 @@ import types
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from timo_controller_node.core import slsqp_compiled
 from timo_controller_node.core.gains import PAPER_GAINS, ControllerGains
 from timo_controller_node.core.laws import ControllerState
 from timo_controller_node.core.stability import (
@@ -17,6 +22,7 @@ from timo_controller_node.core.stability import (
     check_conditions,
     closed_loop_eigenvalues,
     conforming_gains,
+    search_free_constants,
 )
 from timo_msgs_py import layout
 
@@ -109,6 +115,169 @@ def test_search_is_deterministic_and_finds_the_hand_feasible_region():
     # The paper's k3 = 200 cannot meet (45) and (53) together whatever β, μ, δ are.
     r = check_conditions(PAPER_PLANT, ControllerGains(k5=10.0))
     assert not r.all_hold and r.condition('k5 - EI/2').holds
+
+
+# --- the compiled search against the reference -----------------------------------------------
+
+def _with_delta2_rule(plant: PlantConstants, gains: ControllerGains, free: dict,
+                      worst: float) -> dict:
+    """The reference's free constants with the compiled search's rule for δ2 where the
+    conditions cannot all hold: δ2 = √(2 k4/(β ρ)), where (45) k4 − βρlδ2 and σ5 (50), the only
+    conditions with δ2, have equal margins."""
+    if worst > 1e-6:
+        return free
+    delta2 = math.sqrt(2 * gains.k4 / (free['beta'] * plant.mass_per_length))
+    return {**free, 'delta2': min(max(delta2, 1e-6), 1e6)}
+
+
+def _log_uniform(low: float, high: float):
+    return st.floats(math.log(low), math.log(high)).map(math.exp)
+
+
+_PLANTS = st.builds(
+    lambda factors, length: PlantConstants(
+        **{name: getattr(PAPER_PLANT, name) * f for name, f in factors.items()}, length=length),
+    st.fixed_dictionaries({name: st.floats(0.5, 1.5) for name in (
+        'mass_per_length', 'tip_mass', 'bending_stiffness', 'rotary_inertia', 'tip_inertia',
+        'hub_inertia', 'shear_stiffness')}),
+    st.floats(0.5, 1.5))
+_GAINS = st.builds(ControllerGains, k1=_log_uniform(0.5, 200.0), k3=_log_uniform(50.0, 3000.0),
+                   k4=_log_uniform(0.1, 20.0), k5=_log_uniform(0.5, 40.0))
+
+
+@settings(max_examples=12, deadline=None)
+@given(plant=_PLANTS, gains=_GAINS)
+def test_compiled_search_gives_the_reference_verdicts(plant, gains):
+    """On random plants (±50 %, l in [0.5, 1.5]) and gains (k1, k3, k4, k5 over decades): the
+    compiled search's verdict of every condition equals the Python reference search's with
+    the δ2 rule, ``all_hold`` equals the plain reference's, and the worst margins agree.
+
+    (Without the δ2 rule the reference's verdicts of (45)/(50) on failing sets are not a
+    property of the inputs: on 120 such random sets a one-ulp change of its exp changed those
+    of 7 sets and a second BLAS thread those of 11; with the rule, none.)"""
+    compiled = check_conditions(plant, gains)
+    free, worst = search_free_constants(plant, gains, backend='python')
+    reference = check_conditions(plant, gains, free_constants=free)
+    ruled = check_conditions(plant, gains,
+                             free_constants=_with_delta2_rule(plant, gains, free, worst))
+    assert [c.holds for c in compiled.conditions] == [c.holds for c in ruled.conditions]
+    assert compiled.all_hold == reference.all_hold
+    assert compiled.worst_relative_margin == pytest.approx(ruled.worst_relative_margin, abs=1e-3)
+    assert (compiled.decay_rate is None) == (reference.decay_rate is None)
+
+
+def test_compiled_search_is_deterministic_and_ignores_the_blas_threads():
+    """The compiled search calls no BLAS: one or two OpenBLAS threads give the same bits (the
+    reference's SLSQP ends elsewhere with two, see the README's sweep verdicts)."""
+    from threadpoolctl import threadpool_limits
+
+    gains = ControllerGains(k3=100.0)
+    with threadpool_limits(limits=1, user_api='blas'):
+        one = search_free_constants(PAPER_PLANT, gains)
+    with threadpool_limits(limits=2, user_api='blas'):
+        two = search_free_constants(PAPER_PLANT, gains)
+    assert one == two == search_free_constants(PAPER_PLANT, gains)
+    assert one[1] < 0            # k3 = 100 cannot satisfy (45) and (53): the δ2 rule applies
+    free = one[0]
+    # (45) k4 − βρlδ2 and σ5 (50) at the rule's δ2: the same relative margin
+    r = check_conditions(PAPER_PLANT, gains, free_constants=free)
+    assert r.condition('k4 - beta*rho*l*delta2').relative_margin == pytest.approx(
+        r.condition('sigma5').relative_margin, rel=1e-12)
+
+
+def _drive(step, state, n, m, fun, grad, cons, jac, x0, low, high, int_type):
+    """The loop of scipy's _minimize_slsqp around one step function (SciPy's C or ours)."""
+    x = np.clip(x0.copy(), low, high)
+    xl, xu = np.full(n, low), np.full(n, high)
+    mult = np.zeros(m + 2 * n + 2)
+    c = np.zeros((m, n), order='F')
+    d = np.zeros(m)
+    work = np.zeros(slsqp_compiled.buffer_size(n, m))
+    indices = np.zeros(m + 2 * n + 2, dtype=int_type)
+    fx, g = fun(x), grad(x)
+    c[:], d[:] = jac(x), cons(x)
+    augmented = False
+    while True:
+        mode = step(state, fx, g, c, d, x, mult, xl, xu, work, indices)
+        augmented |= mode[1]
+        if mode[0] == 1:
+            fx, d[:] = fun(x), cons(x)
+        if mode[0] == -1:
+            g, c[:] = grad(x), jac(x)
+        if abs(mode[0]) != 1:
+            return x, mode[0], augmented
+
+
+def _scipy_step(state, fx, g, c, d, x, mult, xl, xu, work, indices):
+    from scipy.optimize._slsqplib import slsqp  # SciPy's C SLSQP: the code ported
+
+    slsqp(state, fx, g, c, d, x, mult, xl, xu, work, indices)
+    return state['mode'], state['h4'] != 1.0
+
+
+def _compiled_step(state, fx, g, c, d, x, mult, xl, xu, work, indices):
+    sd, si = state
+    slsqp_compiled.slsqp_step(sd, si, fx, g, c.ravel(order='F'), d, x, mult, xl, xu, work,
+                              indices)
+    return si[slsqp_compiled.SI_MODE], sd[slsqp_compiled.SD_H4] != 1.0
+
+
+def test_compiled_slsqp_steps_as_scipys_c_slsqp():
+    """The port of SciPy 1.17's SLSQP against SciPy's own C code, driven by the same loop on
+    random problems: (a) a smooth convex objective with nonlinear inequality constraints and
+    bounds, (b) a distance to a point subject to being inside several balls (mostly not
+    intersecting: the linearised subproblem is inconsistent and the augmented branch runs).
+    Exit modes agree and the end points agree to 1e-6 (the two sum in other orders: the
+    paths agree to rounding, not to the bit)."""
+    rng = np.random.default_rng(0)
+    agree = augmented = 0
+    for trial in range(120):
+        n, m = int(rng.integers(2, 8)), int(rng.integers(1, 12))
+        if trial % 2 == 0:
+            q = rng.normal(size=(n, n))
+            hess, lin = q @ q.T + 0.5 * np.eye(n), rng.normal(size=n)
+            a, b, w = rng.normal(size=(m, n)), rng.normal(size=m) - 1.0, 0.3 * rng.normal(
+                size=(m, n))
+
+            def fun(x, hess=hess, lin=lin):
+                return 0.5 * x @ hess @ x + lin @ x + 0.1 * np.sum(np.cos(x))
+
+            def grad(x, hess=hess, lin=lin):
+                return hess @ x + lin - 0.1 * np.sin(x)
+
+            def cons(x, a=a, b=b, w=w):
+                return a @ x - b + 0.2 * np.sin(w @ x)
+
+            def jac(x, a=a, w=w):
+                return a + 0.2 * np.cos(w @ x)[:, None] * w
+        else:
+            centres, radii = 2.0 * rng.normal(size=(m, n)), rng.uniform(0.3, 1.5, m)
+            target = rng.normal(size=n)
+
+            def fun(x, target=target):
+                return float(np.sum((x - target) ** 2))
+
+            def grad(x, target=target):
+                return 2 * (x - target)
+
+            def cons(x, centres=centres, radii=radii):
+                return radii**2 - np.sum((x[None, :] - centres) ** 2, axis=1)
+
+            def jac(x, centres=centres):
+                return -2 * (x[None, :] - centres)
+        x0 = 2.0 * rng.normal(size=n)
+        state = {'acc': 1e-10, 'alpha': 0.0, 'f0': 0.0, 'gs': 0.0, 'h1': 0.0, 'h2': 0.0,
+                 'h3': 0.0, 'h4': 0.0, 't': 0.0, 't0': 0.0, 'tol': 1e-9, 'exact': 0,
+                 'inconsistent': 0, 'reset': 0, 'iter': 0, 'itermax': 100, 'line': 0,
+                 'm': m, 'meq': 0, 'mode': 0, 'n': n}
+        theirs = _drive(_scipy_step, state, n, m, fun, grad, cons, jac, x0, -4.0, 4.0,
+                        np.int32)
+        ours = _drive(_compiled_step, slsqp_compiled.new_state(n, m, 1e-10, 100), n, m, fun,
+                      grad, cons, jac, x0, -4.0, 4.0, np.int64)
+        augmented += theirs[2] and ours[2]
+        agree += theirs[1] == ours[1] and bool(np.allclose(theirs[0], ours[0], atol=1e-6))
+    assert augmented >= 40                 # the inconsistent-linearisation branch was run
+    assert agree >= 117                    # a borderline line-search test may branch apart
 
 
 def test_plant_duck_typing():

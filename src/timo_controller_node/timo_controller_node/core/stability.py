@@ -170,6 +170,12 @@ class StabilityReport:
 _Terms = Callable[[dict[str, Any]], list[Any]]
 
 
+def _check_variant(sigma8_variant: str) -> None:
+    if sigma8_variant not in ('printed', 'consistent'):
+        raise ValueError(f"sigma8_variant = {sigma8_variant!r} is out of range: must be "
+                         "'printed' or 'consistent'")
+
+
 def _condition_table(p: PlantConstants, g: ControllerGains, sigma8_variant: str
                      ) -> list[tuple[str, str, str, bool, _Terms]]:
     rho, l_, ei, irho, k = (p.mass_per_length, p.length, p.bending_stiffness,
@@ -187,8 +193,7 @@ def _condition_table(p: PlantConstants, g: ControllerGains, sigma8_variant: str
             return [v['beta'] * k / 2, -v['beta'] * k * abs(1 - v['mu']) / v['delta4'],
                     -k / v['delta1']]
     else:
-        raise ValueError(f"sigma8_variant = {sigma8_variant!r} is out of range: must be "
-                         "'printed' or 'consistent'")
+        _check_variant(sigma8_variant)
 
     def beta1_terms(v: dict[str, Any]) -> list[Any]:
         return [1.0, -beta1_of(p, v['beta'], v['mu'])]
@@ -351,7 +356,7 @@ def _max_min_polish(table: list[tuple[str, str, str, bool, _Terms]], x0: NDArray
 
 def search_free_constants(plant: Any, gains: ControllerGains, *, sigma8_variant: str = 'printed',
                           seed: int = 0, n_samples: int = 4000,
-                          minimise_ultimate_bound: bool = True
+                          minimise_ultimate_bound: bool = True, backend: str = 'compiled'
                           ) -> tuple[dict[str, float], float]:
     """Choose β, μ, δ1..δ5 > 0 for the proof of Lemma 5.
 
@@ -363,9 +368,25 @@ def search_free_constants(plant: Any, gains: ControllerGains, *, sigma8_variant:
     phase-1 worst relative margin (the optimum of λ·λ1 alone sits on the boundary of the
     feasible set, where a condition holds by a hair). Deterministic for a given ``seed``.
 
+    ``backend='compiled'`` (the default) runs the same algorithm compiled
+    (:mod:`.stability_compiled`: milliseconds instead of ~0.4 s) and, where the conditions
+    cannot all hold, chooses δ2 (which enters only (45) and (50)) where those two margins are
+    equal; ``'python'`` is this reference, whose verdicts of those two conditions then depend
+    on the last bit of its arithmetic (see :mod:`.stability_compiled`).
+
     :return: (free constants by name, worst relative margin at them).
     """
     p = PlantConstants.from_any(plant)
+    if backend == 'compiled':
+        _check_variant(sigma8_variant)
+        from .stability_compiled import search_free_constants as compiled_search
+
+        return compiled_search(p, gains, sigma8_variant=sigma8_variant, seed=seed,
+                               n_samples=n_samples,
+                               minimise_ultimate_bound=minimise_ultimate_bound)
+    if backend != 'python':
+        raise ValueError(f"backend = {backend!r} is out of range: must be 'compiled' or "
+                         "'python'")
     table = _condition_table(p, gains, sigma8_variant)
     rng = np.random.default_rng(seed)
     lo, hi = math.log(1e-6), math.log(1e6)
@@ -390,7 +411,8 @@ def check_conditions(plant: Any, gains: ControllerGains, *,
                      disturbance_bounds: tuple[float, float, float] = PAPER_DISTURBANCE_BOUNDS,
                      free_constants: Mapping[str, float] | None = None,
                      sigma8_variant: str = 'printed', seed: int = 0,
-                     minimise_ultimate_bound: bool = True) -> StabilityReport:
+                     minimise_ultimate_bound: bool = True,
+                     backend: str = 'compiled') -> StabilityReport:
     """Evaluate the sufficient conditions (44)-(53) and λ1 > 0 (Lemma 4).
 
     :param plant: true plant constants: a :class:`PlantConstants`, a mapping, or any object
@@ -404,6 +426,7 @@ def check_conditions(plant: Any, gains: ControllerGains, *,
     :param seed: seed of the search.
     :param minimise_ultimate_bound: run phase 2 of the search (see
         :func:`search_free_constants`).
+    :param backend: ``'compiled'`` or ``'python'`` (the reference search).
     :return: a :class:`StabilityReport`, condition by condition; λ3, λ2, λ, c, c/λ and the
         ultimate bounds of (58)-(60) are filled in only if every condition holds.
     """
@@ -415,7 +438,8 @@ def check_conditions(plant: Any, gains: ControllerGains, *,
     table = _condition_table(p, gains, sigma8_variant)
     if free_constants is None:
         free, _ = search_free_constants(p, gains, sigma8_variant=sigma8_variant, seed=seed,
-                                        minimise_ultimate_bound=minimise_ultimate_bound)
+                                        minimise_ultimate_bound=minimise_ultimate_bound,
+                                        backend=backend)
     else:
         free = {name: float(free_constants[name]) for name in FREE_CONSTANTS}
         for name, value in free.items():
