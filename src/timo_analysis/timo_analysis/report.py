@@ -124,8 +124,22 @@ def late_window_start_ns(t_ns: NDArray[np.int64]) -> int:
 
 
 def _finite(x: NDArray) -> NDArray:
+    """The finite samples of ``x``: ``x`` itself when all are (no copy: a sweep computes ~30
+    metrics per run from the loop's arrays)."""
     x = np.asarray(x, dtype=np.float64)
-    return x[np.isfinite(x)]
+    finite = np.isfinite(x)
+    return x if finite.all() else x[finite]
+
+
+def _tail_or_mask(mask: NDArray[np.bool_]) -> slice | NDArray[np.bool_]:
+    """``mask`` as the slice it selects when it is one tail of the samples (a late window of
+    increasing times): a view instead of a copy; else the mask."""
+    if mask.size == 0:
+        return mask
+    first = int(np.argmax(mask))
+    if mask[first] and mask[first:].all() and not mask[:first].any():
+        return slice(first, None)
+    return mask
 
 
 def _max_abs(x: NDArray) -> float | None:
@@ -178,7 +192,16 @@ def _energy_samples(arrays: Mapping[str, NDArray]) -> tuple[NDArray, NDArray, ND
         return _ns(arrays['t_energy']), energy, beam
     t_ns = _ns(arrays['t'])
     if 't_profile' in arrays:
-        rows = np.isin(t_ns, _ns(arrays['t_profile']))
+        profile = _ns(arrays['t_profile'])
+        if (t_ns.size > 1 and bool(np.all(t_ns[1:] > t_ns[:-1]))
+                and bool(np.all(profile[1:] >= profile[:-1]))):
+            # increasing times: the rows of the profile instants by bisection (np.isin sorts)
+            at = np.searchsorted(t_ns, profile)
+            at = at[at < t_ns.size]
+            rows = np.zeros(t_ns.size, dtype=bool)
+            rows[at[t_ns[at] == profile[:at.size]]] = True
+        else:
+            rows = np.isin(t_ns, profile)
         return t_ns[rows], energy[rows], beam[rows]
     return t_ns, energy, beam
 
@@ -196,7 +219,7 @@ def metrics_from_arrays(arrays: Mapping[str, NDArray],
     :return: metric name → float, int, bool, str or None (JSON-ready).
     """
     t_ns = _ns(arrays['t'])
-    late = t_ns >= late_window_start_ns(t_ns)
+    late = _tail_or_mask(t_ns >= late_window_start_ns(t_ns))
     open_loop = is_open_loop(arrays)
     m: dict[str, Any] = {name: None for name in METRIC_DOCS}
     m['open_loop'] = open_loop

@@ -223,8 +223,11 @@ _drop_stale_cache()
 
 
 def run_compiled(scenario: Scenario, open_loop: bool = False,
-                 divergence_bound: float = DIVERGENCE_BOUND) -> dict[str, NDArray]:
-    """Run ``scenario`` through the compiled loop; the record of ``run_scenario``.
+                 divergence_bound: float = DIVERGENCE_BOUND, views: bool = False
+                 ) -> dict[str, NDArray]:
+    """Run ``scenario`` through the compiled loop; the record of ``run_scenario``
+    (``views``: its columns as views into the loop's arrays and no ``scenario_yaml``, see
+    ``closed_loop.assemble_record``: what a sweep computes its metrics from).
 
     Memory beyond the record: the disturbance of every plant step, 24 bytes a step (0.9 MB for
     the paper's 38000 steps), and with sensor noise the noise of every row (80 bytes a row).
@@ -275,7 +278,7 @@ def run_compiled(scenario: Scenario, open_loop: bool = False,
             raise Diverged(scenario, rows - 1, count - 1, CHECKED_QUANTITIES[bad],
                            float(value), divergence_bound,
                            assemble_record(raw, scenario, plant.z, open_loop, rows=rows))
-    return assemble_record(raw, scenario, plant.z, open_loop)
+    return assemble_record(raw, scenario, plant.z, open_loop, views=views)
 
 
 def _sensor_arguments(scenario: Scenario, count: int) -> tuple:

@@ -258,10 +258,14 @@ def empty_arrays(count: int, every: int, nodes: int) -> dict[str, NDArray]:
 
 
 def assemble_record(raw: dict[str, NDArray], scenario: Scenario, z: NDArray,
-                    open_loop: bool, rows: int | None = None) -> dict[str, NDArray]:
+                    open_loop: bool, rows: int | None = None, views: bool = False
+                    ) -> dict[str, NDArray]:
     """The record of :data:`ARRAY_DOCS` from the raw arrays of :func:`empty_arrays`.
 
     :param rows: keep only the first ``rows`` rows (a diverged run); None keeps all.
+    :param views: columns as views into ``raw`` instead of contiguous copies, and no
+        ``scenario_yaml``: for a caller that only reads the run (a sweep's metrics) before the
+        raw arrays go; the values are the same.
     """
     import yaml
 
@@ -271,47 +275,55 @@ def assemble_record(raw: dict[str, NDArray], scenario: Scenario, z: NDArray,
     measurement = raw['measurement'][:count]
     command = raw['command'][:count]
     realism = scenario.realism
+
+    def column(array: NDArray) -> NDArray:
+        return array if views else array.copy()
+
     # without the sensor (actuator) model the exact measurement is the one given (the input
     # applied is the command): copies, so the loops do no extra work per row
-    truth = raw['measurement_true'][:count] if realism.sensor.enabled else measurement.copy()
+    truth = (raw['measurement_true'][:count] if realism.sensor.enabled
+             else column(measurement))
     applied = raw['applied'][:count] if realism.actuator.enabled else command
     estimates = raw['estimates'][:count]
     diagnostics = raw['diagnostics'][:count]
     t = np.arange(count) * scenario.control_period
-    return {
+    record = {
         't': t,
-        'theta': truth[:, layout.HUB_ANGLE].copy(),
-        'theta_dot': truth[:, layout.HUB_ANGLE_RATE].copy(),
-        'w_tip': truth[:, layout.TIP_DEFLECTION].copy(),
-        'phi_tip': truth[:, layout.TIP_ROTATION].copy(),
+        'theta': column(truth[:, layout.HUB_ANGLE]),
+        'theta_dot': column(truth[:, layout.HUB_ANGLE_RATE]),
+        'w_tip': column(truth[:, layout.TIP_DEFLECTION]),
+        'phi_tip': column(truth[:, layout.TIP_ROTATION]),
         'measurement': measurement,
         'measurement_true': truth,
         'measurement_fields': np.array(layout.MEASUREMENT_FIELDS),
-        'u': command[:, layout.TIP_FORCE].copy(),
-        'gamma1': command[:, layout.HUB_TORQUE].copy(),
-        'gamma2': command[:, layout.TIP_TORQUE].copy(),
-        'u_applied': applied[:, layout.TIP_FORCE].copy(),
-        'gamma1_applied': applied[:, layout.HUB_TORQUE].copy(),
-        'gamma2_applied': applied[:, layout.TIP_TORQUE].copy(),
-        'K_hat': estimates[:, 0].copy(),
-        'M_hat': estimates[:, 1].copy(),
-        'EI_hat': estimates[:, 2].copy(),
-        'J_hat': estimates[:, 3].copy(),
-        'Ih_hat': estimates[:, 4].copy(),
-        'D_hat': estimates[:, 5:8].copy(),
-        'e': diagnostics[:, 0].copy(),
-        'zeta': diagnostics[:, 1:4].copy(),
+        'u': column(command[:, layout.TIP_FORCE]),
+        'gamma1': column(command[:, layout.HUB_TORQUE]),
+        'gamma2': column(command[:, layout.TIP_TORQUE]),
+        'u_applied': column(applied[:, layout.TIP_FORCE]),
+        'gamma1_applied': column(applied[:, layout.HUB_TORQUE]),
+        'gamma2_applied': column(applied[:, layout.TIP_TORQUE]),
+        'K_hat': column(estimates[:, 0]),
+        'M_hat': column(estimates[:, 1]),
+        'EI_hat': column(estimates[:, 2]),
+        'J_hat': column(estimates[:, 3]),
+        'Ih_hat': column(estimates[:, 4]),
+        'D_hat': column(estimates[:, 5:8]),
+        'e': column(diagnostics[:, 0]),
+        'zeta': column(diagnostics[:, 1:4]),
         'disturbance': raw['disturbance'][:count],
         'energy': raw['energy'][:count],
         'beam_energy': raw['beam_energy'][:count],
         'z': np.array(z, dtype=np.float64),
-        't_profile': t[::every].copy(),
+        't_profile': column(t[::every]),
         'w_profile': raw['w_profile'][:n_profiles],
         'phi_profile': raw['phi_profile'][:n_profiles],
         **event_arrays(scenario.event_schedule(), count),
         'open_loop': np.array(open_loop),
-        'scenario_yaml': np.array(yaml.safe_dump(scenario.to_yaml_dict(), sort_keys=False)),
     }
+    if not views:
+        record['scenario_yaml'] = np.array(yaml.safe_dump(scenario.to_yaml_dict(),
+                                                          sort_keys=False))
+    return record
 
 
 def save_run(path: str | Path, record: dict[str, NDArray]) -> Path:

@@ -302,6 +302,37 @@ def _section(key_node: yaml.Node, value_node: yaml.Node, source: str) -> Section
     return Section(key, parameters, lines, _line(key_node))
 
 
+class _TypedLoader(_Composer):
+    """PyYAML's safe loader with every scalar typed as rcl types a parameter value (an empty
+    plain scalar is None)."""
+
+    def construct_object(self, node, deep=False):  # noqa: ANN001, ANN201 - PyYAML's signature
+        if isinstance(node, yaml.ScalarNode):
+            if node.value == '' and not _is_quoted(node):
+                return None
+            return scalar_value(node.value, _is_quoted(node))
+        return super().construct_object(node, deep)
+
+
+def load_typed(text: str, source: str) -> Any:
+    """A YAML document (not a params file: any structure) whose scalars are typed as rcl types
+    parameter values in a params file (``1e3`` a double, ``'3.0'`` a string, ``yes`` a bool):
+    for files that hold parameter values, such as a sweep's grid.
+
+    :raises ScenarioError: not YAML, or an alias, naming ``source`` and the line.
+    """
+    try:
+        loader = _TypedLoader(text)
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
+    except _RclError as error:
+        raise ScenarioError(f'{source}: {error}') from None
+    except yaml.YAMLError as error:
+        raise ScenarioError(f'{source}: not valid YAML: {_yaml_problem(error)}') from None
+
+
 def _yaml_problem(error: yaml.YAMLError) -> str:
     mark = getattr(error, 'problem_mark', None) or getattr(error, 'context_mark', None)
     problem = getattr(error, 'problem', None) or str(error).splitlines()[0]

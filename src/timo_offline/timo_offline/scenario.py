@@ -37,8 +37,9 @@ from timo_sim_node.core.realism import KEYS as REALISM_KEYS
 from timo_sim_node.core.realism import Realism, ScheduledEvent
 from timo_sim_node.core.run import NODE_ONLY_KEYS, RunSettings
 
-__all__ = ['PAPER_SCENARIO', 'Scenario', 'ScenarioError', 'load_scenario', 'node_overrides',
-           'params_file_values', 'parse_override', 'scenario_from_dict', 'set_value']
+__all__ = ['PAPER_SCENARIO', 'Scenario', 'ScenarioError', 'declaration', 'load_scenario',
+           'node_overrides', 'params_file_values', 'parse_override', 'scenario_from_dict',
+           'set_value', 'unknown_parameter', 'varied_keys', 'with_values']
 
 PLANT_SECTION = 'timo_plant'
 CONTROLLER_SECTION = 'timo_controller'
@@ -353,6 +354,92 @@ def _scenario(merged: _Values, source: str) -> Scenario:
 
 PLANT_FIELDS = frozenset(PlantParameters.field_names())
 GAIN_FIELDS = frozenset(f.name for f in dataclasses.fields(ControllerGains))
+
+
+def varied_keys(section: str) -> tuple[str, ...]:
+    """The parameters of node ``section`` a :class:`Scenario` holds, in declaration order: the
+    ones a sweep can vary.  The others (rclpy's, the nodes' pacing, time-outs, CPUs, ...) do
+    not change an offline run."""
+    held = (PLANT_FIELDS | set(RUN_KEYS) | set(REALISM_KEYS) if section == PLANT_SECTION
+            else GAIN_FIELDS)
+    return tuple(d.name for d in DECLARATIONS[section] if d.name in held)
+
+
+def declaration(section: str, name: str) -> params.Declaration:
+    """What node ``section`` declares for parameter ``name`` (type and range).
+
+    :raises ScenarioError: a parameter the node does not declare (with "did you mean")."""
+    for item in DECLARATIONS[section]:
+        if item.name == name:
+            return item
+    raise ScenarioError(unknown_parameter(section, name))
+
+
+def unknown_parameter(section: str, name: str) -> str:
+    """The loader's message for a parameter node ``section`` does not declare."""
+    return _unknown((section,), name)
+
+
+def with_values(base: Scenario, values: dict[tuple[str, str], Any], where: str = 'scenario'
+                ) -> Scenario:
+    """``base`` with parameter values set, by the rules :func:`scenario_from_dict` applies to a
+    params file with those values: rclpy's declaration checks of each value (type, range,
+    an unset value), then the cores' validation of the whole plant, run, realism options,
+    gains and scenario.  It reads no YAML, so it costs ~0.1 ms instead of ~8 ms: a sweep builds
+    each of its points with it (``tests/test_sweep.py`` checks both give equal scenarios and
+    the same refusals).
+
+    :param values: ``{(section, name): value}`` of parameters :func:`varied_keys` lists.
+    :param where: the place named in a refusal's message.
+    :raises ScenarioError: ``<where>: <section>.<name> = <value>: <the node's reason>``.
+    """
+    changed: dict[str, dict[str, Any]] = {PLANT_SECTION: {}, CONTROLLER_SECTION: {}}
+    for (section, name), value in values.items():
+        if name not in varied_keys(section):
+            declaration(section, name)              # an unknown name: "did you mean"
+            raise ScenarioError(f'{where}: {section}.{name} is a setting of the node, not of '
+                                'the run it computes')
+        changed[section][name] = value
+    plant_values, gain_values = changed[PLANT_SECTION], changed[CONTROLLER_SECTION]
+    plant_where = {name: f'{where}: {PLANT_SECTION}.{name} = {value!r}'
+                   for name, value in plant_values.items()}
+    gain_where = {name: f'{where}: {CONTROLLER_SECTION}.{name} = {value!r}'
+                  for name, value in gain_values.items()}
+    params.check_declared(PLANT_DECLARATIONS, plant_values, plant_where)
+    for item in PLANT_DECLARATIONS:
+        if item.name in plant_values and plant_values[item.name] is None:
+            reason = params.uninitialized(item.name)
+            raise ScenarioError(f'{plant_where[item.name]}: {reason} (an empty value: write '
+                                'one)', reason)
+    plant = base.plant
+    new_plant = {k: v for k, v in plant_values.items() if k in PLANT_FIELDS}
+    if new_plant:
+        plant = _core(lambda: dataclasses.replace(base.plant, **new_plant), plant_values,
+                      plant_where, where)
+    run = {key: getattr(base, key) for key in RUN_KEYS}
+    run.update({k: v for k, v in plant_values.items() if k in RUN_KEYS})
+    _core(lambda: RunSettings(time_step=plant.time_step, **run), plant_values, plant_where,
+          where)
+    options = base.realism
+    new_options = {k: v for k, v in plant_values.items() if k in REALISM_KEYS}
+    if new_options:
+        options = _core(lambda: Realism.from_values({**base.realism.values(), **new_options}),
+                        plant_values, plant_where, where)
+    params.check_declared(CONTROLLER_DECLARATIONS, gain_values, gain_where)
+    gains = base.gains
+    if gain_values:
+        gains = _core(lambda: dataclasses.replace(base.gains, **{
+            k: tuple(v) if isinstance(v, list) else v for k, v in gain_values.items()}),
+            gain_values, gain_where, where)
+    try:
+        return Scenario(plant=plant, gains=gains, realism=options, **run)
+    except ValueError as error:
+        if str(error).startswith(realism.EVENTS):
+            place = plant_where.get(realism.EVENTS, where)
+        else:
+            place = (gain_where.get('control_period') or plant_where.get('control_period')
+                     or where)
+        raise ScenarioError(f'{place}: {error}') from None
 
 
 def scenario_from_dict(document: dict[str, Any], source: str = 'scenario') -> Scenario:

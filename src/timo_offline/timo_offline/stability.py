@@ -2,7 +2,21 @@
 linearised closed loop, as ``timo stability`` prints them and ``timo sweep`` tabulates them."""
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
+
+#: The initial estimates the stability verdict does not read: the linearised loop freezes
+#: K̂, M̂, EÎ, Ĵ, Îh at the plant's true values (only D̂ stays at the scenario's initial D̂).
+UNREAD_ESTIMATES = ('k_hat0', 'm_hat0', 'ei_hat0', 'j_hat0', 'ih_hat0')
+
+
+def stability_key(scenario: Any) -> tuple[Any, Any]:
+    """What :func:`stability_report` depends on: the plant and the gains without the initial
+    estimates it does not read (not the run length, the disturbance, the initial state or the
+    realism options).  Two scenarios with equal keys have equal reports, so a sweep over the
+    initial estimates or the disturbance computes one."""
+    return scenario.plant, dataclasses.replace(
+        scenario.gains, **{name: 0.0 for name in UNREAD_ESTIMATES})
 
 
 def stability_report(scenario: Any, estimates: tuple[float, ...] | None = None

@@ -1,4 +1,10 @@
-"""The outputs of a sweep: ``results.parquet`` and ``results.csv``, ``summary.md`` and plots.
+"""The outputs of a sweep: ``results.parquet`` and ``results.csv``, ``summary.md`` and plots,
+written from ``rows.jsonl`` a chunk at a time (a 10,000-run sweep never holds its rows).
+
+Two passes over the rows file: the first finds each run's row (its last final one) and each
+column's type; the second writes the rows in sweep order in chunks of :data:`CHUNK` rows with
+one schema, and keeps, per run, only what the plots and the summary read (status, the main
+metrics, the conditions' verdict, converged, wall time: ~60 bytes).
 
 Plots (PNG, matplotlib's Agg backend), by the shape of the sweep:
 
@@ -11,6 +17,8 @@ Plots (PNG, matplotlib's Agg backend), by the shape of the sweep:
 """
 from __future__ import annotations
 
+import dataclasses
+import heapq
 import json
 import math
 import sys
@@ -20,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from timo_offline.sweep import SweepResult, SweepSpec
+from timo_offline.sweep import DONE_STATUSES, ROWS_FILE, SweepResult, SweepSpec, iter_rows
 
 #: Metrics plotted and summarised (name, label, log scale).
 MAIN_METRICS: tuple[tuple[str, str, bool], ...] = (
@@ -39,64 +47,210 @@ CASE_LABELS = {
 }
 CASE_COLOURS = {('hold', True): '#1b9e77', ('fail', True): '#7570b3',
                 ('hold', False): '#d95f02', ('fail', False): '#e7298a'}
+STATUSES = ('ok', 'diverged', 'invalid', 'failed')
+#: Rows a chunk of the tables holds.
+CHUNK = 2048
 
 
-def _column_type(values: list[Any]):
+# --- pass 1: which row of each run, which type of each column --------------------------------
+
+def _kind(value: Any) -> str:
+    if value is None:
+        return 'none'
+    if isinstance(value, bool):
+        return 'bool'
+    if isinstance(value, int):
+        return 'int'
+    if isinstance(value, float):
+        return 'float'
+    if isinstance(value, str):
+        return 'str'
+    return 'other'
+
+
+@dataclasses.dataclass
+class RowIndex:
+    """Where each run's row is in ``rows.jsonl`` and the columns' kinds (first-seen order)."""
+
+    where: dict[str, tuple[int, int, bool]]
+    kinds: dict[str, set[str]]
+
+    @classmethod
+    def scan(cls, out: Path) -> RowIndex:
+        where: dict[str, tuple[int, int, bool]] = {}
+        kinds: dict[str, set[str]] = {}
+        for offset, length, row in iter_rows(out):
+            final = row.get('status') in DONE_STATUSES
+            previous = where.get(row['run_id'])
+            if previous is None or final or not previous[2]:
+                where[row['run_id']] = (offset, length, final)
+            for name, value in row.items():
+                kinds.setdefault(name, set()).add(_kind(value))
+        return cls(where, kinds)
+
+
+def _arrow_type(kinds: set[str]):
     import pyarrow as pa
-    present = [v for v in values if v is not None]
+    present = kinds - {'none'}
     if not present:
-        return pa.null(), values
-    if all(isinstance(v, bool) for v in present):
-        return pa.bool_(), values
-    if all(isinstance(v, int) and not isinstance(v, bool) for v in present):
-        return pa.int64(), values
-    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in present):
-        return pa.float64(), [None if v is None else float(v) for v in values]
-    if all(isinstance(v, str) for v in present):
-        return pa.string(), values
-    return pa.string(), [None if v is None else json.dumps(v) for v in values]
+        return pa.null()
+    if present == {'bool'}:
+        return pa.bool_()
+    if present == {'int'}:
+        return pa.int64()
+    if present <= {'int', 'float'}:
+        return pa.float64()
+    if present == {'str'}:
+        return pa.string()
+    return pa.string()          # mixed or lists: JSON text
 
 
-def rows_table(rows: Sequence[dict[str, Any]]):
-    """The rows as a pyarrow Table: columns in first-seen order, one type per column (bool,
-    int64, float64, string; a value of mixed or list type as JSON text)."""
+def _column(values: list[Any], kind):
     import pyarrow as pa
-    names: list[str] = []
-    for row in rows:
-        names.extend(k for k in row if k not in names)
-    arrays = {}
-    for name in names:
-        kind, values = _column_type([row.get(name) for row in rows])
-        arrays[name] = pa.array(values, type=kind)
-    return pa.table(arrays)
+    if kind == pa.float64():
+        values = [None if v is None else float(v) for v in values]
+    elif kind == pa.string():
+        values = [None if v is None else (v if isinstance(v, str) else json.dumps(v))
+                  for v in values]
+    return pa.array(values, type=kind)
 
 
-def write_tables(rows: Sequence[dict[str, Any]], out: Path) -> tuple[Path, Path]:
-    """``results.parquet`` and ``results.csv`` of ``rows`` in ``out``."""
+# --- pass 2: tables in sweep order, and what the plots read ----------------------------------
+
+@dataclasses.dataclass
+class SweepColumns:
+    """Per run present, in sweep order: what the plots and the summary read."""
+
+    index: np.ndarray
+    status: np.ndarray
+    metrics: dict[str, np.ndarray]
+    holds: np.ndarray                   # 1 hold, 0 fail, -1 no stability columns
+    converged: np.ndarray
+    wall: np.ndarray
+    best: list[dict[str, Any]]
+    worst: list[dict[str, Any]]
+    bad: list[dict[str, Any]]
+    bad_count: int
+
+    def __len__(self) -> int:
+        return int(self.index.size)
+
+
+class _Collector:
+    """Keeps a run's plotted values, the best and worst finished runs (heaps) and the first
+    runs that did not finish."""
+
+    def __init__(self) -> None:
+        import array
+        self.index = array.array('q')
+        self.status = array.array('b')
+        self.metrics = {name: array.array('d') for name, _, _ in MAIN_METRICS}
+        self.holds = array.array('b')
+        self.converged = array.array('b')
+        self.wall = array.array('d')
+        self.best: list[tuple[float, int, dict]] = []       # max-heap of the 5 smallest
+        self.worst: list[tuple[float, int, dict]] = []      # min-heap of the 3 largest
+        self.bad: list[dict[str, Any]] = []
+        self.bad_count = 0
+
+    def add(self, row: dict[str, Any]) -> None:
+        status = row.get('status')
+        self.index.append(int(row['index']))
+        self.status.append(STATUSES.index(status) if status in STATUSES else 3)
+        for name, values in self.metrics.items():
+            value = row.get(name)
+            values.append(math.nan if value is None else float(value))
+        hold = row.get('conditions_all_hold')
+        self.holds.append(-1 if hold is None else int(bool(hold)))
+        self.converged.append(int(bool(row.get('converged'))))
+        wall = row.get('wall_time_s')
+        self.wall.append(math.nan if wall is None else float(wall))
+        tip = row.get('tip_deflection_rms_late')
+        if status == 'ok' and tip is not None:
+            entry = (float(tip), int(row['index']), row)
+            if len(self.best) < 5:
+                heapq.heappush(self.best, (-entry[0], -entry[1], row))
+            elif entry[0] < -self.best[0][0]:
+                heapq.heapreplace(self.best, (-entry[0], -entry[1], row))
+            if len(self.worst) < 3:
+                heapq.heappush(self.worst, entry)
+            elif entry[0] > self.worst[0][0]:
+                heapq.heapreplace(self.worst, entry)
+        elif status != 'ok':
+            self.bad_count += 1
+            if len(self.bad) < 20:
+                self.bad.append({k: row.get(k) for k in ('index', 'run_id', 'status',
+                                                          'reason')})
+
+    def columns(self) -> SweepColumns:
+        best = [row for _, _, row in sorted(self.best, key=lambda e: (-e[0], -e[1]))]
+        worst = [row for _, _, row in sorted(self.worst)]
+        worst = [row for row in worst if row['index'] not in {r['index'] for r in best}]
+        return SweepColumns(
+            index=np.asarray(self.index, dtype=np.int64),
+            status=np.array([STATUSES[s] for s in self.status], dtype=object),
+            metrics={k: np.asarray(v, dtype=np.float64) for k, v in self.metrics.items()},
+            holds=np.asarray(self.holds, dtype=np.int8),
+            converged=np.asarray(self.converged, dtype=bool),
+            wall=np.asarray(self.wall, dtype=np.float64), best=best, worst=worst,
+            bad=self.bad, bad_count=self.bad_count)
+
+
+def write_tables(result: SweepResult, out: Path) -> tuple[tuple[Path, Path] | None,
+                                                          SweepColumns]:
+    """``results.parquet`` and ``results.csv`` of the sweep's rows in sweep order (a resumed
+    row takes this sweep's index), written a chunk at a time; and the plotted columns."""
+    import pyarrow as pa
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
-    table = rows_table(rows)
-    parquet = out / 'results.parquet'
-    csv = out / 'results.csv'
-    pq.write_table(table, parquet)
-    # CSV cannot hold a null-typed column: write those as empty text
-    import pyarrow as pa
-    casted = pa.table({name: (col.cast(pa.string()) if col.type == pa.null() else col)
-                       for name, col in zip(table.column_names, table.columns, strict=True)})
-    pacsv.write_csv(casted, csv)
-    return parquet, csv
+
+    index = RowIndex.scan(result.out)
+    names = list(index.kinds)
+    types = {name: _arrow_type(index.kinds[name]) for name in names}
+    schema = pa.schema([(name, types[name]) for name in names])
+    csv_schema = pa.schema([(name, pa.string() if types[name] == pa.null() else types[name])
+                            for name in names])
+    collector = _Collector()
+    parquet_path, csv_path = out / 'results.parquet', out / 'results.csv'
+    parquet = csv = None
+    chunk: list[dict[str, Any]] = []
+
+    def flush() -> None:
+        nonlocal parquet, csv
+        if not chunk:
+            return
+        table = pa.table({name: _column([row.get(name) for row in chunk], types[name])
+                          for name in names}, schema=schema)
+        if parquet is None:
+            parquet = pq.ParquetWriter(parquet_path, schema)
+            csv = pacsv.CSVWriter(csv_path, csv_schema)
+        parquet.write_table(table)
+        csv.write_table(table.cast(csv_schema))
+        chunk.clear()
+
+    try:
+        with open(result.out / ROWS_FILE, 'rb') as handle:
+            for sweep_index, run_id in enumerate(result.run_ids):
+                place = index.where.get(run_id)
+                if place is None:
+                    continue
+                handle.seek(place[0])
+                row = {**json.loads(handle.read(place[1])), 'index': sweep_index}
+                collector.add(row)
+                chunk.append(row)
+                if len(chunk) >= CHUNK:
+                    flush()
+        flush()
+    except FileNotFoundError:
+        pass
+    finally:
+        if parquet is not None:
+            parquet.close()
+            csv.close()
+    return ((parquet_path, csv_path) if parquet is not None else None), collector.columns()
 
 
-def _case(row: dict[str, Any]) -> tuple[str, bool] | None:
-    hold = row.get('conditions_all_hold')
-    if hold is None:
-        return None
-    return ('hold' if hold else 'fail', bool(row.get('converged')))
-
-
-def _floats(rows: Sequence[dict[str, Any]], name: str) -> np.ndarray:
-    return np.array([np.nan if row.get(name) is None else float(row[name]) for row in rows])
-
+# --- plots -----------------------------------------------------------------------------------
 
 def _pyplot():
     import matplotlib
@@ -111,29 +265,35 @@ def _label(value: Any) -> str:
     return json.dumps(value) if not isinstance(value, str) else value
 
 
-def _grid_axis(spec: SweepSpec, i: int) -> tuple[str, list[Any]]:
-    key, values = spec.grid[i]
-    return key, list(values)
+def _cases(columns: SweepColumns) -> np.ndarray:
+    """Index into :data:`CASES` per run (-1: no stability columns)."""
+    codes = np.full(len(columns), -1, dtype=np.int64)
+    for code, (hold, converged) in enumerate(CASES):
+        match = (columns.holds == (1 if hold == 'hold' else 0)) & (columns.converged
+                                                                   == converged)
+        codes[match] = code
+    return codes
 
 
-def plot_lines(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
+def plot_lines(spec: SweepSpec, columns: SweepColumns, out: Path) -> list[Path]:
     """Lines of the main metrics against the one grid key."""
     plt = _pyplot()
-    key, values = _grid_axis(spec, 0)
+    key, values = spec.grid[0]
+    values = list(values)
     numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    position = columns.index // spec.samples
     # non-numeric values (initial_shape, a list of gains) are categories at 0, 1, 2, ...
-    x = np.array([float(row[key]) if numeric else float(values.index(row[key]))
-                  for row in rows])
-    metrics = [m for m in MAIN_METRICS if any(row.get(m[0]) is not None for row in rows)]
+    x = (np.array([float(values[i]) for i in position]) if numeric
+         else position.astype(float))
+    metrics = [m for m in MAIN_METRICS if np.isfinite(columns.metrics[m[0]]).any()]
     fig, axes = plt.subplots(len(metrics), 1, figsize=(6.4, 2.2 * len(metrics) + 0.6),
                              sharex=True, squeeze=False)
-    diverged = np.array([row['status'] != 'ok' for row in rows])
+    diverged = columns.status != 'ok'
     for ax, (name, label, log) in zip(axes[:, 0], metrics, strict=True):
-        y = _floats(rows, name)
+        y = columns.metrics[name]
         ax.plot(x, y, 'o-', color='#1f77b4')
-        if diverged.any():
-            for xv in x[diverged]:
-                ax.axvline(xv, color='#d62728', alpha=0.4)
+        for xv in x[diverged]:
+            ax.axvline(xv, color='#d62728', alpha=0.4)
         if log and np.nanmin(np.abs(y), initial=np.inf) > 0 and np.isfinite(y).any():
             ax.set_yscale('log')
         ax.set_ylabel(label, fontsize=8)
@@ -150,47 +310,41 @@ def plot_lines(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) -> li
     return [path]
 
 
-def _grid_matrix(spec: SweepSpec, rows: Sequence[dict[str, Any]], value) -> np.ndarray:
-    (kx, vx), (ky, vy) = _grid_axis(spec, 1), _grid_axis(spec, 0)
-    matrix = np.full((len(vy), len(vx)), np.nan, dtype=object)
-    for row in rows:
-        iy = vy.index(row[ky])
-        ix = vx.index(row[kx])
-        matrix[iy, ix] = value(row)
-    return matrix
-
-
-def plot_heatmaps(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
+def plot_heatmaps(spec: SweepSpec, columns: SweepColumns, out: Path) -> list[Path]:
     """Heatmaps over the two grid keys (first key on the y axis, second on x)."""
     plt = _pyplot()
     from matplotlib.colors import ListedColormap, LogNorm
-    (kx, vx), (ky, vy) = _grid_axis(spec, 1), _grid_axis(spec, 0)
+    (ky, vy), (kx, vx) = spec.grid[0], spec.grid[1]
+    iy, ix = np.unravel_index(columns.index, (len(vy), len(vx)))
+    status = np.full((len(vy), len(vx)), None, dtype=object)
+    status[iy, ix] = columns.status
+    holds = np.full((len(vy), len(vx)), -1, dtype=np.int8)
+    holds[iy, ix] = columns.holds
     paths = []
     for name, label, log in (MAIN_METRICS[0], MAIN_METRICS[4]):
-        if not any(row.get(name) is not None for row in rows):
+        values = columns.metrics[name]
+        if not np.isfinite(values).any():
             continue
-        data = _grid_matrix(spec, rows, lambda r, n=name: np.nan if r.get(n) is None
-                            or r['status'] != 'ok' else float(r[n])).astype(float)
+        data = np.full((len(vy), len(vx)), np.nan)
+        data[iy, ix] = np.where(columns.status == 'ok', values, np.nan)
         fig, ax = plt.subplots(figsize=(1.1 * len(vx) + 2.6, 0.8 * len(vy) + 1.6))
         positive = data[np.isfinite(data) & (data > 0)]
         norm = LogNorm(positive.min(), positive.max()) if log and positive.size and \
             positive.min() < positive.max() else None
         image = ax.imshow(data, origin='lower', cmap='viridis', norm=norm, aspect='auto')
         fig.colorbar(image, ax=ax, label=label)
-        holds = _grid_matrix(spec, rows, lambda r: r.get('conditions_all_hold'))
-        status = _grid_matrix(spec, rows, lambda r: r['status'])
-        for iy in range(len(vy)):
-            for ix in range(len(vx)):
-                state = status[iy, ix]
-                if not isinstance(state, str):
+        for y in range(len(vy)):
+            for x in range(len(vx)):
+                state = status[y, x]
+                if state is None:
                     text = ''                       # not run (an interrupted sweep)
                 elif state == 'ok':
-                    text = f'{data[iy, ix]:.2g}'
+                    text = f'{data[y, x]:.2g}'
                 else:
                     text = state
-                if holds[iy, ix] is True:
+                if holds[y, x] == 1:
                     text += '\n(44)-(53) hold'
-                ax.text(ix, iy, text, ha='center', va='center', fontsize=7,
+                ax.text(x, y, text, ha='center', va='center', fontsize=7,
                         color='white' if state == 'ok' else 'black')
         ax.set_xticks(range(len(vx)), [_label(v) for v in vx])
         ax.set_yticks(range(len(vy)), [_label(v) for v in vy])
@@ -202,14 +356,10 @@ def plot_heatmaps(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) ->
         fig.savefig(path, dpi=110)
         plt.close(fig)
         paths.append(path)
-    if any(_case(row) for row in rows):
-        cases = _grid_matrix(spec, rows, _case)
-        codes = np.full(cases.shape, np.nan)
-        for index, case in enumerate(CASES):
-            for iy in range(cases.shape[0]):
-                for ix in range(cases.shape[1]):
-                    if cases[iy, ix] == case:
-                        codes[iy, ix] = index
+    cases = _cases(columns)
+    if (cases >= 0).any():
+        codes = np.full((len(vy), len(vx)), np.nan)
+        codes[iy, ix] = np.where(cases >= 0, cases, np.nan)
         fig, ax = plt.subplots(figsize=(1.1 * len(vx) + 3.6, 0.8 * len(vy) + 1.6))
         ax.imshow(codes, origin='lower', aspect='auto', vmin=-0.5, vmax=3.5,
                   cmap=ListedColormap([CASE_COLOURS[c] for c in CASES]))
@@ -229,18 +379,17 @@ def plot_heatmaps(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) ->
     return paths
 
 
-def plot_distributions(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path
-                       ) -> list[Path]:
+def plot_distributions(spec: SweepSpec, columns: SweepColumns, out: Path) -> list[Path]:
     """Histograms (left) and empirical CDFs (right) of the main metrics over finished runs."""
-    plt = _pyplot()
-    finished = [row for row in rows if row['status'] == 'ok']
-    metrics = [m for m in MAIN_METRICS if any(row.get(m[0]) is not None for row in finished)]
+    finished = columns.status == 'ok'
+    metrics = [m for m in MAIN_METRICS if np.isfinite(columns.metrics[m[0]][finished]).any()]
     if not metrics:
         return []
+    plt = _pyplot()
     fig, axes = plt.subplots(len(metrics), 2, figsize=(8.4, 2.1 * len(metrics) + 0.6),
                              squeeze=False)
     for (name, label, log), (hist, ecdf) in zip(metrics, axes, strict=True):
-        y = _floats(finished, name)
+        y = columns.metrics[name][finished]
         y = y[np.isfinite(y)]
         use_log = log and y.size and y.min() > 0
         data = np.log10(y) if use_log else y
@@ -252,8 +401,8 @@ def plot_distributions(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Pat
         ecdf.set_xlabel(('log10 ' if use_log else '') + label, fontsize=8)
         ecdf.set_ylabel('fraction of runs', fontsize=8)
         ecdf.grid(alpha=0.3)
-    diverged = sum(row['status'] == 'diverged' for row in rows)
-    fig.suptitle(f'{Path(spec.source).name}: {len(finished)} finished runs, {diverged} '
+    diverged = int(np.sum(columns.status == 'diverged'))
+    fig.suptitle(f'{Path(spec.source).name}: {int(finished.sum())} finished runs, {diverged} '
                  'diverged (not in the plots)', fontsize=10)
     fig.tight_layout()
     path = out / 'distributions.png'
@@ -262,15 +411,15 @@ def plot_distributions(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Pat
     return [path]
 
 
-def plot_case_counts(rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
+def plot_case_counts(columns: SweepColumns, out: Path) -> list[Path]:
     """Bar chart of the four conditions-vs-converged cases."""
-    counts = {case: sum(_case(row) == case for row in rows) for case in CASES}
-    if not sum(counts.values()):
+    cases = _cases(columns)
+    counts = [int(np.sum(cases == code)) for code in range(len(CASES))]
+    if not sum(counts):
         return []
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 2.8))
-    ax.barh([CASE_LABELS[c] for c in CASES], [counts[c] for c in CASES],
-            color=[CASE_COLOURS[c] for c in CASES])
+    ax.barh([CASE_LABELS[c] for c in CASES], counts, color=[CASE_COLOURS[c] for c in CASES])
     ax.invert_yaxis()
     ax.set_xlabel('runs')
     ax.set_title('stability conditions (44)-(53) vs the loop converging', fontsize=9)
@@ -281,16 +430,16 @@ def plot_case_counts(rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
     return [path]
 
 
-def make_plots(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
+def make_plots(spec: SweepSpec, columns: SweepColumns, out: Path) -> list[Path]:
     """The plots that fit the sweep's shape (see the module docstring)."""
     paths: list[Path] = []
-    plots = [lambda: plot_case_counts(rows, out)]
+    plots = [lambda: plot_case_counts(columns, out)]
     if spec.kind == 'grid1':
-        plots.insert(0, lambda: plot_lines(spec, rows, out))
+        plots.insert(0, lambda: plot_lines(spec, columns, out))
     elif spec.kind == 'grid2':
-        plots.insert(0, lambda: plot_heatmaps(spec, rows, out))
+        plots.insert(0, lambda: plot_heatmaps(spec, columns, out))
     if spec.random:
-        plots.insert(-1, lambda: plot_distributions(spec, rows, out))
+        plots.insert(-1, lambda: plot_distributions(spec, columns, out))
     for plot in plots:
         try:
             paths += plot()
@@ -299,6 +448,8 @@ def make_plots(spec: SweepSpec, rows: Sequence[dict[str, Any]], out: Path) -> li
                   file=sys.stderr)
     return paths
 
+
+# --- summary ---------------------------------------------------------------------------------
 
 def _fmt(value: Any) -> str:
     if value is None:
@@ -310,14 +461,13 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def summary_markdown(spec: SweepSpec, result: SweepResult, rows: Sequence[dict[str, Any]],
+def summary_markdown(spec: SweepSpec, result: SweepResult, columns: SweepColumns,
                      figures: Sequence[Path]) -> str:
     """``summary.md``: what was swept, how the runs ended, the conditions-vs-converged table,
-    the best and worst runs, the figures."""
-    statuses = {s: sum(row['status'] == s for row in rows)
-                for s in ('ok', 'diverged', 'invalid', 'failed')}
+    the best and worst runs, where a run's time went, the figures."""
+    statuses = {s: int(np.sum(columns.status == s)) for s in STATUSES}
     lines = [f'# Sweep `{Path(spec.source).name}`', '',
-             f'{len(rows)} runs ({spec.kind}); ' + ', '.join(
+             f'{len(columns)} of {spec.runs} runs ({spec.kind}); ' + ', '.join(
                  f'{n} {s}' for s, n in statuses.items()) + '.',
              f'This invocation ran {result.ran} and skipped {result.skipped} already done, in '
              f'{result.seconds:.1f} s on {result.where} ({result.workers} worker(s), '
@@ -326,56 +476,51 @@ def summary_markdown(spec: SweepSpec, result: SweepResult, rows: Sequence[dict[s
     for key, values in spec.grid:
         lines.append(f'- grid `{key}`: {", ".join(_fmt(v) for v in values)}')
     for key, draw in spec.random:
-        what = {'uniform': f'U({draw.first:g}, {draw.second:g})',
-                'normal': f'N({draw.first:g}, {draw.second:g}²)',
-                'relative': f'{draw.second:g} × (1 + U(−{draw.first:g}, {draw.first:g}))'}
-        lines.append(f'- random `{key}`: {what[draw.kind]}')
+        lines.append(f'- random `{key}`: {draw.describe()}')
     if spec.random:
         lines.append(f'- {spec.samples} samples, seed {spec.seed}')
     converged = ', '.join(f'`{k}` ≤ {v:g}' for k, v in spec.converged)
     lines += ['', f'"Converged": the run finished and {converged}.', '']
-    if any(_case(row) for row in rows):
+    cases = _cases(columns)
+    if (cases >= 0).any():
         lines += ['## Stability conditions (44)-(53) against the loop', '',
                   '| | converged | not converged |', '| --- | --- | --- |']
         for hold in ('hold', 'fail'):
             lines.append(f'| conditions {hold} | '
-                         f'{sum(_case(r) == (hold, True) for r in rows)} | '
-                         f'{sum(_case(r) == (hold, False) for r in rows)} |')
+                         f'{int(np.sum(cases == CASES.index((hold, True))))} | '
+                         f'{int(np.sum(cases == CASES.index((hold, False))))} |')
         lines += ['', 'The conditions are sufficient, not necessary: "fail, converged" is where '
                   "the paper's theory is conservative.", '']
-    finished = [row for row in rows if row['status'] == 'ok'
-                and row.get('tip_deflection_rms_late') is not None]
     keys = list(spec.keys)
-    if finished:
-        ordered = sorted(finished, key=lambda r: r['tip_deflection_rms_late'])
+    shown = columns.best + columns.worst
+    if shown:
         head = ['index', *keys, 'tip_deflection_rms_late', 'e_final_abs', 'u_rms',
                 'converged', 'conditions_all_hold', 'linearised_decay_rate']
         lines += ['## Best and worst finished runs (late RMS tip deflection)', '',
                   '| ' + ' | '.join(head) + ' |', '|' + ' --- |' * len(head)]
-        shown = ordered[:5] + (ordered[-3:] if len(ordered) > 8 else ordered[5:])
         for row in shown:
             lines.append('| ' + ' | '.join(_fmt(row.get(h)) for h in head) + ' |')
         lines.append('')
-    bad = [row for row in rows if row['status'] != 'ok']
-    if bad:
+    if columns.bad:
         lines += ['## Runs that did not finish', '']
-        for row in bad[:20]:
+        for row in columns.bad:
             lines.append(f'- {row["index"]} (`{row["run_id"]}`): {row["status"]}: '
                          f'{row["reason"]}')
-        if len(bad) > 20:
-            lines.append(f'- … and {len(bad) - 20} more (see results.csv)')
+        if columns.bad_count > len(columns.bad):
+            lines.append(f'- … and {columns.bad_count - len(columns.bad)} more (see '
+                         'results.csv)')
         lines.append('')
-    walls = _floats(rows, 'wall_time_s')
-    if np.isfinite(walls).any():
+    if np.isfinite(columns.wall).any():
         lines += [f'Wall time per run (compiled loop + metrics + stability): median '
-                  f'{np.nanmedian(walls):.3f} s, max {np.nanmax(walls):.3f} s.', '']
+                  f'{np.nanmedian(columns.wall):.3f} s, max {np.nanmax(columns.wall):.3f} s '
+                  '(columns simulation_s, metrics_s, stability_s).', '']
     if figures:
         lines += ['## Figures', ''] + [f'![]({p.name})' for p in figures] + ['']
     lines += ['## Files', '', '- `results.parquet`, `results.csv`: one row per run (columns: '
               'index, run_id, the swept keys, status, reason, diverged, diverged_at, converged, '
               'the metrics of timo_analysis.report.METRIC_DOCS, holds_<eq>_<condition>, '
               'conditions_all_hold, conditions_decay_rate, linearised_decay_rate, '
-              'linearised_stable, wall_time_s, worker)',
+              'linearised_stable, simulation_s, metrics_s, stability_s, wall_time_s, worker)',
               '- `rows.jsonl`: the rows as they finished (what a resumed sweep reads)', '']
     return '\n'.join(lines)
 
@@ -384,13 +529,14 @@ def write_outputs(spec: SweepSpec, result: SweepResult, out: Path, plots: bool =
                   ) -> dict[str, Any]:
     """Tables, plots and summary of a sweep's rows in ``out``; return what was written."""
     out.mkdir(parents=True, exist_ok=True)
-    rows = result.rows
+    tables, columns = write_tables(result, out)
     written: dict[str, Any] = {}
-    if rows:
-        written['parquet'], written['csv'] = write_tables(rows, out)
-    figures = make_plots(spec, rows, out) if plots and rows else []
+    if tables is not None:
+        written['parquet'], written['csv'] = tables
+    figures = make_plots(spec, columns, out) if plots and len(columns) else []
     written['figures'] = figures
+    written['columns'] = columns
     summary = out / 'summary.md'
-    summary.write_text(summary_markdown(spec, result, rows, figures))
+    summary.write_text(summary_markdown(spec, result, columns, figures))
     written['summary'] = summary
     return written

@@ -9,12 +9,14 @@ import sys
 def add_sweep_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         'sweep', help='run a grid or Monte Carlo sweep of scenarios (compiled loop, Dask)',
-        description='Run every point of a sweep file (base scenario + grid and/or random '
-        'draws; format: timo_offline.sweep) through the compiled loop, on a Dask LocalCluster '
-        'of one worker process per core or on the cluster at --scheduler, and write '
+        description='Check a sweep file (base scenario + grid and/or random draws; format: '
+        'timo_offline.sweep) with the scenario rules, then run every point through the '
+        'compiled loop, on a Dask LocalCluster of one worker process per core or on the '
+        'cluster at --scheduler, streaming rows to --out/rows.jsonl, and write '
         'results.parquet, results.csv, summary.md and plots to --out. Rows already in '
         '--out/rows.jsonl are skipped, so a stopped sweep resumes; a diverged or failed run '
-        'is a row with its reason.')
+        'is a row with its reason. A sweep estimated at more than a day is refused unless '
+        '--yes (or a max_runs key in the file).')
     parser.add_argument('spec', metavar='SPEC.yaml', help='the sweep file')
     parser.add_argument('--out', metavar='DIR', required=True, help='output folder')
     parser.add_argument('--set', dest='overrides', action='append', default=[],
@@ -30,6 +32,8 @@ def add_sweep_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--batch-size', type=int, metavar='N',
                         help='runs per Dask task (default: about 1 s of work, at least four '
                         'tasks per worker)')
+    parser.add_argument('--yes', action='store_true',
+                        help='run a sweep estimated at more than a day of work')
     parser.add_argument('--no-plots', action='store_true', help='tables and summary only')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     parser.set_defaults(func=_run)
@@ -65,17 +69,31 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     try:
         result = run_sweep(spec, out, scheduler=args.scheduler, workers=args.workers,
-                           serial=args.serial, batch_size=args.batch_size, quiet=args.quiet)
+                           serial=args.serial, batch_size=args.batch_size, quiet=args.quiet,
+                           yes=args.yes)
+    except SweepError as error:
+        print(f'timo sweep: {error}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:       # a second Ctrl-C while the sweep wound down
+        print(f'timo sweep: stopped; the rows done are in {out}/rows.jsonl (run the same '
+              'command again to resume)', file=sys.stderr)
+        return 130
     except OSError as error:
         # e.g. a scheduler address nobody listens on
         print(f'timo sweep: Dask scheduler {args.scheduler}: {error}'
               if args.scheduler else f'timo sweep: {error}', file=sys.stderr)
         return 2
-    written = write_outputs(spec, result, out, plots=not args.no_plots)
-    counts = {s: sum(r['status'] == s for r in result.rows)
+    try:
+        written = write_outputs(spec, result, out, plots=not args.no_plots)
+    except KeyboardInterrupt:
+        print(f'timo sweep: stopped while writing the tables; the rows are in {out}/rows.jsonl '
+              '(run the same command again to resume and write them)', file=sys.stderr)
+        return 130
+    columns = written['columns']
+    counts = {s: int((columns.status == s).sum())
               for s in ('ok', 'diverged', 'invalid', 'failed')}
     what = 'runs done so far' if result.interrupted else 'runs'
-    print(f'timo sweep: {len(result.rows)} {what} in {out} '
+    print(f'timo sweep: {len(columns)} {what} in {out} '
           f'({", ".join(f"{n} {s}" for s, n in counts.items())}; ran {result.ran}, skipped '
           f'{result.skipped}, {result.seconds:.1f} s on {result.where}); summary '
           f'{written["summary"]}')
