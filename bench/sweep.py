@@ -1,4 +1,4 @@
-"""Benchmark of the compiled batch loop and of ``timo sweep`` on Dask (issue 13).
+"""Benchmark of the compiled batch loop and of ``timo sweep`` (issues 13 and 19).
 
 Measures, in one run:
 
@@ -6,33 +6,54 @@ Measures, in one run:
   (``timo_offline.batch_loop.run_compiled``, after a warm-up call; median of 7) and through
   the Python reference loop of ``timo sim`` (``closed_loop.run_scenario``; median of 3), and
   checks that both records are equal bit for bit;
-* the 200-run Monte Carlo of ``src/timo_offline/config/plant_pm50.sweep.yaml`` (±50 % plant
-  parameters, paper gains, full 19 s runs, stability conditions per run) serially in this
-  process (``run_sweep(serial=True)``) and on a ``LocalCluster`` of 2 single-threaded worker
-  processes (``run_sweep()``, the default of ``timo sweep``), and checks the two tables agree.
-  The LocalCluster time is the whole of ``run_sweep``: cluster start, worker warm-up, runs,
-  shutdown.
+* the Monte Carlo of ``src/timo_offline/config/plant_pm50.sweep.yaml`` (±50 % plant
+  parameters, paper gains, full 19 s runs, stability conditions per run) with 200 and with
+  2,000 runs, each serially in this process (``run_sweep(serial=True)``) and on a
+  ``LocalCluster`` of 2 single-threaded worker processes; the tables must agree.  Serial and
+  parallel run under the same BLAS thread limit: one thread (``run_sweep(serial=True)`` holds
+  ``threadpoolctl.threadpool_limits(1)``, Dask's nanny starts its workers with
+  OMP/MKL/OPENBLAS_NUM_THREADS=1, and the sweep's workers set the limit too).  The 200-run
+  LocalCluster sweep is ``run_sweep()`` in this process, the 2,000-run one is the ``timo
+  sweep`` command (``--no-plots``), whose process tree (the command, the nannies, the
+  workers) is sampled every 0.1 s for its resident memory.  Each LocalCluster time is the
+  whole call: cluster start, worker warm-up, runs, shutdown;
+* where a run's wall time goes, from the rows of the 200-run serial sweep: the compiled loop
+  (``simulation_s``), the stability search and linearised loop (``stability_s``), the metrics
+  (``metrics_s``), the rest of the row in the worker, and the sweep's own bookkeeping in the
+  process that runs it (points, rows to disk, progress: the serial time not inside a row).
 
 The last line is
 
-    RESULT run_s_compiled=<s> run_s_python=<s> speedup=<x> sweep_runs_per_s=<n>
-    parallel_efficiency=<serial time / (workers × sweep time)>
+    RESULT run_s_compiled=<s> speedup=<x> sweep_runs_per_s=<n> parallel_efficiency=<x>
+    overhead_fraction=<x> peak_rss_mib=<n>
 
-(one line).  Targets: speedup >= 20, run_s_compiled <= 0.1, parallel_efficiency >= 0.8 on 2
-workers.  A miss is reported as MISS; the exit status stays 0 (a measurement, not a test).
-Run from the repo: ``.venv/bin/python bench/sweep.py`` (or ``make bench``).
+with ``sweep_runs_per_s`` and ``parallel_efficiency`` (serial time / (2 × LocalCluster
+time)) of the 2,000-run sweep, ``overhead_fraction`` the median over the 200 serial runs of
+(run wall time − simulation + the run's share of the bookkeeping) / simulation, and
+``peak_rss_mib`` the peak of the ``timo sweep`` process tree (sum of RSS, shared pages counted
+in each process).  Targets (issue 19): sweep_runs_per_s >= 15, parallel_efficiency >= 0.85,
+overhead_fraction <= 0.5, peak_rss_mib <= 1024; and (issue 13) speedup >= 20,
+run_s_compiled <= 0.1.  A miss is reported as MISS; the exit status stays 0 (a measurement,
+not a test).  Run from the repo on a quiet machine: ``.venv/bin/python bench/sweep.py``
+(``--quick``: 200 runs only).
 """
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 SWEEP_FILE = REPO / 'src' / 'timo_offline' / 'config' / 'plant_pm50.sweep.yaml'
 WORKERS = 2
+ENVIRONMENT = ('simulation_s', 'stability_s', 'metrics_s', 'wall_time_s', 'worker')
 
 
 def _timed(function, *args, **kwargs):
@@ -41,16 +62,57 @@ def _timed(function, *args, **kwargs):
     return time.perf_counter() - start, value
 
 
-def main() -> int:
+def _load() -> str:
+    return ' '.join(f'{x:.2f}' for x in os.getloadavg())
+
+
+def _comparable(rows):
+    return [{k: v for k, v in r.items() if k not in ENVIRONMENT} for r in rows]
+
+
+class TreeMemory:
+    """Peak of the summed RSS of a process and its descendants, sampled every 0.1 s."""
+
+    def __init__(self, pid: int) -> None:
+        import psutil
+        self.root = psutil.Process(pid)
+        self.peak = 0
+        self.peak_root = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._sample, daemon=True)
+        self.thread.start()
+
+    def _sample(self) -> None:
+        import psutil
+        while not self.stop.is_set():
+            try:
+                procs = [self.root, *self.root.children(recursive=True)]
+                total = 0
+                for proc in procs:
+                    try:
+                        rss = proc.memory_info().rss
+                    except psutil.Error:
+                        continue
+                    total += rss
+                    if proc.pid == self.root.pid:
+                        self.peak_root = max(self.peak_root, rss)
+                self.peak = max(self.peak, total)
+            except psutil.Error:
+                pass
+            self.stop.wait(0.1)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+
+
+def one_run() -> tuple[float, float, bool]:
     import numpy as np
 
     from timo_offline.batch_loop import run_compiled, warm_up
     from timo_offline.closed_loop import run_scenario
     from timo_offline.scenario import load_scenario
-    from timo_offline.sweep import load_sweep, run_sweep
 
-    print(f'bench/sweep.py: {os.cpu_count()} CPUs, load average '
-          f'{" ".join(f"{x:.2f}" for x in os.getloadavg())}')
     print(f'warm-up (load or compile the compiled loop): {warm_up():.2f} s')
     scenario = load_scenario()
     compiled_times = []
@@ -65,37 +127,125 @@ def main() -> int:
                 for k in reference)
     run_s_compiled = statistics.median(compiled_times)
     run_s_python = statistics.median(python_times)
-    speedup = run_s_python / run_s_compiled
     print(f'paper scenario, compiled: {run_s_compiled:.4f} s (median of 7; '
           f'{" ".join(f"{t:.4f}" for t in compiled_times)})')
     print(f'paper scenario, Python:   {run_s_python:.3f} s (median of 3; '
           f'{" ".join(f"{t:.3f}" for t in python_times)})')
-    print(f'records equal bit for bit: {equal}; speedup {speedup:.1f}x')
+    print(f'records equal bit for bit: {equal}; speedup {run_s_python / run_s_compiled:.1f}x')
+    return run_s_compiled, run_s_python, equal
 
+
+def split(serial) -> float:
+    """Where a run's wall time went (the serial sweep's rows); returns overhead_fraction."""
+    rows = serial.rows
+    n = len(rows)
+    inside = sum(r['wall_time_s'] for r in rows)
+    driver = (serial.seconds - inside) / n           # the sweep's own work per run
+    parts = {name: statistics.median(r[name] for r in rows)
+             for name in ('simulation_s', 'stability_s', 'metrics_s', 'wall_time_s')}
+    rest = statistics.median(r['wall_time_s'] - r['simulation_s'] - r['stability_s']
+                             - r['metrics_s'] for r in rows)
+    fractions = [(r['wall_time_s'] - r['simulation_s'] + driver) / r['simulation_s']
+                 for r in rows]
+    total = parts['wall_time_s'] + driver
+    print(f'a run, median of {n} (serial): ' + ', '.join(
+        f'{label} {1e3 * value:.1f} ms ({100 * value / total:.0f} %)' for label, value in (
+            ('simulation', parts['simulation_s']), ('stability', parts['stability_s']),
+            ('metrics', parts['metrics_s']), ('rest of the row', rest),
+            ('sweep bookkeeping', driver))) + f'; total {1e3 * total:.1f} ms')
+    return statistics.median(fractions)
+
+
+def monte_carlo(spec, folder: Path, runs: int, cli: bool) -> dict:
+    """The sweep with ``runs`` samples serially and on LocalCluster(2)."""
+    from timo_offline.sweep import run_sweep
+
+    spec = dataclasses.replace(spec, samples=runs)
+    serial = run_sweep(spec, folder / f'serial{runs}', serial=True, quiet=True)
+    print(f'  serial {runs}: {serial.seconds:.1f} s ({runs / serial.seconds:.1f} runs/s); '
+          f'load {_load()}')
+    out = {'serial': serial}
+    if cli:
+        path = folder / f'pm50_{runs}.sweep.yaml'
+        path.write_text(SWEEP_FILE.read_text().replace('samples: 200', f'samples: {runs}'))
+        command = [sys.executable, '-m', 'timo_cli.cli', 'sweep', str(path), '--out',
+                   str(folder / f'cluster{runs}'), '--workers', str(WORKERS), '--quiet',
+                   '--no-plots']
+        start = time.perf_counter()
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                   text=True)
+        memory = TreeMemory(process.pid)
+        stdout, stderr = process.communicate()
+        seconds = time.perf_counter() - start
+        memory.close()
+        if process.returncode != 0:
+            raise SystemExit(f'timo sweep failed: {stderr}')
+        from timo_offline.sweep import SweepResult, load_sweep, points
+        rows = SweepResult(folder / f'cluster{runs}', spec, _ids(points(load_sweep(path))), 0,
+                           0, seconds, WORKERS, 'timo sweep').rows
+        print(f'  timo sweep --workers {WORKERS} {runs}: {seconds:.1f} s (the command, '
+              f'interpreter start included; {runs / seconds:.1f} runs/s); peak RSS '
+              f'{memory.peak / 2**20:.0f} MiB for the process tree, '
+              f'{memory.peak_root / 2**20:.0f} MiB the command itself; load {_load()}')
+        out.update(seconds=seconds, rows=rows, peak=memory.peak / 2**20,
+                   peak_root=memory.peak_root / 2**20)
+    else:
+        parallel = run_sweep(spec, folder / f'cluster{runs}', workers=WORKERS, quiet=True)
+        print(f'  LocalCluster({parallel.workers}) {runs}: {parallel.seconds:.1f} s in '
+              f'{parallel.batches} batches ({runs / parallel.seconds:.1f} runs/s; worker '
+              f'warm-up {max(parallel.warm_seconds.values(), default=float("nan")):.2f} s); '
+              f'load {_load()}')
+        out.update(seconds=parallel.seconds, rows=parallel.rows)
+    out['same'] = _comparable(serial.rows) == _comparable(out['rows'])
+    out['efficiency'] = serial.seconds / (WORKERS * out['seconds'])
+    print(f'  tables equal: {out["same"]}; parallel efficiency {out["efficiency"]:.2f}')
+    return out
+
+
+def _ids(points):
+    from timo_offline.sweep import RunIds
+    ids = RunIds()
+    for p in points:
+        ids.append(p.run_id)
+    return ids
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--quick', action='store_true', help='the 200-run sweep only')
+    args = parser.parse_args()
+    from timo_offline.sweep import load_sweep
+
+    print(f'bench/sweep.py: {os.cpu_count()} CPUs, load average {_load()}')
+    run_s_compiled, run_s_python, equal = one_run()
+    speedup = run_s_python / run_s_compiled
     spec = load_sweep(SWEEP_FILE)
-    with tempfile.TemporaryDirectory(prefix='timo-bench-sweep-') as folder:
-        serial = run_sweep(spec, Path(folder) / 'serial', serial=True, quiet=True)
-        parallel = run_sweep(spec, Path(folder) / 'parallel', workers=WORKERS, quiet=True)
-    runs = len(parallel.rows)
-    drop = ('wall_time_s', 'worker')
-    same = [{k: v for k, v in r.items() if k not in drop} for r in serial.rows] == [
-        {k: v for k, v in r.items() if k not in drop} for r in parallel.rows]
-    per_run = statistics.median(r['wall_time_s'] for r in serial.rows)
-    efficiency = serial.seconds / (parallel.workers * parallel.seconds)
-    rate = runs / parallel.seconds
-    print(f'Monte Carlo {runs} runs: serial {serial.seconds:.1f} s ({per_run:.3f} s a run, '
-          f'median), LocalCluster({parallel.workers}) {parallel.seconds:.1f} s in '
-          f'{parallel.batches} batches (worker warm-up '
-          f'{max(parallel.warm_seconds.values(), default=float("nan")):.2f} s); tables equal: '
-          f'{same}')
-    print(f'load average at the end: {" ".join(f"{x:.2f}" for x in os.getloadavg())}')
-    for name, ok in (('speedup >= 20', speedup >= 20), ('run_s_compiled <= 0.1',
-                                                         run_s_compiled <= 0.1),
-                     ('parallel_efficiency >= 0.8', efficiency >= 0.8)):
+    with tempfile.TemporaryDirectory(prefix='timo-bench-sweep-') as name:
+        folder = Path(name)
+        print('Monte Carlo plant_pm50, stability on:')
+        small = monte_carlo(spec, folder, 200, cli=False)
+        overhead = split(small['serial'])
+        large = None if args.quick else monte_carlo(spec, folder, 2000, cli=True)
+    headline = large or small
+    rate = len(headline['rows']) / headline['seconds']
+    efficiency = headline['efficiency']
+    peak = large['peak'] if large else float('nan')
+    print(f'load average at the end: {_load()}')
+    checks = (('speedup >= 20', speedup >= 20), ('run_s_compiled <= 0.1', run_s_compiled <= 0.1),
+              ('records equal', equal), ('tables equal', small['same'] and (
+                  large is None or large['same'])),
+              ('sweep_runs_per_s >= 15', rate >= 15),
+              ('parallel_efficiency >= 0.85', efficiency >= 0.85),
+              ('overhead_fraction <= 0.5', overhead <= 0.5),
+              ('peak_rss_mib <= 1024', peak <= 1024))
+    for name, ok in checks:
         print(f'{"PASS" if ok else "MISS"} {name}')
-    print(f'RESULT run_s_compiled={run_s_compiled:.4f} run_s_python={run_s_python:.3f} '
-          f'speedup={speedup:.1f} sweep_runs_per_s={rate:.2f} '
-          f'parallel_efficiency={efficiency:.2f}')
+    print(f'200 runs: parallel_efficiency={small["efficiency"]:.2f} '
+          f'sweep_runs_per_s={200 / small["seconds"]:.2f} (cluster start and stop are ~2-3 s '
+          'of these)')
+    print(f'RESULT run_s_compiled={run_s_compiled:.4f} speedup={speedup:.1f} '
+          f'sweep_runs_per_s={rate:.2f} parallel_efficiency={efficiency:.2f} '
+          f'overhead_fraction={overhead:.2f} peak_rss_mib={peak:.0f}')
     return 0
 
 

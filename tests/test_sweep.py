@@ -12,6 +12,7 @@ import copy
 import itertools
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -42,6 +43,7 @@ from timo_offline.sweep import (
     SweepTooLarge,
     _DrawStreams,
     check_size,
+    default_workers,
     iter_points,
     load_sweep,
     points,
@@ -295,6 +297,83 @@ def test_timo_sweep_cli_bad_input_is_one_line(tmp_path: Path) -> None:
     assert len(done.stderr.strip().splitlines()) == 1 and 'grid = 3' in done.stderr
 
 
+def _rows_on_disk(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _wait_for_rows(path: Path, count: int, process: subprocess.Popen,
+                   timeout: float = 180.0) -> list[dict]:
+    """Wait until ``count`` rows are on disk (the sweep still running), return them."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists():
+            rows = _rows_on_disk(path)
+            if len(rows) >= count:
+                return rows
+        assert process.poll() is None, process.communicate()
+        time.sleep(0.02)
+    raise AssertionError(f'fewer than {count} rows in {timeout} s')
+
+
+SLOW_ENOUGH = """
+base: {set: [timo_plant.duration=0.5]}
+random:
+  timo_plant.tip_mass: {relative: 0.5}
+samples: 200
+seed: 5
+stability: false
+"""
+
+
+def test_ctrl_c_then_the_same_command_loses_no_row_and_duplicates_none(tmp_path: Path
+                                                                       ) -> None:
+    """``timo sweep`` stopped by SIGINT (Ctrl-C) once 3 rows are on disk exits 130 with what is
+    done; the same command again runs only the rest: 200 rows, each run once, the first ones
+    as they were."""
+    path = _write(tmp_path / 'mc.yaml', SLOW_ENOUGH)
+    out = tmp_path / 'out'
+    command = [sys.executable, '-m', 'timo_cli.cli', 'sweep', str(path), '--out', str(out),
+               '--serial', '--batch-size', '1', '--quiet', '--no-plots']
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+    _wait_for_rows(out / ROWS_FILE, 3, process)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    before = _rows_on_disk(out / ROWS_FILE)
+    assert 3 <= len(before) < 200 and 'run the same command again to resume' in stderr
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    after = _rows_on_disk(out / ROWS_FILE)
+    assert len(after) == 200 and len({r['run_id'] for r in after}) == 200
+    assert after[:len(before)] == before
+    table = pq.read_table(out / 'results.parquet').to_pylist()
+    assert [r['index'] for r in table] == list(range(200))
+
+
+def test_a_killed_worker_loses_no_row_and_duplicates_none(tmp_path: Path) -> None:
+    """SIGKILL to one of the two LocalCluster workers once 6 rows are on disk: Dask runs its
+    batches again (the nanny starts a new worker), the sweep ends normally with every row
+    once, and later rows ran on other processes."""
+    path = _write(tmp_path / 'mc.yaml', SLOW_ENOUGH.replace('stability: false',
+                                                            'stability: true'))
+    out = tmp_path / 'out'
+    process = subprocess.Popen([sys.executable, '-m', 'timo_cli.cli', 'sweep', str(path),
+                                '--out', str(out), '--workers', '2', '--batch-size', '2',
+                                '--quiet', '--no-plots'],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    rows = _wait_for_rows(out / ROWS_FILE, 6, process)
+    killed = int(rows[0]['worker'].rsplit(':', 1)[1])
+    os.kill(killed, signal.SIGKILL)
+    _, stderr = process.communicate(timeout=300)
+    assert process.returncode == 0, stderr
+    after = _rows_on_disk(out / ROWS_FILE)
+    assert len(after) == 200 and len({r['run_id'] for r in after}) == 200
+    assert all(r['status'] == 'ok' for r in after)
+    pids = [int(r['worker'].rsplit(':', 1)[1]) for r in after]
+    assert killed in pids and pids[-1] != killed
+
+
 def _start(command: list[str], log: Path) -> subprocess.Popen:
     handle = open(log, 'w')  # noqa: SIM115 - lives as long as the process
     return subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT,
@@ -304,30 +383,33 @@ def _start(command: list[str], log: Path) -> subprocess.Popen:
 @pytest.mark.slow
 def test_local_cluster_and_a_separate_dask_cluster_give_the_same_table(tmp_path: Path
                                                                        ) -> None:
-    """The same sweep through ``timo sweep`` on its LocalCluster (2 workers) and on a cluster
-    of a ``dask scheduler`` and two ``dask worker`` processes started here (``--scheduler``)
-    gives the same table; the rows of the second ran on those two workers."""
+    """The same sweep on a LocalCluster (2 workers, what ``timo sweep`` starts) and through
+    ``timo sweep --scheduler`` on a cluster of a ``dask scheduler`` and two ``dask worker``
+    processes started here gives the same table; the rows of the second ran on those two
+    workers.  (The separate cluster starts while the LocalCluster sweep runs.)"""
     spec_path = _write(tmp_path / 'mc.yaml', MONTE_CARLO.replace('stability: false',
                                                                  'stability: true'))
-    timo = [sys.executable, '-m', 'timo_cli.cli', 'sweep', str(spec_path), '--quiet']
-    subprocess.run([*timo, '--out', str(tmp_path / 'local'), '--workers', '2'], check=True,
-                   capture_output=True, timeout=300)
     scheduler_file = tmp_path / 'scheduler.json'
     dask = str(Path(sys.executable).with_name('dask'))
     processes = [_start([dask, 'scheduler', '--scheduler-file', str(scheduler_file),
                          '--host', '127.0.0.1', '--port', '0', '--no-dashboard'],
                         tmp_path / 'scheduler.log')]
     try:
-        deadline = time.monotonic() + 60
+        for i in range(2):
+            processes.append(_start([dask, 'worker', '--scheduler-file', str(scheduler_file),
+                                     '--nthreads', '1', '--nworkers', '1', '--no-dashboard',
+                                     '--name', f'w{i}'], tmp_path / f'worker{i}.log'))
+        spec = load_sweep(spec_path)
+        local_result = run_sweep(spec, tmp_path / 'local', workers=2, quiet=True)
+        assert local_result.where == 'LocalCluster(2)' and local_result.workers == 2
+        write_outputs(spec, local_result, tmp_path / 'local')
+        deadline = time.monotonic() + 120
         while not scheduler_file.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert scheduler_file.exists(), (tmp_path / 'scheduler.log').read_text()
         address = json.loads(scheduler_file.read_text())['address']
-        for i in range(2):
-            processes.append(_start([dask, 'worker', address, '--nthreads', '1',
-                                     '--nworkers', '1', '--no-dashboard', '--name', f'w{i}'],
-                                    tmp_path / f'worker{i}.log'))
-        done = subprocess.run([*timo, '--out', str(tmp_path / 'remote'), '--scheduler',
+        done = subprocess.run([sys.executable, '-m', 'timo_cli.cli', 'sweep', str(spec_path),
+                               '--quiet', '--out', str(tmp_path / 'remote'), '--scheduler',
                                address], capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr
     finally:
@@ -341,17 +423,18 @@ def test_local_cluster_and_a_separate_dask_cluster_give_the_same_table(tmp_path:
     local = pq.read_table(tmp_path / 'local' / 'results.parquet').to_pylist()
     remote = pq.read_table(tmp_path / 'remote' / 'results.parquet').to_pylist()
     assert len(local) == 8 and _comparable(local) == _comparable(remote)
+    local_pids = {int(row['worker'].rsplit(':', 1)[1]) for row in local}
     worker_pids = {int(row['worker'].rsplit(':', 1)[1]) for row in remote}
-    assert worker_pids and os.getpid() not in worker_pids
+    assert worker_pids and os.getpid() not in worker_pids and not worker_pids & local_pids
 
 
 # --- checked before anything runs, at any size -----------------------------------------------
 
-_SIZE_VALUES = [1.0 + 0.01 * i for i in range(216)]
+_SIZE_VALUES = [1.0 + 0.01 * i for i in range(1000)]
 
 
 def test_a_sweep_of_more_than_a_day_is_refused_up_front(tmp_path: Path) -> None:
-    """A 10-million-run grid is checked and refused before any run, with its size and an
+    """A billion-run grid is checked and refused before any run, with its size and an
     estimate of its time; ``--yes`` or ``max_runs`` lets it through; points are made lazily
     (the first come at once), and a ``max_runs`` below the size is refused."""
     grid = '\n'.join(f'  timo_controller.{k}: {_SIZE_VALUES}' for k in ('k1', 'k3', 'k4'))
@@ -359,17 +442,17 @@ def test_a_sweep_of_more_than_a_day_is_refused_up_front(tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, '-m', 'timo_cli.cli', 'sweep', str(path), '--out',
                            str(tmp_path / 'out')], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and 'Traceback' not in done.stderr
-    assert 'the sweep has 10,077,696 runs (216 timo_controller.k1 × 216 timo_controller.k3 × ' \
-           '216 timo_controller.k4), about ' in done.stderr
-    assert 'days on 2 worker(s)' in done.stderr and '--yes' in done.stderr
+    assert 'the sweep has 1,000,000,000 runs (1000 timo_controller.k1 × 1000 ' \
+           'timo_controller.k3 × 1000 timo_controller.k4), about ' in done.stderr
+    assert f'days on {default_workers()} worker(s)' in done.stderr and '--yes' in done.stderr
     assert not (tmp_path / 'out' / ROWS_FILE).exists()          # nothing ran
     spec = load_sweep(path)
-    assert spec.runs == 216**3
+    assert spec.runs == 1000**3
     assert check_size(spec, 2, yes=True) > REFUSE_ABOVE_S
     first = list(itertools.islice(iter_points(spec), 3))
     assert [p.params['timo_controller.k4'] for p in first] == _SIZE_VALUES[:3]
     allowed = load_sweep(_write(tmp_path / 'allowed.yaml',
-                                path.read_text() + f'max_runs: {216**3}\n'))
+                                path.read_text() + f'max_runs: {1000**3}\n'))
     assert check_size(allowed, 2) > REFUSE_ABOVE_S
     small = load_sweep(_write(tmp_path / 'small.yaml', path.read_text() + 'max_runs: 1000\n'))
     with pytest.raises(SweepTooLarge, match='more than its max_runs = 1,000'):

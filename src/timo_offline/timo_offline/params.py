@@ -40,10 +40,11 @@ double within a relative 1e-6 of an end counts as that end, so ``inf`` is inside
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -257,7 +258,7 @@ def parse_params_file(text: str, source: str) -> list[Section]:
         and the line.
     """
     sections: list[Section] = []
-    try:
+    with _yaml_errors(source):
         loader = _Composer(text)
         try:
             while loader.check_node():
@@ -273,11 +274,18 @@ def parse_params_file(text: str, source: str) -> list[Section]:
                     sections.append(_section(key_node, value_node, source))
         finally:
             loader.dispose()
+    return sections
+
+
+@contextlib.contextmanager
+def _yaml_errors(source: str) -> Iterator[None]:
+    """A document rcl's parser or YAML refuses, as a ScenarioError naming ``source``."""
+    try:
+        yield
     except _RclError as error:
         raise ScenarioError(f'{source}: {error}') from None
     except yaml.YAMLError as error:
         raise ScenarioError(f'{source}: not valid YAML: {_yaml_problem(error)}') from None
-    return sections
 
 
 def _section(key_node: yaml.Node, value_node: yaml.Node, source: str) -> Section:
@@ -321,16 +329,12 @@ def load_typed(text: str, source: str) -> Any:
 
     :raises ScenarioError: not YAML, or an alias, naming ``source`` and the line.
     """
-    try:
+    with _yaml_errors(source):
         loader = _TypedLoader(text)
         try:
             return loader.get_single_data()
         finally:
             loader.dispose()
-    except _RclError as error:
-        raise ScenarioError(f'{source}: {error}') from None
-    except yaml.YAMLError as error:
-        raise ScenarioError(f'{source}: not valid YAML: {_yaml_problem(error)}') from None
 
 
 def _yaml_problem(error: yaml.YAMLError) -> str:

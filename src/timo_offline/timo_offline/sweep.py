@@ -56,7 +56,7 @@ from ``rows.jsonl``, a chunk at a time.
 Execution: batches of runs are Dask tasks (:func:`run_batch`); by default on a
 ``LocalCluster`` with one single-threaded worker process per core of this machine, or on any
 Dask cluster by its scheduler address.  Every worker loads the compiled loop and the compiled
-stability search once (:func:`warm_worker`) before the first batch.  Batches hold ~0.5 s of
+stability search once (:func:`warm_worker`) before the first batch.  Batches hold ~1 s of
 runs and shrink towards the end so that the workers finish together.
 """
 from __future__ import annotations
@@ -559,7 +559,7 @@ def points(spec: SweepSpec) -> list[Point]:
 #: Stability columns by :func:`timo_offline.stability.stability_key`, least recently used out.
 _STABILITY_CACHE: OrderedDict[Any, dict[str, Any]] = OrderedDict()
 STABILITY_CACHE_SIZE = 4096
-_WARM = {'done': False}
+_WARM = {'done': False, 'limited': False}
 
 
 def warm_worker(limit_threads: bool = True) -> float:
@@ -567,9 +567,10 @@ def warm_worker(limit_threads: bool = True) -> float:
     worker, limit BLAS to one thread for the linearised loop's eigenvalues (what Dask's nanny
     sets, also for a worker started without one: serial and distributed rows agree); return
     the seconds it took (0 after)."""
-    if limit_threads:
+    if limit_threads and not _WARM['limited']:
         from threadpoolctl import threadpool_limits
         threadpool_limits(limits=1, user_api='blas')
+        _WARM['limited'] = True
     if _WARM['done']:
         return 0.0
     from timo_controller_node.core.gains import ControllerGains
@@ -874,13 +875,13 @@ def check_size(spec: SweepSpec, workers: int, yes: bool = False) -> float:
 
 
 def batch_size_for(spec: SweepSpec, left: int, workers: int, batch_size: int | None) -> int:
-    """Runs for the next batch: ~0.5 s of work (Dask costs 5-20 ms a task), and no more than
+    """Runs for the next batch: ~1 s of work (Dask costs 5-20 ms a task), and no more than
     a third of what is left per worker, so the last batches are small and the workers end
     together."""
     size = batch_size or spec.batch_size
     if size is not None:
         return size
-    by_time = max(1, math.ceil(0.5 / estimated_run_seconds(spec)))
+    by_time = max(1, math.ceil(1.0 / estimated_run_seconds(spec)))
     by_balance = max(1, math.ceil(left / (3 * max(workers, 1))))
     return min(by_time, by_balance)
 
@@ -1036,8 +1037,10 @@ def _run_on_dask(spec: SweepSpec, args: tuple, scheduler: str | None, workers: i
 
     cluster = None
     if scheduler is None:
+        # no dashboard; the scheduler's HTTP routes (health, metrics) on a free port
         cluster = LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1,
                                processes=True, dashboard_address=None,
+                               scheduler_kwargs={'dashboard_address': '127.0.0.1:0'},
                                silence_logs=logging.ERROR)
         client = Client(cluster)
     else:

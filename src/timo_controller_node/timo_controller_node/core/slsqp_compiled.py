@@ -119,32 +119,23 @@ def _daxpy(n, alpha, x, y):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _dgemv_n(m, n, alpha, a, lda, x, beta, y):  # pragma: no cover - compiled
-    """y = beta y + alpha A x, A (m, n)."""
+def _dgemv(transpose, m, n, alpha, a, lda, x, beta, y):  # pragma: no cover - compiled
+    """y = beta y + alpha A x (``transpose`` False) or + alpha Aᵀ x (True), A (m, n)."""
     if m == 0 or n == 0:
         return
     if beta != 1.0:
-        for i in range(m):
+        for i in range(n if transpose else m):
             y[i] = 0.0 if beta == 0.0 else beta * y[i]
     for j in range(n):
-        temp = alpha * x[j]
-        for i in range(m):
-            y[i] = y[i] + temp * a[i + j * lda]
-
-
-@njit(cache=True)
-def _dgemv_t(m, n, alpha, a, lda, x, beta, y):  # pragma: no cover - compiled
-    """y = beta y + alpha Aᵀ x, A (m, n)."""
-    if m == 0 or n == 0:
-        return
-    if beta != 1.0:
-        for j in range(n):
-            y[j] = 0.0 if beta == 0.0 else beta * y[j]
-    for j in range(n):
-        temp = 0.0
-        for i in range(m):
-            temp += a[i + j * lda] * x[i]
-        y[j] = y[j] + alpha * temp
+        if transpose:
+            temp = 0.0
+            for i in range(m):
+                temp += a[i + j * lda] * x[i]
+            y[j] = y[j] + alpha * temp
+        else:
+            temp = alpha * x[j]
+            for i in range(m):
+                y[i] = y[i] + temp * a[i + j * lda]
 
 
 @njit(cache=True)
@@ -339,6 +330,20 @@ def _fmax(a, b):  # pragma: no cover - compiled
 # --- NNLS (__nnls.c) ------------------------------------------------------------------------
 
 @njit(cache=True)
+def _solve_permuted(a, m, zz, indices, indz, jj):  # pragma: no cover - compiled
+    """Solve the triangular system of the columns of set P (``indices[:indz]``) for ``zz``
+    in place, back to front; returns the C code's ``jj`` as it leaves the loop."""
+    for k in range(indz):
+        ip = indz - 1 - k
+        if k != 0:
+            for i in range(ip + 1):
+                zz[i] = zz[i] - a[i + jj * m] * zz[ip + 1]
+        jj = indices[ip]
+        zz[ip] = zz[ip] / a[ip + jj * m]
+    return jj
+
+
+@njit(cache=True)
 def _nnls(m, n, a, b, x, w, zz, indices, maxiter):  # pragma: no cover - compiled
     """``__nnls``: min |a x - b| subject to x >= 0, a (m, n) column-major (overwritten).
     Returns (rnorm, info)."""
@@ -406,13 +411,7 @@ def _nnls(m, n, a, b, x, w, zz, indices, maxiter):  # pragma: no cover - compile
             for i in range(indz, m):
                 a[j * m + i] = 0.0
         w[j] = 0.0
-        for k in range(indz):
-            ip = indz - 1 - k
-            if k != 0:
-                for i in range(ip + 1):
-                    zz[i] = zz[i] - a[i + jj * m] * zz[ip + 1]
-            jj = indices[ip]
-            zz[ip] = zz[ip] / a[ip + jj * m]
+        jj = _solve_permuted(a, m, zz, indices, indz, jj)
         while True:
             iteration += 1
             if iteration >= maxiter:
@@ -466,13 +465,7 @@ def _nnls(m, n, a, b, x, w, zz, indices, maxiter):  # pragma: no cover - compile
                     break
             for i in range(m):
                 zz[i] = b[i]
-            for k in range(indz):
-                ip = indz - 1 - k
-                if k != 0:
-                    for i in range(ip + 1):
-                        zz[i] = zz[i] - a[i + jj * m] * zz[ip + 1]
-                jj = indices[ip]
-                zz[ip] = zz[ip] / a[ip + jj * m]
+            jj = _solve_permuted(a, m, zz, indices, indz, jj)
         if done:
             break
         for k in range(indz):
@@ -521,7 +514,7 @@ def _ldp(m, n, g, h, x, buffer, indices, xnorm):  # pragma: no cover - compiled
     if not ((1.0 + fac) - 1.0 > 0.0):
         return xnorm, 4
     fac = 1.0 / fac
-    _dgemv_t(m, n, fac, g, m, buffer[y:], 0.0, x)
+    _dgemv(True, m, n, fac, g, m, buffer[y:], 0.0, x)
     xnorm = _dnrm2(n, x)
     for i in range(m):
         buffer[i] = fac * buffer[y + i]
@@ -539,7 +532,7 @@ def _lsi(ma, mg, n, a, b, g, h, x, buffer, jw):  # pragma: no cover - compiled
         if not (abs(a[i + i * ma]) >= _EPSMACH):
             return xnorm, 5
     _dtrsm_run(mg, n, 1.0, a, ma, g, mg)
-    _dgemv_n(mg, n, -1.0, g, mg, b, 1.0, h)
+    _dgemv(False, mg, n, -1.0, g, mg, b, 1.0, h)
     xnorm, mode = _ldp(mg, n, g, h, x, buffer, jw, xnorm)
     if mode != 1:
         return xnorm, mode
@@ -718,6 +711,19 @@ def _ldl_update(n, a, z, sigma, w):  # pragma: no cover - compiled
 
 # --- the SLSQP iteration (__slsqp_body) ------------------------------------------------------
 
+@njit(cache=True)
+def _converged(sd, funx, d, m, meq, n, s, tolerance, badlin):  # pragma: no cover - compiled
+    """The C code's convergence test after a line search (``acc``) or after repeated BFGS
+    resets (``tol``): a small change of f or a short step, and a small constraint violation
+    (left in ``h3``)."""
+    sd[SD_H3] = 0.0
+    for j in range(m):
+        sd[SD_H1] = d[j] if j < meq else 0.0
+        sd[SD_H3] = sd[SD_H3] + _fmax(-d[j], sd[SD_H1])
+    return bool(((abs(funx - sd[SD_F0]) < tolerance) or (_dnrm2(n, s) < tolerance))
+                and sd[SD_H3] < tolerance and not badlin and funx == funx)
+
+
 _MODE0, _RESET, _ITER, _LINE, _MODE1, _L255, _MODEM1 = range(7)
 
 
@@ -802,7 +808,7 @@ def _slsqp_body(sd, si, funx, gradx, c, d, sol, mult, xl, xu, buffer, indices
                 return
             for i in range(n):
                 buffer[v + i] = gradx[i]
-            _dgemv_t(m, n, -1.0, c, lda, mult, 1.0, buffer[v:])
+            _dgemv(True, m, n, -1.0, c, lda, mult, 1.0, buffer[v:])
             sd[SD_F0] = funx
             for i in range(n):
                 buffer[x0 + i] = sol[i]
@@ -851,33 +857,17 @@ def _slsqp_body(sd, si, funx, gradx, c, d, sol, mult, xl, xu, buffer, indices
                 sd[SD_ALPHA] = _fmax(sd[SD_H3] / (2.0 * (sd[SD_H3] - sd[SD_H1])), 0.1)
                 label = _LINE
                 continue
-            sd[SD_H3] = 0.0
-            for j in range(m):
-                sd[SD_H1] = d[j] if j < meq else 0.0
-                sd[SD_H3] = sd[SD_H3] + _fmax(-d[j], sd[SD_H1])
-            if (((abs(funx - sd[SD_F0]) < sd[SD_ACC])
-                 or (_dnrm2(n, buffer[s:]) < sd[SD_ACC]))
-                    and sd[SD_H3] < sd[SD_ACC] and not badlin and funx == funx):
-                si[SI_MODE] = 0
-            else:
-                si[SI_MODE] = -1
+            converged = _converged(sd, funx, d, m, meq, n, buffer[s:], sd[SD_ACC], badlin)
+            si[SI_MODE] = 0 if converged else -1
             return
-        elif label == _L255:
-            sd[SD_H3] = 0.0
-            for j in range(m):
-                sd[SD_H1] = d[j] if j < meq else 0.0
-                sd[SD_H3] = sd[SD_H3] + _fmax(-d[j], sd[SD_H1])
-            if (((abs(funx - sd[SD_F0]) < sd[SD_TOL])
-                 or (_dnrm2(n, buffer[s:]) < sd[SD_TOL]))
-                    and sd[SD_H3] < sd[SD_TOL] and not badlin and funx == funx):
-                si[SI_MODE] = 0
-            else:
-                si[SI_MODE] = 8
+        elif label == _L255:        # relaxed test after a positive directional derivative
+            converged = _converged(sd, funx, d, m, meq, n, buffer[s:], sd[SD_TOL], badlin)
+            si[SI_MODE] = 0 if converged else 8
             return
         else:                                   # _MODEM1: gradients at the new iterate
             for i in range(n):
                 buffer[u + i] = gradx[i]
-            _dgemv_t(m, n, -1.0, c, lda, mult, 1.0, buffer[u:])
+            _dgemv(True, m, n, -1.0, c, lda, mult, 1.0, buffer[u:])
             for i in range(n):
                 buffer[u + i] = buffer[u + i] - buffer[v + i]
             for i in range(n):
