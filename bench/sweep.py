@@ -71,12 +71,15 @@ def _comparable(rows):
 
 
 class TreeMemory:
-    """Peak of the summed RSS of a process and its descendants, sampled every 0.1 s."""
+    """Peak of the summed RSS of a process and its descendants, sampled every 0.1 s, and of
+    their summed PSS (proportional set size: a page shared by k processes counts 1/k in each;
+    the RSS sum counts the shared libraries, numba's LLVM among them, in every process)."""
 
     def __init__(self, pid: int) -> None:
         import psutil
         self.root = psutil.Process(pid)
         self.peak = 0
+        self.peak_pss = 0
         self.peak_root = 0
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._sample, daemon=True)
@@ -87,16 +90,18 @@ class TreeMemory:
         while not self.stop.is_set():
             try:
                 procs = [self.root, *self.root.children(recursive=True)]
-                total = 0
+                total = pss = 0
                 for proc in procs:
                     try:
-                        rss = proc.memory_info().rss
+                        info = proc.memory_full_info()
                     except psutil.Error:
                         continue
-                    total += rss
+                    total += info.rss
+                    pss += getattr(info, 'pss', info.rss)
                     if proc.pid == self.root.pid:
-                        self.peak_root = max(self.peak_root, rss)
+                        self.peak_root = max(self.peak_root, info.rss)
                 self.peak = max(self.peak, total)
+                self.peak_pss = max(self.peak_pss, pss)
             except psutil.Error:
                 pass
             self.stop.wait(0.1)
@@ -185,8 +190,9 @@ def monte_carlo(spec, folder: Path, runs: int, cli: bool) -> dict:
                            0, seconds, WORKERS, 'timo sweep').rows
         print(f'  timo sweep --workers {WORKERS} {runs}: {seconds:.1f} s (the command, '
               f'interpreter start included; {runs / seconds:.1f} runs/s); peak RSS '
-              f'{memory.peak / 2**20:.0f} MiB for the process tree, '
-              f'{memory.peak_root / 2**20:.0f} MiB the command itself; load {_load()}')
+              f'{memory.peak / 2**20:.0f} MiB for the process tree (PSS '
+              f'{memory.peak_pss / 2**20:.0f} MiB), {memory.peak_root / 2**20:.0f} MiB the '
+              f'command itself; load {_load()}')
         out.update(seconds=seconds, rows=rows, peak=memory.peak / 2**20,
                    peak_root=memory.peak_root / 2**20)
     else:

@@ -502,14 +502,14 @@ def test_a_point_is_built_by_the_loaders_rules(changes) -> None:
         set_value(document, section, name, value)
     try:
         reference = scenario_from_dict(document)
-    except ValueError as error:
+    except (ValueError, ArithmeticError) as error:  # a length of 1e-200 overflows the bound
         reference = error
     try:
         fast = with_values(base, changes, 'point')
-    except ValueError as error:
+    except (ValueError, ArithmeticError) as error:
         fast = error
     if isinstance(reference, Exception):
-        assert isinstance(fast, Exception), (changes, reference)
+        assert type(fast) is type(reference), (changes, fast, reference)
         if None in changes.values():
             return              # YAML writes None as null, a string; both refuse it
         reason = getattr(reference, 'reason', str(reference))
