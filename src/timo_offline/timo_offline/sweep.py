@@ -562,17 +562,41 @@ STABILITY_CACHE_SIZE = 4096
 _WARM = {'done': False, 'limited': False}
 
 
+#: glibc's mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc keep freed blocks for the next run: blocks up to 32 MiB come from the heap
+    (M_MMAP_THRESHOLD) and the heap's free top goes back to the system only beyond 128 MiB
+    (M_TRIM_THRESHOLD).  A 19 s run allocates ~14 MB of arrays in ~3 MB blocks plus the
+    metrics' temporaries; Dask's nanny starts its workers with MALLOC_TRIM_THRESHOLD_=65536,
+    which also pins the mmap threshold at 128 KiB, so each of those blocks was a fresh
+    mapping: 5,200 minor page faults a run in a worker against 2,500 in a plain process, and
+    ~1 with this setting (on the 2-vCPU VM: a worker's run took 78 ms of CPU against 50 ms).
+    False where there is no glibc ``mallopt``."""
+    import ctypes
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):     # pragma: no cover - not glibc
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, 32 << 20)) and bool(
+        mallopt(_M_TRIM_THRESHOLD, 128 << 20))
+
+
 def warm_worker(limit_threads: bool = True) -> float:
-    """Load the compiled loop and the compiled stability search in this process once and, in a
-    worker, limit BLAS to one thread for the linearised loop's eigenvalues (what Dask's nanny
-    sets, also for a worker started without one: serial and distributed rows agree); return
-    the seconds it took (0 after)."""
+    """Load the compiled loop and the compiled stability search in this process once, keep
+    freed memory for the next run (:func:`keep_freed_memory`) and, in a worker, limit BLAS to
+    one thread for the linearised loop's eigenvalues (what Dask's nanny sets, also for a
+    worker started without one: serial and distributed rows agree); return the seconds it
+    took (0 after)."""
     if limit_threads and not _WARM['limited']:
         from threadpoolctl import threadpool_limits
         threadpool_limits(limits=1, user_api='blas')
         _WARM['limited'] = True
     if _WARM['done']:
         return 0.0
+    keep_freed_memory()
     from timo_controller_node.core.gains import ControllerGains
     from timo_controller_node.core.stability import PAPER_PLANT, check_conditions
     from timo_offline.batch_loop import warm_up
