@@ -575,3 +575,36 @@ def test_progress_shows_the_time_left() -> None:
     last = stream.getvalue().strip().splitlines()[-1]
     assert '6/10 runs (1 diverged' not in last and '6/10 runs (2 diverged)' in last
     assert '~4 s left' in last
+
+
+_FAULTS = """
+import resource, sys
+from timo_offline.batch_loop import run_compiled, warm_up
+from timo_offline.scenario import load_scenario
+from timo_analysis.report import metrics_from_arrays
+from timo_offline.sweep import keep_freed_memory
+warm_up()
+if sys.argv[1] == 'keep':
+    assert keep_freed_memory()
+scenario = load_scenario(overrides=('timo_plant.duration=5.0',))
+faults = []
+for _ in range(4):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    metrics_from_arrays(run_compiled(scenario, views=True), theta_desired=1.0)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(min(faults[1:]))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith('linux'), reason='glibc mallopt')
+def test_a_worker_keeps_freed_memory_for_the_next_run() -> None:
+    """Started as Dask's nanny starts a worker (MALLOC_TRIM_THRESHOLD_=65536, which pins glibc's
+    mmap threshold at 128 KiB), a run maps and faults in every array afresh: thousands of minor
+    page faults a run; after :func:`keep_freed_memory` the next run reuses the freed blocks."""
+    env = {**os.environ, 'MALLOC_TRIM_THRESHOLD_': '65536'}
+    counts = {}
+    for mode in ('plain', 'keep'):
+        done = subprocess.run([sys.executable, '-c', _FAULTS, mode], env=env, check=True,
+                              capture_output=True, text=True, timeout=120)
+        counts[mode] = int(done.stdout.split()[-1])
+    assert counts['plain'] > 200 and counts['keep'] < counts['plain'] / 20, counts
