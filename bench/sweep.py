@@ -70,45 +70,68 @@ def _comparable(rows):
     return [{k: v for k, v in r.items() if k not in ENVIRONMENT} for r in rows]
 
 
-class TreeMemory:
-    """Peak of the summed RSS of a process and its descendants, sampled every 0.1 s, and of
-    their summed PSS (proportional set size: a page shared by k processes counts 1/k in each;
-    the RSS sum counts the shared libraries, numba's LLVM among them, in every process)."""
+class Usage:
+    """What a process tree used while a phase ran, sampled every 0.1 s: its peak RSS (summed
+    over the processes) and PSS (a page shared by k processes counts 1/k in each: the RSS sum
+    counts the shared libraries, numba's LLVM among them, in every process), its CPU seconds
+    (per process, the last value seen: a worker that exits keeps what it used), and the CPU
+    the rest of the machine used meanwhile (/proc/stat's busy time minus the tree's): on a
+    shared machine, what the wall-clock efficiency cannot be separated from."""
 
-    def __init__(self, pid: int) -> None:
+    def __init__(self, pid: int | None = None) -> None:
         import psutil
         self.root = psutil.Process(pid)
-        self.peak = 0
-        self.peak_pss = 0
-        self.peak_root = 0
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._sample, daemon=True)
+        self.peak = self.peak_pss = self.peak_root = 0
+        self.cpu: dict[int, tuple[float, float]] = {}
+        self.stop_event = threading.Event()
+        self.start_busy = _machine_busy()
+        self.start = time.perf_counter()
+        self._sample()
+        self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
     def _sample(self) -> None:
         import psutil
-        while not self.stop.is_set():
+        try:
+            procs = [self.root, *self.root.children(recursive=True)]
+        except psutil.Error:
+            return
+        total = pss = 0
+        for proc in procs:
             try:
-                procs = [self.root, *self.root.children(recursive=True)]
-                total = pss = 0
-                for proc in procs:
-                    try:
-                        info = proc.memory_full_info()
-                    except psutil.Error:
-                        continue
-                    total += info.rss
-                    pss += getattr(info, 'pss', info.rss)
-                    if proc.pid == self.root.pid:
-                        self.peak_root = max(self.peak_root, info.rss)
-                self.peak = max(self.peak, total)
-                self.peak_pss = max(self.peak_pss, pss)
+                times = proc.cpu_times()
+                info = proc.memory_full_info()
             except psutil.Error:
-                pass
-            self.stop.wait(0.1)
+                continue
+            used = times.user + times.system
+            first = self.cpu.get(proc.pid, (used, used))[0]
+            self.cpu[proc.pid] = (first, used)
+            total += info.rss
+            pss += getattr(info, 'pss', info.rss)
+            if proc.pid == self.root.pid:
+                self.peak_root = max(self.peak_root, info.rss)
+        self.peak = max(self.peak, total)
+        self.peak_pss = max(self.peak_pss, pss)
 
-    def close(self) -> None:
-        self.stop.set()
+    def _run(self) -> None:
+        while not self.stop_event.wait(0.1):
+            self._sample()
+
+    def close(self) -> Usage:
+        self._sample()
+        self.stop_event.set()
         self.thread.join()
+        self.wall = time.perf_counter() - self.start
+        self.mine = sum(last - first for first, last in self.cpu.values())
+        self.outside = max(0.0, (_machine_busy() - self.start_busy) - self.mine) / self.wall
+        return self
+
+
+def _machine_busy() -> float:
+    """CPU seconds the machine has been busy (all CPUs, /proc/stat)."""
+    with open('/proc/stat') as stat:
+        fields = [int(x) for x in stat.readline().split()[1:8]]
+    return (sum(fields) - fields[3] - fields[4]) / os.sysconf('SC_CLK_TCK')
 
 
 def one_run() -> tuple[float, float, bool]:
@@ -163,13 +186,15 @@ def split(serial) -> float:
 
 def monte_carlo(spec, folder: Path, runs: int, cli: bool) -> dict:
     """The sweep with ``runs`` samples serially and on LocalCluster(2)."""
-    from timo_offline.sweep import run_sweep
+    from timo_offline.sweep import SweepResult, load_sweep, points, run_sweep
 
     spec = dataclasses.replace(spec, samples=runs)
+    usage = Usage()
     serial = run_sweep(spec, folder / f'serial{runs}', serial=True, quiet=True)
-    print(f'  serial {runs}: {serial.seconds:.1f} s ({runs / serial.seconds:.1f} runs/s); '
-          f'load {_load()}')
-    out = {'serial': serial}
+    usage.close()
+    print(f'  serial {runs}: {serial.seconds:.1f} s ({runs / serial.seconds:.1f} runs/s), '
+          f'{usage.mine:.1f} CPU s; other processes used {usage.outside:.2f} CPUs meanwhile')
+    out = {'serial': serial, 'serial_cpu': usage.mine}
     if cli:
         path = folder / f'pm50_{runs}.sweep.yaml'
         path.write_text(SWEEP_FILE.read_text().replace('samples: 200', f'samples: {runs}'))
@@ -179,32 +204,37 @@ def monte_carlo(spec, folder: Path, runs: int, cli: bool) -> dict:
         start = time.perf_counter()
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                    text=True)
-        memory = TreeMemory(process.pid)
-        stdout, stderr = process.communicate()
+        usage = Usage(process.pid)
+        _, stderr = process.communicate()
         seconds = time.perf_counter() - start
-        memory.close()
+        usage.close()
         if process.returncode != 0:
             raise SystemExit(f'timo sweep failed: {stderr}')
-        from timo_offline.sweep import SweepResult, load_sweep, points
         rows = SweepResult(folder / f'cluster{runs}', spec, _ids(points(load_sweep(path))), 0,
                            0, seconds, WORKERS, 'timo sweep').rows
         print(f'  timo sweep --workers {WORKERS} {runs}: {seconds:.1f} s (the command, '
-              f'interpreter start included; {runs / seconds:.1f} runs/s); peak RSS '
-              f'{memory.peak / 2**20:.0f} MiB for the process tree (PSS '
-              f'{memory.peak_pss / 2**20:.0f} MiB), {memory.peak_root / 2**20:.0f} MiB the '
-              f'command itself; load {_load()}')
-        out.update(seconds=seconds, rows=rows, peak=memory.peak / 2**20,
-                   peak_root=memory.peak_root / 2**20)
+              f'interpreter start included; {runs / seconds:.1f} runs/s), {usage.mine:.1f} CPU s '
+              f'(command and workers); other processes used {usage.outside:.2f} CPUs; peak '
+              f'RSS {usage.peak / 2**20:.0f} MiB for the process tree (PSS '
+              f'{usage.peak_pss / 2**20:.0f} MiB), {usage.peak_root / 2**20:.0f} MiB the '
+              'command itself')
+        out.update(seconds=seconds, rows=rows, peak=usage.peak / 2**20, cpu=usage.mine,
+                   outside=usage.outside)
     else:
+        usage = Usage()
         parallel = run_sweep(spec, folder / f'cluster{runs}', workers=WORKERS, quiet=True)
+        usage.close()
         print(f'  LocalCluster({parallel.workers}) {runs}: {parallel.seconds:.1f} s in '
               f'{parallel.batches} batches ({runs / parallel.seconds:.1f} runs/s; worker '
-              f'warm-up {max(parallel.warm_seconds.values(), default=float("nan")):.2f} s); '
-              f'load {_load()}')
-        out.update(seconds=parallel.seconds, rows=parallel.rows)
+              f'warm-up {max(parallel.warm_seconds.values(), default=float("nan")):.2f} s), '
+              f'{usage.mine:.1f} CPU s (this process and the workers); other processes used '
+              f'{usage.outside:.2f} CPUs')
+        out.update(seconds=parallel.seconds, rows=parallel.rows, cpu=usage.mine,
+                   outside=usage.outside)
     out['same'] = _comparable(serial.rows) == _comparable(out['rows'])
     out['efficiency'] = serial.seconds / (WORKERS * out['seconds'])
-    print(f'  tables equal: {out["same"]}; parallel efficiency {out["efficiency"]:.2f}')
+    print(f'  tables equal: {out["same"]}; parallel efficiency {out["efficiency"]:.2f} '
+          f'(CPU: serial / parallel {out["serial_cpu"] / out["cpu"]:.2f})')
     return out
 
 
@@ -247,8 +277,8 @@ def main() -> int:
     for name, ok in checks:
         print(f'{"PASS" if ok else "MISS"} {name}')
     print(f'200 runs: parallel_efficiency={small["efficiency"]:.2f} '
-          f'sweep_runs_per_s={200 / small["seconds"]:.2f} (cluster start and stop are ~2-3 s '
-          'of these)')
+          f'sweep_runs_per_s={200 / small["seconds"]:.2f} (cluster start, warm-up and stop: '
+          '~4-5 s of these)')
     print(f'RESULT run_s_compiled={run_s_compiled:.4f} speedup={speedup:.1f} '
           f'sweep_runs_per_s={rate:.2f} parallel_efficiency={efficiency:.2f} '
           f'overhead_fraction={overhead:.2f} peak_rss_mib={peak:.0f}')

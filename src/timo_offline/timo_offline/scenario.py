@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -356,6 +357,7 @@ PLANT_FIELDS = frozenset(PlantParameters.field_names())
 GAIN_FIELDS = frozenset(f.name for f in dataclasses.fields(ControllerGains))
 
 
+@functools.cache
 def varied_keys(section: str) -> tuple[str, ...]:
     """The parameters of node ``section`` a :class:`Scenario` holds, in declaration order: the
     ones a sweep can vary.  The others (rclpy's, the nodes' pacing, time-outs, CPUs, ...) do

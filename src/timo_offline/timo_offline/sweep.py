@@ -1049,23 +1049,42 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | None = None,
     return result
 
 
+#: Dask settings of the LocalCluster ``timo sweep`` starts: its background work, idle, took
+#: 9 % of a CPU in the scheduler's process and 5.5 % in each worker on the 2-vCPU VM (the
+#: workers' stack sampler every 10 ms, the 20 ms event-loop tick, memory and system monitors),
+#: ~20 % of a CPU the runs did not get; with these, 1.2 % and 0.5 %.  Work stealing is off: a
+#: sweep keeps only a few batches in flight.  (A cluster given by ``--scheduler`` runs with
+#: its own settings: the same keys as DASK_DISTRIBUTED__... environment variables.)
+QUIET_DASK = {
+    'distributed.worker.profile.enabled': False,
+    'distributed.admin.tick.interval': '1s',
+    'distributed.worker.memory.monitor-interval': '1s',
+    'distributed.admin.system-monitor.interval': '2s',
+    'distributed.scheduler.work-stealing': False,
+}
+
+
 def _run_on_dask(spec: SweepSpec, args: tuple, scheduler: str | None, workers: int | None,
                  yes: bool, next_batch: Callable[[int], list[Point]],
                  take: Callable[[list[dict[str, Any]]], None], result: SweepResult) -> None:
     """Keep a few batches in flight on a Dask cluster and hand their rows to ``take`` as they
     finish.  A worker that dies mid-batch has its batch run again elsewhere (Dask's
     ``allowed-failures``); the rows of a batch are written when it returns, so once."""
+    import contextlib
     import logging
 
+    import dask
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
+    settings = contextlib.ExitStack()
     if scheduler is None:
+        settings.enter_context(dask.config.set(QUIET_DASK))
         # no dashboard; the scheduler's HTTP routes (health, metrics) on a free port
         cluster = LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1,
                                processes=True, dashboard_address=None,
                                scheduler_kwargs={'dashboard_address': '127.0.0.1:0'},
-                               silence_logs=logging.ERROR)
+                               silence_logs=logging.CRITICAL)
         client = Client(cluster)
     else:
         client = Client(scheduler, timeout=30)
@@ -1111,3 +1130,4 @@ def _run_on_dask(spec: SweepSpec, args: tuple, scheduler: str | None, workers: i
         client.close()
         if cluster is not None:
             cluster.close()
+        settings.close()
