@@ -25,13 +25,17 @@ SUBPROTOCOL = 'foxglove.sdk.v1'
 
 
 class ProbeClient:
-    """Connect to ``url``; ``read=False`` connects and never reads (a stalled client)."""
+    """Connect to ``url``; ``read=False`` connects and never reads (a stalled client);
+    ``receive_buffer``: the socket's receive buffer in bytes (set before it connects: a small
+    one makes a client that stops reading push back on the server after a few kB instead of
+    the megabytes the kernel's autotuning would take in first)."""
 
     def __init__(self, url: str, *, keep: bool = True, read: bool = True,
-                 timeout: float = 10.0) -> None:
+                 timeout: float = 10.0, receive_buffer: int | None = None) -> None:
         self.url = url
         self.keep = keep
         self.read = read
+        self.receive_buffer = receive_buffer
         self.server_info: dict | None = None
         self.channels: dict[int, dict] = {}
         self.services: dict[str, dict] = {}
@@ -65,9 +69,19 @@ class ProbeClient:
     async def _main(self) -> None:
         import websockets
         try:
+            sock = None
+            if self.receive_buffer:
+                import socket
+                import urllib.parse
+                address = urllib.parse.urlsplit(self.url)
+                sock = socket.socket(socket.AF_INET6 if ':' in (address.hostname or '')
+                                     else socket.AF_INET, socket.SOCK_STREAM)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.receive_buffer)
+                sock.setblocking(False)
+                await self._loop.sock_connect(sock, (address.hostname, address.port))
             self._ws = await websockets.connect(self.url, subprotocols=[SUBPROTOCOL],
                                                 max_size=None, max_queue=16 if self.read
-                                                else 1)
+                                                else 1, sock=sock)
         except Exception as error:  # noqa: BLE001 - reported by the constructor
             self.errors.append(repr(error))
             self._ready.set()
@@ -159,6 +173,18 @@ class ProbeClient:
             out[channel['topic']] = sub_id
         self._send({'op': 'subscribe', 'subscriptions': subscriptions})
         return out
+
+    def sync(self, timeout: float = 10.0) -> None:
+        """Return once the server handled every message this client sent before: a server
+        handles one client's messages in order, and answers a subscription to a channel that
+        does not exist with a status (the marker waited for here)."""
+        marker = 0xFFFF0000 + self._next_id
+        self._next_id += 1
+        count = len(self.statuses)
+        self._send({'op': 'subscribe', 'subscriptions': [{'id': marker, 'channelId': marker}]})
+        if not self.wait(lambda: any(str(marker) in s.get('message', '')
+                                     for s in self.statuses[count:]), timeout):
+            raise TimeoutError('the server did not answer the marker subscription')
 
     def get_parameters(self, names: list[str], timeout: float = 10.0) -> list[dict]:
         request_id = f'get-{self._next_id}'

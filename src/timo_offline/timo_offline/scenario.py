@@ -33,14 +33,14 @@ import yaml
 from timo_controller_node.core import ControllerGains
 from timo_offline import params
 from timo_offline.params import ROS_PARAMETERS, ScenarioError
-from timo_sim_node.core import InitialState, PlantParameters, realism
+from timo_sim_node.core import InitialState, PlantParameters, realism, shadow
 from timo_sim_node.core.realism import KEYS as REALISM_KEYS
 from timo_sim_node.core.realism import Realism, ScheduledEvent
 from timo_sim_node.core.run import NODE_ONLY_KEYS, RunSettings
 
 __all__ = ['PAPER_SCENARIO', 'Scenario', 'ScenarioError', 'declaration', 'load_scenario',
-           'node_overrides', 'params_file_values', 'parse_override', 'scenario_from_dict',
-           'set_value', 'unknown_parameter', 'varied_keys', 'with_values']
+           'load_shadow_scenario', 'node_overrides', 'params_file_values', 'parse_override',
+           'scenario_from_dict', 'set_value', 'unknown_parameter', 'varied_keys', 'with_values']
 
 PLANT_SECTION = 'timo_plant'
 CONTROLLER_SECTION = 'timo_controller'
@@ -172,6 +172,16 @@ def _realism_declarations() -> tuple[params.Declaration, ...]:
     return tuple(out)
 
 
+def _shadow_declarations() -> tuple[params.Declaration, ...]:
+    """The shadow keys (:data:`timo_sim_node.core.shadow.KEYS`, declared after the realism
+    keys by the plant node)."""
+    out = []
+    for name, (_, _, declared) in shadow.KEYS.items():
+        out.append(params.string(name) if declared is None
+                   else params.double(name, declared[1], declared[2]))
+    return tuple(out)
+
+
 #: The plant node's parameters in its declaration order, with the type of each default and
 #: the descriptor's range (``timo_sim_node.plant_node.PARAMETERS``; tests/test_scenario_rules.py
 #: compares this table with what a running plant node describes).
@@ -188,12 +198,14 @@ PLANT_DECLARATIONS = _declarations(
     params.integer('profile_decimation', 1, 1000000), params.string('mode'),
     params.double('real_time_factor', 0.001, 1000.0), params.boolean('busy_wait'),
     params.double('answer_grace', 0.0, 1.0),
+    params.integer('realtime_priority', 0, 99), params.integer('realtime_cpu', -1, 1023),
+    params.boolean('lock_memory'), params.boolean('freeze_gc'),
     params.double('controller_timeout', 0.001, 3600.0),
     params.double('resend_interval', 0.001, 60.0), params.double('give_up_timeout', 0.0, 1e7),
     params.string('frame_id'), params.double('divergence_bound', 1.0, 1e300),
     params.integer('start_subscribers', 1, 1000),
     params.integer('start_listeners', 0, 1000), params.dynamic('cpu_affinity'),
-    *_realism_declarations(),
+    *_realism_declarations(), *_shadow_declarations(),
 )
 
 _POSITIVE = (0.0, math.inf)
@@ -337,6 +349,8 @@ def _scenario(merged: _Values, source: str) -> Scenario:
     options = _core(lambda: Realism.from_values({key: plant_values[key] for key in REALISM_KEYS
                                                  if key in plant_values}),
                     plant_values, plant_where, source)
+    _core(lambda: shadow.ShadowSettings.from_values(plant_values), plant_values, plant_where,
+          source)
     params.check_declared(CONTROLLER_DECLARATIONS, gain_values, gain_where)
     gains = {k: tuple(v) if isinstance(v, list) else v for k, v in gain_values.items()
              if k in GAIN_FIELDS}
@@ -516,6 +530,18 @@ def read_scenario_file(path: str | Path) -> str:
         raise ScenarioError(
             f'{path}: not a text file (byte {data[error.start]:#04x} at offset {error.start} '
             'is not UTF-8): a scenario is a YAML params file') from None
+
+
+def load_shadow_scenario(path: str | Path | None = None, overrides: tuple[str, ...] = ()
+                         ) -> tuple[Scenario, shadow.ShadowSettings]:
+    """:func:`load_scenario`, and the shadow settings of its plant section (the node-only
+    ``shadow_*`` keys a plant in ``mode: shadow`` reads, which a :class:`Scenario` does not
+    hold), with the same rules."""
+    path = Path(path) if path is not None else PAPER_SCENARIO
+    text = read_scenario_file(path)
+    merged = _collect(params.parse_params_file(text, str(path)), overrides, str(path))
+    scenario = _scenario(merged, str(path))
+    return scenario, shadow.ShadowSettings.from_values(merged.values[PLANT_SECTION])
 
 
 def load_scenario(path: str | Path | None = None, overrides: tuple[str, ...] = ()) -> Scenario:
