@@ -52,6 +52,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from timo_analysis import window_stats
+
 #: Runs at least this long use the paper's late window [10 s, t_end].
 PAPER_DURATION_NS = 19_000_000_000
 PAPER_LATE_START_NS = 10_000_000_000
@@ -115,6 +117,12 @@ def _ns(t: NDArray) -> NDArray[np.int64]:
     return np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
 
 
+def _times_ns(t: NDArray) -> tuple[NDArray[np.int64], bool]:
+    """Times (s) as integer nanoseconds, and whether they strictly increase."""
+    t_ns = _ns(t)
+    return t_ns, bool(t_ns.ndim == 1 and np.all(t_ns[1:] > t_ns[:-1]))
+
+
 def late_window_start_ns(t_ns: NDArray[np.int64]) -> int:
     """Start (ns) of the late window of a run sampled at ``t_ns`` (see the module doc)."""
     t0, end = int(t_ns[0]), int(t_ns[-1])
@@ -123,83 +131,103 @@ def late_window_start_ns(t_ns: NDArray[np.int64]) -> int:
     return t0 + (end - t0) // 2
 
 
-def _finite(x: NDArray) -> NDArray:
-    """The finite samples of ``x``: ``x`` itself when all are (no copy: a sweep computes ~30
-    metrics per run from the loop's arrays)."""
-    x = np.asarray(x, dtype=np.float64)
-    finite = np.isfinite(x)
-    return x if finite.all() else x[finite]
+class _Signal:
+    """One signal's statistics over the whole run and its late window, finite samples only
+    (:func:`timo_analysis.window_stats.summary`: one compiled pass, no copies)."""
+
+    __slots__ = ('max_abs', 'rms', 'max_abs_late', 'rms_late', 'first', 'last')
+
+    def __init__(self, x: NDArray, late: slice | NDArray[np.bool_] | None = None) -> None:
+        x = window_stats.as_samples(x)
+        if isinstance(late, slice):
+            s = window_stats.summary(x, late.start)
+        elif late is None:
+            s = window_stats.summary(x, x.size)
+        else:
+            # a late window that is not a tail (times not increasing): its samples apart
+            s = window_stats.summary(x, x.size)
+            tail = window_stats.summary(np.ascontiguousarray(x[late]), 0)
+            s = s[:3] + tail[:3] + s[6:]
+        count, count_late = s[window_stats.COUNT], s[window_stats.COUNT_LATE]
+        self.max_abs = float(s[window_stats.MAX_ABS]) if count else None
+        self.rms = float(math.sqrt(s[window_stats.SUM_SQ] / count)) if count else None
+        self.max_abs_late = float(s[window_stats.MAX_ABS_LATE]) if count_late else None
+        self.rms_late = (float(math.sqrt(s[window_stats.SUM_SQ_LATE] / count_late))
+                         if count_late else None)
+        self.first = float(s[window_stats.FIRST]) if count else None
+        self.last = float(s[window_stats.LAST]) if count else None
 
 
 def _tail_or_mask(mask: NDArray[np.bool_]) -> slice | NDArray[np.bool_]:
     """``mask`` as the slice it selects when it is one tail of the samples (a late window of
-    increasing times): a view instead of a copy; else the mask."""
-    if mask.size == 0:
-        return mask
+    increasing times; an empty window is the empty tail): a view instead of a copy; else the
+    mask."""
+    if mask.size == 0 or not mask[-1]:
+        return slice(mask.size, None) if not mask.any() else mask
     first = int(np.argmax(mask))
-    if mask[first] and mask[first:].all() and not mask[:first].any():
+    if mask[first:].all():
         return slice(first, None)
     return mask
 
 
 def _max_abs(x: NDArray) -> float | None:
-    x = _finite(x)
-    return float(np.max(np.abs(x))) if x.size else None
+    """max |x| over the finite samples; None when there is none."""
+    return _Signal(x).max_abs
 
 
 def _rms(x: NDArray) -> float | None:
-    x = _finite(x)
-    return float(np.sqrt(np.mean(x * x))) if x.size else None
+    """RMS of the finite samples; None when there is none."""
+    return _Signal(x).rms
 
 
 def _last_finite(x: NDArray) -> float | None:
-    x = _finite(x)
-    return float(x[-1]) if x.size else None
+    last = float(window_stats.last_finite(window_stats.as_samples(x)))
+    return last if math.isfinite(last) else None
 
 
 def settling_time(t_ns: NDArray[np.int64], e: NDArray, band: float) -> float | None:
     """First sample time (s) after which |e| ≤ band for the rest of the run (non-finite
     samples are skipped); None if the last finite sample is outside the band."""
-    finite = np.isfinite(e)
-    t_ns, e = t_ns[finite], np.asarray(e)[finite]
-    if e.size == 0:
-        return None
-    outside = np.nonzero(np.abs(e) > band)[0]
-    if outside.size == 0:
-        return float(t_ns[0] / 1e9)
-    last = int(outside[-1])
-    if last + 1 >= e.size:
-        return None
-    return float(t_ns[last + 1] / 1e9)
+    return settling_times(t_ns, e, band, band)[0]
+
+
+def settling_times(t_ns: NDArray[np.int64], e: NDArray, band_a: float, band_b: float
+                   ) -> tuple[float | None, float | None]:
+    """:func:`settling_time` for two bands in one scan."""
+    indices = window_stats.settling_indices(window_stats.as_samples(e), float(band_a),
+                                            float(band_b))
+    return tuple(None if i < 0 else float(t_ns[i] / 1e9) for i in indices)
 
 
 def is_open_loop(arrays: Mapping[str, NDArray]) -> bool:
     """True when the run has no commands or only exactly-zero commands."""
-    commands = [np.asarray(arrays[k]) for k in ('u', 'gamma1', 'gamma2') if k in arrays]
-    if not commands:
-        return True
-    values = np.concatenate([_finite(c) for c in commands])
-    return bool(np.all(values == 0.0))
+    return all(_Signal(arrays[k]).max_abs in (None, 0.0)
+               for k in ('u', 'gamma1', 'gamma2') if k in arrays)
 
 
-def _energy_samples(arrays: Mapping[str, NDArray]) -> tuple[NDArray, NDArray, NDArray] | None:
-    """(t_ns, E, V_e) on the energy instants a bag and an in-process run share."""
+def _energy_samples(arrays: Mapping[str, NDArray],
+                    times: tuple[NDArray[np.int64], bool] | None = None
+                    ) -> tuple[NDArray, NDArray, NDArray] | None:
+    """(t_ns, E, V_e) on the energy instants a bag and an in-process run share (``times``:
+    :func:`_times_ns` of the control instants, when the caller has them)."""
     if 'energy' not in arrays:
         return None
     energy = np.asarray(arrays['energy'])
-    beam = np.asarray(arrays.get('beam_energy', np.full(energy.shape, np.nan)))
+    beam = (np.asarray(arrays['beam_energy']) if 'beam_energy' in arrays
+            else np.full(energy.shape, np.nan))
     if 't_energy' in arrays:
         return _ns(arrays['t_energy']), energy, beam
-    t_ns = _ns(arrays['t'])
+    t_ns, increasing = times if times is not None else _times_ns(arrays['t'])
     if 't_profile' in arrays:
         profile = _ns(arrays['t_profile'])
-        if (t_ns.size > 1 and bool(np.all(t_ns[1:] > t_ns[:-1]))
+        if (t_ns.size > 1 and increasing
                 and bool(np.all(profile[1:] >= profile[:-1]))):
             # increasing times: the rows of the profile instants by bisection (np.isin sorts)
             at = np.searchsorted(t_ns, profile)
             at = at[at < t_ns.size]
-            rows = np.zeros(t_ns.size, dtype=bool)
-            rows[at[t_ns[at] == profile[:at.size]]] = True
+            rows = at[t_ns[at] == profile[:at.size]]
+            if rows.size > 1 and not bool(np.all(rows[1:] > rows[:-1])):
+                rows = np.unique(rows)     # a repeated profile instant: its row once
         else:
             rows = np.isin(t_ns, profile)
         return t_ns[rows], energy[rows], beam[rows]
@@ -211,6 +239,8 @@ def metrics_from_arrays(arrays: Mapping[str, NDArray],
                         input_check: Any = None) -> dict[str, Any]:
     """The metrics of :data:`METRIC_DOCS` for one run (bag arrays or in-process arrays).
 
+    Each signal's statistics come from one compiled pass over it (``window_stats``).
+
     :param arrays: ``load_bag(path).arrays()`` or ``closed_loop.run_scenario(...)``.
     :param theta_desired: θd (rad) for e = θ − θd when the run has no controller e (open
         loop); None leaves the e metrics of such a run undefined.
@@ -218,68 +248,77 @@ def metrics_from_arrays(arrays: Mapping[str, NDArray],
         ``input_*`` metrics (None: not a bag, they stay None).
     :return: metric name → float, int, bool, str or None (JSON-ready).
     """
-    t_ns = _ns(arrays['t'])
-    late = _tail_or_mask(t_ns >= late_window_start_ns(t_ns))
-    open_loop = is_open_loop(arrays)
+    t_ns, increasing = times = _times_ns(arrays['t'])
+    late_start_ns = late_window_start_ns(t_ns)
+    if increasing:
+        late = slice(int(np.searchsorted(t_ns, late_start_ns)), None)
+    else:
+        late = _tail_or_mask(t_ns >= late_start_ns)
     m: dict[str, Any] = {name: None for name in METRIC_DOCS}
-    m['open_loop'] = open_loop
     m['duration'] = float((t_ns[-1] - t_ns[0]) / 1e9)
     m['samples'] = int(t_ns.size)
-    m['late_window_start'] = float(late_window_start_ns(t_ns) / 1e9)
+    m['late_window_start'] = float(late_start_ns / 1e9)
     if input_check is not None:
         m['input_complete'] = input_check.complete
         m['input_missing_samples'] = input_check.missing_total
 
-    w = np.asarray(arrays['w_tip'])
-    m['tip_deflection_max_abs'] = _max_abs(w)
-    m['tip_deflection_rms'] = _rms(w)
-    m['tip_deflection_max_abs_late'] = _max_abs(w[late])
-    m['tip_deflection_rms_late'] = _rms(w[late])
+    w = _Signal(arrays['w_tip'], late)
+    m['tip_deflection_max_abs'] = w.max_abs
+    m['tip_deflection_rms'] = w.rms
+    m['tip_deflection_max_abs_late'] = w.max_abs_late
+    m['tip_deflection_rms_late'] = w.rms_late
     if 'phi_tip' in arrays:
-        m['tip_rotation_rms_late'] = _rms(np.asarray(arrays['phi_tip'])[late])
+        m['tip_rotation_rms_late'] = _Signal(arrays['phi_tip'], late).rms_late
     if 'w_profile' in arrays and 't_profile' in arrays:
-        tp = _ns(arrays['t_profile'])
-        rows = tp >= late_window_start_ns(t_ns)
+        rows = _tail_or_mask(_ns(arrays['t_profile']) >= late_start_ns)
         m['deflection_profile_max_abs_late'] = _max_abs(np.asarray(arrays['w_profile'])[rows])
     theta = np.asarray(arrays['theta'])
     m['theta_final'] = _last_finite(theta)
 
     e = np.asarray(arrays['e']) if 'e' in arrays else None
-    if e is not None and np.isfinite(e).any():
+    e_signal = _Signal(e, late) if e is not None else None
+    if e_signal is not None and e_signal.first is not None:
         m['e_source'] = 'controller_state'
     elif theta_desired is not None:
         e = theta - theta_desired
+        e_signal = _Signal(e, late)
         m['e_source'] = 'theta - theta_desired'
     else:
         e = None
         m['e_source'] = 'none'
-    if e is not None:
-        e0 = _finite(e)[0]
-        m['e_initial_abs'] = float(abs(e0))
-        m['e_final_abs'] = float(abs(_finite(e)[-1]))
-        m['e_rms_late'] = _rms(e[late])
-        band = 0.02 * abs(float(e0))
+    if e is not None and e_signal.first is not None:
+        m['e_initial_abs'] = abs(e_signal.first)
+        m['e_final_abs'] = abs(e_signal.last)
+        m['e_rms_late'] = e_signal.rms_late
+        band = 0.02 * abs(e_signal.first)
         m['settling_band_2pct'] = band
-        m['settling_time_2pct'] = settling_time(t_ns, e, band) if band > 0 else None
-        m['settling_time_0p01rad'] = settling_time(t_ns, e, 0.01)
+        settle_2pct, settle_0p01 = settling_times(t_ns, e, band, 0.01)
+        m['settling_time_2pct'] = settle_2pct if band > 0 else None
+        m['settling_time_0p01rad'] = settle_0p01
 
-    zero = np.zeros(t_ns.size)
+    signals = []
     for name in ('u', 'gamma1', 'gamma2'):
-        x = np.asarray(arrays[name]) if name in arrays else zero
-        m[f'{name}_peak_abs'] = _max_abs(x)
-        m[f'{name}_rms'] = _rms(x)
-        m[f'{name}_rms_late'] = _rms(x[late])
-        applied = np.asarray(arrays[f'{name}_applied']) if f'{name}_applied' in arrays else x
-        m[f'{name}_applied_peak_abs'] = _max_abs(applied)
-        m[f'{name}_applied_rms_late'] = _rms(applied[late])
+        # an absent command counts as zero (an open-loop bag without a command topic)
+        x = _Signal(arrays[name] if name in arrays else np.zeros(t_ns.size), late)
+        applied = (_Signal(arrays[f'{name}_applied'], late) if f'{name}_applied' in arrays
+                   else x)
+        signals.append(x)
+        m[f'{name}_peak_abs'] = x.max_abs
+        m[f'{name}_rms'] = x.rms
+        m[f'{name}_rms_late'] = x.rms_late
+        m[f'{name}_applied_peak_abs'] = applied.max_abs
+        m[f'{name}_applied_rms_late'] = applied.rms_late
+    # is_open_loop from the statistics at hand: every finite command sample is zero
+    open_loop = all(x.max_abs in (None, 0.0) for x in signals)
+    m['open_loop'] = open_loop
     m['events'] = int(np.asarray(arrays.get('event_t', ())).size)
 
-    energy = _energy_samples(arrays)
+    energy = _energy_samples(arrays, times)
     if energy is not None and energy[0].size:
         te, total, beam = energy
         m['energy_initial'] = float(total[0])
         m['energy_final'] = float(total[-1])
-        m['beam_energy_rms_late'] = _rms(beam[te >= late_window_start_ns(t_ns)])
+        m['beam_energy_rms_late'] = _rms(beam[_tail_or_mask(te >= late_start_ns)])
     if not open_loop:
         for name in ('K_hat', 'M_hat', 'EI_hat', 'J_hat', 'Ih_hat'):
             if name in arrays:
