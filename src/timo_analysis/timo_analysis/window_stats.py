@@ -176,3 +176,12 @@ def as_samples(x: NDArray) -> NDArray[np.float64]:
     """``x`` as a 1-D float64 array: a view when it already is one (or a contiguous array)."""
     x = np.asarray(x, dtype=np.float64)
     return x if x.ndim == 1 else x.reshape(-1)
+
+
+def warm_up() -> None:
+    """Load (or compile) the kernels now, for the contiguous arrays of the compiled loop (a
+    sweep worker's first run then times its metrics, not their loading)."""
+    x = np.zeros(5)
+    summary(x, 2)
+    last_finite(x)
+    settling_indices(x, 0.1, 0.2)

@@ -585,7 +585,7 @@ def keep_freed_memory() -> bool:
 
 
 def warm_worker(limit_threads: bool = True) -> float:
-    """Load the compiled loop and the compiled stability search in this process once, keep
+    """Load the compiled loop, metrics and stability search in this process once, keep
     freed memory for the next run (:func:`keep_freed_memory`) and, in a worker, limit BLAS to
     one thread for the linearised loop's eigenvalues (what Dask's nanny sets, also for a
     worker started without one: serial and distributed rows agree); return the seconds it
@@ -597,11 +597,13 @@ def warm_worker(limit_threads: bool = True) -> float:
     if _WARM['done']:
         return 0.0
     keep_freed_memory()
+    from timo_analysis import window_stats
     from timo_controller_node.core.gains import ControllerGains
     from timo_controller_node.core.stability import PAPER_PLANT, check_conditions
     from timo_offline.batch_loop import warm_up
     start = time.perf_counter()
     warm_up()
+    window_stats.warm_up()
     check_conditions(PAPER_PLANT, ControllerGains())
     _WARM['done'] = True
     return time.perf_counter() - start
