@@ -15,8 +15,10 @@ Measures, in one run:
   OMP/MKL/OPENBLAS_NUM_THREADS=1, and the sweep's workers set the limit too).  The 200-run
   LocalCluster sweep is ``run_sweep()`` in this process, the 2,000-run one is the ``timo
   sweep`` command (``--no-plots``), whose process tree (the command, the nannies, the
-  workers) is sampled every 0.1 s for its resident memory.  Each LocalCluster time is the
-  whole call: cluster start, worker warm-up, runs, shutdown;
+  workers) is sampled every 0.1 s for its resident memory (RSS; PSS every 5 s: reading smaps
+  is dear, and the sampler runs in this process, outside the tree, where its CPU would come
+  from the workers uncounted; each phase prints this process's CPU and its sampler's).  Each
+  LocalCluster time is the whole call: cluster start, worker warm-up, runs, shutdown;
 * where a run's wall time goes, from the rows of the 200-run serial sweep: the compiled loop
   (``simulation_s``), the stability search and linearised loop (``stability_s``), the metrics
   (``metrics_s``), the rest of the row in the worker, and the sweep's own bookkeeping in the
@@ -28,7 +30,9 @@ The last line is
     overhead_fraction=<x> peak_rss_mib=<n>
 
 with ``sweep_runs_per_s`` and ``parallel_efficiency`` (serial time / (2 × LocalCluster
-time)) of the 2,000-run sweep, ``overhead_fraction`` the median over the 200 serial runs of
+time), wall clock) of the 2,000-run sweep (printed beside it, secondary and not in the
+RESULT: serial time / (LocalCluster time × (2 − the CPUs other processes used meanwhile))),
+``overhead_fraction`` the median over the 200 serial runs of
 (run wall time − simulation + the run's share of the bookkeeping) / simulation, and
 ``peak_rss_mib`` the peak of the ``timo sweep`` process tree (sum of RSS, shared pages counted
 in each process).  Targets (issue 19): sweep_runs_per_s >= 15, parallel_efficiency >= 0.85,
@@ -71,60 +75,89 @@ def _comparable(rows):
 
 
 class Usage:
-    """What a process tree used while a phase ran, sampled every 0.1 s: its peak RSS (summed
-    over the processes) and PSS (a page shared by k processes counts 1/k in each: the RSS sum
-    counts the shared libraries, numba's LLVM among them, in every process), its CPU seconds
-    (per process, the last value seen: a worker that exits keeps what it used), and the CPU
-    the rest of the machine used meanwhile (/proc/stat's busy time minus the tree's): on a
+    """What a process tree used while a phase ran: its peak RSS (summed over the processes,
+    sampled every 0.1 s) and PSS (a page shared by k processes counts 1/k in each: the RSS sum
+    counts the shared libraries, numba's LLVM among them, in every process; sampled every
+    5 s: it reads every process's smaps, ~18 ms of CPU a sample for timo sweep's tree of 5
+    processes; with it every 0.1 s the sampler took 18 % of a CPU, now ~2 %), its
+    CPU seconds (per process, the last value seen: a worker that exits keeps what it used),
+    the CPU of this bench process and of its sampling thread, and the CPU the rest of the
+    machine used meanwhile (/proc/stat's busy time minus the tree's and this process's): on a
     shared machine, what the wall-clock efficiency cannot be separated from."""
+
+    RSS_PERIOD = 0.1
+    TREE_EVERY = 10                     # samples: the tree's process list every 1 s
+    PSS_EVERY = 50                      # samples: PSS every 5 s (it is flat once runs go)
 
     def __init__(self, pid: int | None = None) -> None:
         import psutil
         self.root = psutil.Process(pid)
+        self.inside = self.root.pid == os.getpid()     # this process is part of the tree
+        self.procs = [self.root]
         self.peak = self.peak_pss = self.peak_root = 0
         self.cpu: dict[int, tuple[float, float]] = {}
         self.stop_event = threading.Event()
         self.start_busy = _machine_busy()
+        self.start_own = time.process_time()
+        self.sampler = 0.0
         self.start = time.perf_counter()
-        self._sample()
+        self._sample(full=True)
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
-    def _sample(self) -> None:
+    def _sample(self, full: bool, tree: bool = True) -> None:
         import psutil
-        try:
-            procs = [self.root, *self.root.children(recursive=True)]
-        except psutil.Error:
-            return
+        if tree or full:
+            try:
+                self.procs = [self.root, *self.root.children(recursive=True)]
+            except psutil.Error:
+                pass
         total = pss = 0
-        for proc in procs:
+        for proc in self.procs:
             try:
                 times = proc.cpu_times()
-                info = proc.memory_full_info()
+                if full:
+                    info = proc.memory_full_info()
+                    pss += getattr(info, 'pss', info.rss)
+                else:
+                    info = proc.memory_info()
             except psutil.Error:
                 continue
             used = times.user + times.system
             first = self.cpu.get(proc.pid, (used, used))[0]
             self.cpu[proc.pid] = (first, used)
             total += info.rss
-            pss += getattr(info, 'pss', info.rss)
             if proc.pid == self.root.pid:
                 self.peak_root = max(self.peak_root, info.rss)
         self.peak = max(self.peak, total)
-        self.peak_pss = max(self.peak_pss, pss)
+        if full:
+            self.peak_pss = max(self.peak_pss, pss)
 
     def _run(self) -> None:
-        while not self.stop_event.wait(0.1):
-            self._sample()
+        start = time.thread_time()
+        count = 0
+        while not self.stop_event.wait(self.RSS_PERIOD):
+            count += 1
+            self._sample(full=count % self.PSS_EVERY == 0, tree=count % self.TREE_EVERY == 0)
+        self.sampler = time.thread_time() - start
 
     def close(self) -> Usage:
-        self._sample()
         self.stop_event.set()
         self.thread.join()
+        self._sample(full=True)
         self.wall = time.perf_counter() - self.start
         self.mine = sum(last - first for first, last in self.cpu.values())
-        self.outside = max(0.0, (_machine_busy() - self.start_busy) - self.mine) / self.wall
+        self.own = time.process_time() - self.start_own
+        busy = _machine_busy() - self.start_busy
+        others = busy - self.mine - (0.0 if self.inside else self.own)
+        self.outside = max(0.0, others) / self.wall
         return self
+
+    def own_text(self) -> str:
+        """This bench process's CPU during the phase, and its sampler's share."""
+        where = 'in the tree' if self.inside else 'outside the tree'
+        return (f'bench process {self.own:.2f} CPU s ({where}; its sampler thread '
+                f'{self.sampler:.2f} s)')
 
 
 def _machine_busy() -> float:
@@ -193,7 +226,8 @@ def monte_carlo(spec, folder: Path, runs: int, cli: bool) -> dict:
     serial = run_sweep(spec, folder / f'serial{runs}', serial=True, quiet=True)
     usage.close()
     print(f'  serial {runs}: {serial.seconds:.1f} s ({runs / serial.seconds:.1f} runs/s), '
-          f'{usage.mine:.1f} CPU s; other processes used {usage.outside:.2f} CPUs meanwhile')
+          f'{usage.mine:.1f} CPU s; other processes used {usage.outside:.2f} CPUs meanwhile; '
+          f'{usage.own_text()}')
     out = {'serial': serial, 'serial_cpu': usage.mine}
     if cli:
         path = folder / f'pm50_{runs}.sweep.yaml'
@@ -217,7 +251,7 @@ def monte_carlo(spec, folder: Path, runs: int, cli: bool) -> dict:
               f'(command and workers); other processes used {usage.outside:.2f} CPUs; peak '
               f'RSS {usage.peak / 2**20:.0f} MiB for the process tree (PSS '
               f'{usage.peak_pss / 2**20:.0f} MiB), {usage.peak_root / 2**20:.0f} MiB the '
-              'command itself')
+              f'command itself; {usage.own_text()}')
         out.update(seconds=seconds, rows=rows, peak=usage.peak / 2**20, cpu=usage.mine,
                    outside=usage.outside)
     else:
@@ -228,13 +262,18 @@ def monte_carlo(spec, folder: Path, runs: int, cli: bool) -> dict:
               f'{parallel.batches} batches ({runs / parallel.seconds:.1f} runs/s; worker '
               f'warm-up {max(parallel.warm_seconds.values(), default=float("nan")):.2f} s), '
               f'{usage.mine:.1f} CPU s (this process and the workers); other processes used '
-              f'{usage.outside:.2f} CPUs')
+              f'{usage.outside:.2f} CPUs; {usage.own_text()}')
         out.update(seconds=parallel.seconds, rows=parallel.rows, cpu=usage.mine,
                    outside=usage.outside)
     out['same'] = _comparable(serial.rows) == _comparable(out['rows'])
     out['efficiency'] = serial.seconds / (WORKERS * out['seconds'])
+    # secondary: against the CPUs the rest of the machine left the workers
+    available = max(WORKERS - out['outside'], 1e-9)
+    out['efficiency_available'] = serial.seconds / (out['seconds'] * available)
     print(f'  tables equal: {out["same"]}; parallel efficiency {out["efficiency"]:.2f} '
-          f'(CPU: serial / parallel {out["serial_cpu"] / out["cpu"]:.2f})')
+          f'(wall clock, the RESULT figure; secondary, against the {available:.2f} CPUs the '
+          f'other processes left: {out["efficiency_available"]:.2f}; CPU: serial / parallel '
+          f'{out["serial_cpu"] / out["cpu"]:.2f})')
     return out
 
 
