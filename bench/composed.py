@@ -154,8 +154,8 @@ def run_floor(duration: float) -> dict[str, float]:
     if not match:
         raise RuntimeError(out.stdout + out.stderr)
     missed, count, p99, late_max = (int(g) for g in match.groups())
-    return {'fraction': missed / count, 'p99_us': p99, 'max_us': late_max,
-            'steal': steal_since(mark)}
+    return {'fraction': missed / count, 'periods': count, 'p99_us': p99,
+            'max_us': late_max, 'steal': steal_since(mark)}
 
 
 class Neighbour:
@@ -418,9 +418,10 @@ STUDY = (('none', 'freeze_gc=0'), ('freeze_gc', 'freeze_gc=1'),
          ('all', 'priority=50,cpu=1,lock_memory=1,freeze_gc=1'))
 
 
-def _ratio(stale: float, floor: float) -> float:
-    """stale / floor, with a floor of 0 read as one missed period (no division by zero)."""
-    return round(stale / max(floor, 1e-9), 2)
+def _ratio(twin: dict, floor: dict) -> float:
+    """The twin's stale fraction over the floor loop's miss fraction; a floor that missed
+    nothing is read as one missed period of its run (its resolution: no division by zero)."""
+    return round(twin['fraction'] / max(floor['fraction'], 1 / floor['periods']), 2)
 
 
 def realtime_against_floor(duration: float, domain: int, levers: dict[str, object]
@@ -445,11 +446,11 @@ def realtime_against_floor(duration: float, domain: int, levers: dict[str, objec
         out[f'{key}_stale_fraction'] = round(twin['fraction'], 5)
         if label == 'alone':
             out['realtime_floor_fraction'] = round(floor['fraction'], 5)
-            out['realtime_vs_floor'] = _ratio(twin['fraction'], floor['fraction'])
+            out['realtime_vs_floor'] = _ratio(twin, floor)
             out['steal_fraction'] = round(max(floor['steal'], twin['steal']), 4)
         else:
             out['realtime_neighbour_floor_fraction'] = round(floor['fraction'], 5)
-            out['realtime_neighbour_vs_floor'] = _ratio(twin['fraction'], floor['fraction'])
+            out['realtime_neighbour_vs_floor'] = _ratio(twin, floor)
             out['neighbour_steal_fraction'] = round(max(floor['steal'], twin['steal']), 4)
     return out
 
@@ -467,7 +468,7 @@ def lever_study(duration: float, domain: int) -> None:
                       f'(p99 {twin["p99_us"]:.0f} µs, max {twin["max_us"]:.0f} µs, steal '
                       f'{100 * twin["steal"]:.1f} %) against floor '
                       f'{100 * floor["fraction"]:.3f} % (steal {100 * floor["steal"]:.1f} %): '
-                      f'ratio {_ratio(twin["fraction"], floor["fraction"])}', flush=True)
+                      f'ratio {_ratio(twin, floor)}', flush=True)
         finally:
             if neighbour is not None:
                 neighbour.stop()
