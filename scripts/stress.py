@@ -26,6 +26,7 @@ TIMING_MODULES = (
     'tests/test_recorder.py', 'tests/test_live.py', 'tests/test_composed.py',
     'tests/test_graph.py', 'tests/test_replay_and_topic.py', 'tests/test_realism_graph.py',
     'tests/test_controller_node.py', 'tests/test_two_hosts.py', 'tests/test_fastdds.py',
+    'tests/test_realtime_levers.py', 'tests/test_recorder_bytes.py', 'tests/test_shadow_graph.py',
 )
 HOG = 'while True:\n    pass\n'
 
@@ -64,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs < 1 or args.hogs < 0:
         parser.error(f'--runs = {args.runs} must be >= 1 and --hogs = {args.hogs} >= 0')
     hogs = start_hogs(args.hogs)
+    print(f'test-stress: CPU hogs {" ".join(str(h.pid) for h in hogs) or "none"}', flush=True)
     failed = []
     try:
         if hogs and not hogs_running(hogs):
