@@ -48,6 +48,40 @@ def graph_env(domain_id: int) -> dict[str, str]:
     return env
 
 
+
+#: How long a test waits for a service's answer before it sends an idempotent request again,
+#: s.  A client sees the service as ready once the service's request reader has matched it;
+#: the service's response writer can match the client's reader later, and a response sent
+#: before that is lost (reliable writers keep nothing for readers they do not know yet): on a
+#: loaded machine the first call of a fresh process can then go unanswered for ever.
+RESEND_S = 5.0
+
+
+def idempotent_services() -> tuple[type, ...]:
+    """Services a test may call twice with the effect of once: the parameter services and
+    SetBool (pause on/off).  Not Trigger (/reset)."""
+    from rcl_interfaces.srv import DescribeParameters, GetParameterTypes, ListParameters
+    from std_srvs.srv import SetBool
+    return (ListParameters, DescribeParameters, GetParameters, GetParameterTypes,
+            SetParameters, SetBool)
+
+
+def call_until_answered(client, request, spin_until, timeout: float, resend: bool):
+    """The answer to ``request`` on ``client``, spinning with ``spin_until(condition, s)``;
+    sent again every :data:`RESEND_S` without one when ``resend`` (a late answer to an earlier
+    send is dropped: its pending request is removed)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        future = client.call_async(request)
+        remaining = deadline - time.monotonic()
+        wait = min(remaining, RESEND_S) if resend else remaining
+        if spin_until(future.done, max(wait, 0.0)):
+            return future.result()
+        client.remove_pending_request(future)
+        if time.monotonic() >= deadline:
+            raise TimeoutError(f'service {client.srv_name} did not answer in {timeout:.0f} s'
+                               + (f' (sent every {RESEND_S:.0f} s)' if resend else ''))
+
 class Probe(LoopMonitor):
     """The test's own node: loop streams, diagnostics by node, parameter and service calls."""
 
@@ -75,14 +109,14 @@ class Probe(LoopMonitor):
         self.spin_until(lambda: False, seconds)
 
     def call(self, srv_type, name: str, request, timeout: float = 10.0):
+        """``request`` to service ``name``; an idempotent one (:data:`IDEMPOTENT`) is sent
+        again every :data:`RESEND_S` without an answer, up to ``timeout``."""
         client = self.node.create_client(srv_type, name)
         try:
             if not self.spin_until(client.service_is_ready, timeout):
                 raise TimeoutError(f'service {name} not available')
-            future = client.call_async(request)
-            if not self.spin_until(future.done, timeout):
-                raise TimeoutError(f'service {name} did not answer')
-            return future.result()
+            return call_until_answered(client, request, self.spin_until, timeout,
+                                       resend=srv_type in idempotent_services())
         finally:
             self.node.destroy_client(client)
 

@@ -22,7 +22,7 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 import pytest  # noqa: E402
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
-from graph_support import next_domain_id  # noqa: E402
+from graph_support import call_until_answered, next_domain_id  # noqa: E402
 from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
 from rcl_interfaces.msg import ParameterType, ParameterValue  # noqa: E402
 from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
@@ -153,9 +153,16 @@ class Twin:
         return command, state
 
     def call(self, client, request):
-        future = client.call_async(request)
-        self.spin_until(future.done, 5.0, f'service {client.srv_name}')
-        return future.result()
+        """A parameter service's answer (idempotent: sent again every 5 s without one)."""
+        def spin_until(condition, timeout):
+            deadline = time.monotonic() + timeout
+            while not condition() and time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    pytest.fail(f'controller exited with {self.proc.returncode}:\n'
+                                + self.log.read_text())
+                self.executor.spin_once(timeout_sec=0.02)
+            return condition()
+        return call_until_answered(client, request, spin_until, 60.0, resend=True)
 
     def set_double(self, name: str, value: float):
         request = SetParameters.Request(parameters=[ParameterMsg(
