@@ -484,6 +484,14 @@ def _thread_policies(pid: int) -> set[int]:
     return policies
 
 
+def _set_policies(pid: int, policy: int) -> None:
+    for tid in os.listdir(f'/proc/{pid}/task'):
+        try:
+            os.sched_setscheduler(int(tid), policy, os.sched_param(0))
+        except (ProcessLookupError, PermissionError):   # ended; or not ours to raise
+            pass
+
+
 @pytest.mark.ros
 @pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='SCHED_IDLE is Linux only')
 def test_cpu_priority_normal_by_default_idle_on_request_bad_value_named(tmp_path) -> None:
@@ -501,8 +509,11 @@ def test_cpu_priority_normal_by_default_idle_on_request_bad_value_named(tmp_path
             seen[value] = _thread_policies(recorder.pid)
             assert len(os.listdir(f'/proc/{recorder.pid}/task')) > 3      # rmw/DDS threads
         finally:
+            # seen: back to normal, so that an idle recorder beside busy CPUs (make
+            # test-stress) gets the CPU to stop; SCHED_IDLE runs only when nothing else would
+            _set_policies(recorder.pid, os.SCHED_OTHER)
             recorder.send_signal(signal.SIGINT)
-            assert recorder.wait(timeout=20) == 0
+            assert recorder.wait(timeout=60) == 0
             stop_process(recorder, timeout=5.0)
         assert f'CPU priority {"SCHED_IDLE" if value == "idle" else "normal"}' in log.read_text()
     assert seen == {'idle': {os.SCHED_IDLE}, 'normal': {os.SCHED_OTHER}}
