@@ -220,13 +220,37 @@ class TimeProbe:
     ``clock`` stamp (best effort, so it never counts as a reader the plant waits for or
     repairs) and the plant's latest diagnostics values.  rclpy must be initialised."""
 
-    def __init__(self, namespace: str | None = None) -> None:
+    #: The topics ``start_listeners`` counts on: the plant's telemetry publishers and the
+    #: controller's controller_state.
+    TELEMETRY = (topics.DISTURBANCE, topics.CLOCK, topics.DEFLECTION_PROFILE,
+                 topics.ROTATION_PROFILE, topics.ENERGY, topics.LINK_MARKER,
+                 topics.BOUNDARY_STATE_TRUE, topics.APPLIED_COMMAND, topics.EVENTS,
+                 topics.CONTROLLER_STATE)
+
+    def __init__(self, namespace: str | None = None, listens: bool = False) -> None:
+        """``listens``: also a best-effort reader of every other topic of :data:`TELEMETRY`
+        (bytes dropped), so that a plant and controller started with one more
+        ``start_listeners`` wait for this probe before t = 0: the probe then sees the run's
+        clock from its start however late discovery comes on a loaded machine (best effort:
+        never repaired or waited for at shutdown)."""
         self.node = rclpy.create_node('timo_time_probe', namespace=namespace or '',
                                       start_parameter_services=False)
         self.latest = -1
         self.plant: dict[str, str] = {}
         from rosgraph_msgs.msg import Clock
         self.node.create_subscription(Clock, topics.CLOCK, self._on_clock, topics.CLOCK_QOS)
+        if listens:
+            from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+            quiet = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                               reliability=ReliabilityPolicy.BEST_EFFORT)
+            for name in self.TELEMETRY:
+                if name == topics.CLOCK:
+                    continue
+                type_name = topics.TOPICS[name][0]
+                package, _, message = type_name.split('/')
+                module = __import__(f'{package}.msg', fromlist=[message])
+                self.node.create_subscription(getattr(module, message), name,
+                                              lambda _data: None, quiet, raw=True)
         self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_status,
                                       topics.DIAGNOSTICS_QOS)
         self._executor = rclpy.executors.SingleThreadedExecutor()

@@ -65,7 +65,8 @@ def _start_recorder(output: Path, env, log: Path, **params) -> subprocess.Popen:
 
 def _start_twin(tmp: Path, env, duration: float, listeners: int = 1):
     # start_listeners: t = 0 waits until the recorder is matched on every topic (the clock's
-    # reader included), as `timo demo` does; otherwise the first samples may go unrecorded.
+    # reader included), as `timo demo` does; otherwise the first samples may go unrecorded
+    # (and, with a listening probe, until the probe is: TimeProbe(listens=True)).
     wait = {'start_subscribers': 2, 'start_listeners': listeners}
     controller, _ = start_node('controller', PAPER_SCENARIO, NS, wait,
                                env=env, log_dir=tmp)
@@ -112,11 +113,11 @@ def _recorded_run(tmp: Path, bag: Path, duration: float, during=None,
     probe = None
     if during is not None:               # there from t = 0, taking no part in the loop
         init_rclpy(domain)
-        probe = TimeProbe(NS)
+        probe = TimeProbe(NS, listens=True)
     recorder = _start_recorder(bag, env, tmp / 'recorder.log', **(recorder_params or {}))
     # a recorder of only some topics does not listen to all the telemetry: t = 0 waits for
-    # its boundary_state reader only
-    listeners = 0 if (recorder_params or {}).get('topics') else 1
+    # its boundary_state reader only; a probe is waited for (it must see the run from t = 0)
+    listeners = (0 if (recorder_params or {}).get('topics') else 1) + (probe is not None)
     controller, plant, plant_log = _start_twin(tmp, env, duration, listeners)
     try:
         if during is not None:
@@ -351,7 +352,8 @@ def _stall_recorder(periods: int):
     """A ``during`` hook: once the recorder holds the first 100 periods, stop it (proven
     stopped), let the loop run ``periods`` periods on (read off its clock), resume it."""
     def stall(twin: Twin) -> None:
-        assert twin.probe.wait_for_stamp(100 * TC_NS, 60.0)
+        assert twin.probe.wait_for_stamp(100 * TC_NS, 60.0), (twin.probe.latest,
+                                                              twin.plant_log.read_text())
         stop_proven(twin.recorder)
         stopped_at = twin.probe.latest
         assert twin.probe.wait_for_stamp(stopped_at + periods * TC_NS, 60.0), \
