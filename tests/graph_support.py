@@ -241,15 +241,14 @@ class TimeProbe:
         self.node.create_subscription(Clock, topics.CLOCK, self._on_clock, topics.CLOCK_QOS)
         if listens:
             from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+            from timo_recorder.replay import message_class
             quiet = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                reliability=ReliabilityPolicy.BEST_EFFORT)
             for name in self.TELEMETRY:
                 if name == topics.CLOCK:
                     continue
-                type_name = topics.TOPICS[name][0]
-                package, _, message = type_name.split('/')
-                module = __import__(f'{package}.msg', fromlist=[message])
-                self.node.create_subscription(getattr(module, message), name,
+                self.node.create_subscription(message_class(topics.TOPICS[name][0]), name,
                                               lambda _data: None, quiet, raw=True)
         self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_status,
                                       topics.DIAGNOSTICS_QOS)
