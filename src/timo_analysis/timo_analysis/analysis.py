@@ -192,6 +192,22 @@ class Run:
             yield log_time, deserialize_message(data, msg_type)
 
     @property
+    def inputs_announced(self) -> dict | None:
+        """How the twin's plant said it applied its inputs, from the bag's metadata
+        (:data:`timo_msgs_py.topics.INPUTS_METADATA_KEY`, written by the recorder and by
+        :func:`write_run_bag`): ``{'hold': ['held' | 'lagged'] * 3, 'mode': 'lockstep' |
+        'realtime', 'stale_periods': n, 'fallback_periods': n}``; None for a bag without it
+        (a real arm's, an older recorder's) or with a malformed one."""
+        value = _custom_json(self.custom_data, twin_topics.INPUTS_METADATA_KEY)
+        if not isinstance(value, dict):
+            return None
+        hold = value.get('hold')
+        if (not isinstance(hold, list) or len(hold) != 3
+                or not set(hold) <= {twin_topics.HOLD_HELD, twin_topics.HOLD_LAGGED}):
+            return None
+        return value
+
+    @property
     def open_loop(self) -> bool:
         """True when the bag has no command topic or every command is exactly zero."""
         command = self.joint_states.get(twin_topics.COMMAND)
@@ -684,10 +700,12 @@ class BagWriter:
     for turning an in-process run into the bag the graph would have recorded.
     """
 
-    def __init__(self, directory: str | Path, namespace: str = '/') -> None:
+    def __init__(self, directory: str | Path, namespace: str = '/',
+                 custom_data: Mapping[str, str] | None = None) -> None:
         from timo_recorder.bag_writer import BagWriter as RecorderWriter
 
-        self._bag = RecorderWriter(directory, overwrite=True)
+        self._bag = RecorderWriter(directory, overwrite=True,
+                                   custom_data=dict(custom_data or {}))
         self.directory = self._bag.directory
         self._namespace = '/' + namespace.strip('/')
         self._channels: dict[str, int] = {}
@@ -732,6 +750,9 @@ def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
     per simulated second.  What a run record does not hold is written as zeros: the profile
     rates and the seven energy parts.  Stamps are ``round(t * 1e9)`` ns.  ``topics``: only
     these relative names (default: every one above), e.g. those a shadow twin reads.
+    ``metadata.yaml`` gets the plant's announcement of its inputs as a recorder writes it
+    (:data:`timo_msgs_py.topics.INPUTS_METADATA_KEY`: lock-step, no stale period, lagged
+    where the scenario's time constant is > 0).
 
     :return: the bag directory.
     """
@@ -779,7 +800,12 @@ def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
     if not controller:
         wanted -= {T.COMMAND, T.CONTROLLER_STATE}
     profiles = wanted & {T.DEFLECTION_PROFILE, T.ROTATION_PROFILE, T.ENERGY, T.LINK_MARKER}
-    with BagWriter(directory, namespace) as bag:
+    # what the plant node announces and the recorder writes: a lock-step run, never stale
+    hold = T.input_hold_text(_lagged_inputs(record, command, applied)).split(',')
+    announced = {'hold': hold,
+                 'mode': 'lockstep', 'stale_periods': 0, 'fallback_periods': 0}
+    custom = {T.INPUTS_METADATA_KEY: json.dumps(announced, sort_keys=True)}
+    with BagWriter(directory, namespace, custom_data=custom) as bag:
         next_diagnostics = 0
         for k, stamp in enumerate(stamps.tolist()):
             e = event_rows.get(stamp)
@@ -833,3 +859,24 @@ def write_run_bag(directory: str | Path, record: Mapping[str, NDArray],
                           stamp)
                 next_diagnostics += 1_000_000_000
     return Path(directory)
+
+
+def _lagged_inputs(record: Mapping[str, NDArray], command: NDArray,
+                   applied: NDArray | None) -> list[bool]:
+    """Per input, whether the run's plant lagged it: its scenario's ``<input>_time_constant``
+    > 0 (``record['scenario_yaml']``), else (a record without its scenario) an applied input
+    that a plant holding commands would not apply
+    (:func:`timo_sim_node.core.input_hold.held_inputs`)."""
+    text = record.get('scenario_yaml')
+    if text is not None:
+        import yaml
+
+        from timo_sim_node.core.realism import TIME_CONSTANT_KEYS
+        sections = yaml.safe_load(str(np.asarray(text))) or {}
+        plant = next((body.get('ros__parameters', {}) for name, body in sections.items()
+                      if str(name).rsplit('/', 1)[-1] == twin_topics.PLANT_NODE), {})
+        return [float(plant.get(key, 0.0)) > 0.0 for key in TIME_CONSTANT_KEYS]
+    if applied is None:
+        return [False, False, False]
+    from timo_sim_node.core.input_hold import held_inputs
+    return [not held for held in held_inputs(applied, command)]

@@ -10,7 +10,7 @@ topic                    type                           rate                    
 =======================  =============================  ==========================  ===========
 ``boundary_state``       sensor_msgs/JointState         every control period        CONTROL
 ``boundary_state_true``  sensor_msgs/JointState         every period (sensor model) CONTROL
-``applied_command``      sensor_msgs/JointState         every period (actuators)    CONTROL
+``applied_command``      sensor_msgs/JointState         every period (see below)    CONTROL
 ``events``               sensor_msgs/JointState         at each event               TELEMETRY
 ``command``              sensor_msgs/JointState         one per boundary_state      CONTROL
 ``disturbance``          sensor_msgs/JointState         every control period        CONTROL
@@ -24,10 +24,15 @@ topic                    type                           rate                    
 ``residual``             sensor_msgs/JointState         shadow: one per measurement CONTROL
 =======================  =============================  ==========================  ===========
 
-``boundary_state_true`` (the exact measurement, for analysis: the controller never reads it),
-``applied_command`` (the input the actuators apply) and ``events`` (the plant's parameters
-after each event) carry the realism options of ``timo_sim_node.core.realism``; the plant
-publishes them only when those options are on.
+``boundary_state_true`` (the exact measurement, for analysis: the controller never reads it)
+and ``events`` (the plant's parameters after each event) carry the realism options of
+``timo_sim_node.core.realism``; the plant publishes them only when those options are on.
+``applied_command`` is the input the plant held over each integrated period, stamped with the
+period's start (after saturation; a lagged input's value at that start): published every
+period with an actuator model, and in ``realtime`` mode always, since there the input of a
+period may be a stale command or the zero fallback, which the ``command`` topic does not
+show.  A lock-step plant without actuator model applies each period exactly the command of
+that stamp and does not publish it.
 
 A plant in ``mode: shadow`` (:mod:`timo_sim_node.shadow_node`) follows another arm: it reads
 that arm's ``real/boundary_state`` and ``real/applied_command`` (else ``real/command``), names
@@ -40,6 +45,8 @@ Services: ``reset`` (std_srvs/Trigger: back to the initial state, t = 0), ``paus
 (std_srvs/SetBool: true pauses, false resumes).
 """
 from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -190,6 +197,44 @@ CADENCE: dict[str, str] = {
 RUN_INDEX_KEY = 'run_index'
 CONTROL_PERIOD_KEY = 'control_period_ns'
 PROFILE_DECIMATION_KEY = 'profile_decimation'
+
+#: How the plant applies its inputs (u, γ1, γ2), announced in the same statuses: one word per
+#: input, comma-separated, :data:`HOLD_HELD` (held over the period: the command, saturated)
+#: or :data:`HOLD_LAGGED` (through a first-order actuator lag: it moves within the period).
+INPUT_HOLD_KEY = 'input_hold'
+HOLD_HELD = 'held'
+HOLD_LAGGED = 'lagged'
+#: The plant's counts (since it started) of real-time periods that did not apply the answer
+#: to their measurement: a stale command held, or the zero fallback of a silent controller.
+STALE_PERIODS_KEY = 'stale_commands'
+FALLBACK_PERIODS_KEY = 'fallback_periods'
+#: metadata.yaml custom_data key where a recorder (and ``write_run_bag``) writes the latest
+#: such announcement: JSON of :func:`inputs_announcement`.
+INPUTS_METADATA_KEY = 'timo_recorder.inputs'
+
+
+def input_hold_text(lagged: Sequence[bool]) -> str:
+    """The :data:`INPUT_HOLD_KEY` value of a plant whose inputs are lagged as given."""
+    return ','.join(HOLD_LAGGED if lag else HOLD_HELD for lag in lagged)
+
+
+def inputs_announcement(values: Mapping[str, object]) -> dict | None:
+    """What a plant status (its diagnostic key/values) says of the inputs, or None if it
+    says nothing (an older plant, a real arm): ``{'hold': ['held' | 'lagged'] * 3, 'mode':
+    'lockstep' | 'realtime', 'stale_periods': n, 'fallback_periods': n}``."""
+    text = values.get(INPUT_HOLD_KEY)
+    if not isinstance(text, str):
+        return None
+    hold = text.split(',')
+    if len(hold) != 3 or not set(hold) <= {HOLD_HELD, HOLD_LAGGED}:
+        return None
+    try:
+        stale = int(values.get(STALE_PERIODS_KEY, 0))
+        fallback = int(values.get(FALLBACK_PERIODS_KEY, 0))
+    except (TypeError, ValueError):
+        return None
+    return {'hold': hold, 'mode': str(values.get('mode', '')), 'stale_periods': stale,
+            'fallback_periods': fallback}
 
 
 def published_key(topic: str) -> str:

@@ -67,7 +67,10 @@ the recorder listens to the plant's statuses whatever it records, checks its bag
 the latest at the end (``complete`` and ``completeness`` in the report, the key
 ``timo_recorder.completeness`` of custom_data) and logs an error with the numbers when
 samples are missing, those after its last sample included (what a recorder that fell behind
-never heard of).  The nodes, at shutdown, wait (at most
+never heard of).  The same statuses say how the plant applies its inputs (held or lagged
+per input, and its stale and fallback periods in real time): the latest is written as
+``timo_recorder.inputs`` of custom_data (:func:`timo_msgs_py.topics.inputs_announcement`;
+absent when no status said it, e.g. a real arm).  The nodes, at shutdown, wait (at most
 :data:`timo_msgs_py.runtime.FLUSH_TIMEOUT_S`) until their reliable readers acknowledged the
 end of the run, so a recorder that lags gets the tail and the final status before the
 writers are gone.
@@ -250,6 +253,9 @@ class RecorderNode(Node):
         # whatever topics are recorded, so the bag can say what it misses after its last sample.
         from diagnostic_msgs.msg import DiagnosticArray
         self.spans = RunSpans()
+        #: The plant's latest word on how it applies its inputs (topics.inputs_announcement),
+        #: written into metadata.yaml (topics.INPUTS_METADATA_KEY); None: none came.
+        self.inputs_announced: dict | None = None
         self._status_subscription = self.create_subscription(
             DiagnosticArray, topics.DIAGNOSTICS, self._on_status, topics.DIAGNOSTICS_QOS)
         self.error: str | None = None
@@ -288,7 +294,11 @@ class RecorderNode(Node):
         from timo_msgs_py import topics
         for status in message.status:
             if status.name == topics.PLANT_NODE:
-                self.spans.observe({kv.key: kv.value for kv in status.values})
+                values = {kv.key: kv.value for kv in status.values}
+                self.spans.observe(values)
+                announced = topics.inputs_announcement(values)
+                if announced is not None:
+                    self.inputs_announced = announced
 
     def _on_lost(self, topic: str, info) -> None:
         lost = int(getattr(info, 'total_count_change', 1) or 1)
@@ -421,6 +431,10 @@ class RecorderNode(Node):
             'timo_recorder.cache_drops': json.dumps(cache_drops, sort_keys=True),
             'timo_recorder.report': json.dumps(report, sort_keys=True),
         })
+        if self.inputs_announced is not None:
+            from timo_msgs_py.topics import INPUTS_METADATA_KEY
+            self.bag.custom_data[INPUTS_METADATA_KEY] = json.dumps(
+                self.inputs_announced, sort_keys=True)
         try:
             self.bag.close()
         except OSError as error:

@@ -14,7 +14,9 @@ Realism options (:mod:`timo_sim_node.core.realism`; every one off by default, an
 period does no extra work beyond a check): with a sensor model ``boundary_state`` carries the
 noisy, biased, quantised, delayed measurement and ``boundary_state_true`` the exact one; with
 actuator limits or lags the command reaches the plant saturated and lagged, and
-``applied_command`` carries the input applied over each period (from its stamp on); an event
+``applied_command`` carries the input applied over each period (from its stamp on; in
+``realtime`` mode it is published every period with or without actuator model: the answer,
+a stale command or the zero fallback, as held); an event
 (``events``) changes the plant's parameters at its control instant, before that instant's
 measurement, is logged and published on ``events``.  The node calls the same objects as the
 one-process loop, in the same order, so the graph stays bit for bit equal to it; the noise is
@@ -68,6 +70,14 @@ published before stays published (and recorded).
 Parameter changes are validated as a whole (a refused change names the parameter and the
 allowed range and leaves the running value; the callback never raises); plant, grid and run
 settings take effect at the next ``reset``, ``real_time_factor`` and the time-outs at once.
+
+Inputs announced: every ``diagnostics`` status says how the plant applies its inputs
+(:data:`timo_msgs_py.topics.INPUT_HOLD_KEY`, e.g. ``held,lagged,held``: lagged where that
+input's actuator time constant is > 0) beside the counts of real-time periods that did not
+apply their answer (``stale_commands``, ``fallback_periods``); a recorder writes the latest
+into the bag's metadata (:data:`timo_msgs_py.topics.INPUTS_METADATA_KEY`), so that a replay
+(``timo calibrate``, ``timo shadow``) holds the inputs as this plant held them
+(:mod:`timo_sim_node.core.input_hold`).
 
 Wire format: the loop's messages are written as CDR bytes by :mod:`timo_msgs_py.cdr` (the
 bytes rclpy would write, in one ``struct`` call) and published through
@@ -538,6 +548,10 @@ class PlantNode(Node):
         """Apply ``command`` over one control period and publish the next sample."""
         actuators = self._actuators
         if actuators is None:
+            if self.settings.mode == 'realtime':
+                # what was held: the answer, a stale command or the zero fallback
+                self._pub_applied.publish_bytes(
+                    convert.applied_command_to_cdr(command, self._stamp()))
             self.plant.advance(self.run.steps_per_period, command)
         else:
             stamp = self._stamp()
@@ -618,7 +632,7 @@ class PlantNode(Node):
                                      topics.ENERGY, topics.LINK_MARKER), profiles))
         if self._sensor is not None:
             counts[topics.BOUNDARY_STATE_TRUE] = samples
-        if self._actuators is not None:
+        if self._actuators is not None or self.settings.mode == 'realtime':
             counts[topics.APPLIED_COMMAND] = done
         return counts
 
@@ -887,7 +901,9 @@ class PlantNode(Node):
             'diverged': self.diverged or '',
             'controller_silent_s': f'{now - self._last_command_wall:.2f}',
         }
-        values.update(self._counts)
+        values.update(self._counts)         # stale_commands, fallback_periods among them
+        values[topics.INPUT_HOLD_KEY] = topics.input_hold_text(
+            tau > 0.0 for tau in self.realism.actuator.time_constants)
         values[topics.RUN_INDEX_KEY] = self._run_index
         values[topics.CONTROL_PERIOD_KEY] = round(self.run.control_period * 1e9)
         values[topics.PROFILE_DECIMATION_KEY] = self.run.profile_decimation
