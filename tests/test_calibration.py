@@ -29,7 +29,7 @@ from timo_offline import calibration as cal
 from timo_offline.batch_loop import replay_inputs, run_compiled
 from timo_offline.closed_loop import replay_reference
 from timo_offline.scenario import CONFIG_DIR, load_scenario
-from timo_sim_node.core import PlantParameters
+from timo_sim_node.core import PlantParameters, input_hold
 from timo_sim_node.core.disturbances import paper_disturbance, scaled
 
 TRUTH_ARM = CONFIG_DIR / 'truth_arm.yaml'
@@ -111,19 +111,35 @@ def test_replaying_a_bag_s_applied_inputs_gives_the_arm_s_exact_measurement(
 
 
 def test_held_or_sampled_inputs_are_told_apart() -> None:
-    """held_inputs: an applied input equal to the command, saturated at its bound, a stale
-    command held in real time (the previous applied value) or the zero fallback is held; a
-    lag's output (a_k ≠ c_k and ≠ a_{k−1}) is sampled; applied inputs without commands are
-    sampled."""
-    command = np.array([[3.0, 0.5, 2.0], [4.0, 0.6, 2.5], [5.0, 0.7, 3.0], [1.0, 0.8, 3.5]])
+    """input_hold (the one rule of calibration and shadow): a command is always held; an
+    applied input equal to the command, saturated at its bound, a stale command held in real
+    time (the previous applied value, or a late answer: an earlier command applied a period
+    after), or the zero fallback is held; a lag's output (a_k ≠ c_k, ≠ a_{k−1}, no earlier
+    command) is sampled; applied inputs without commands are held as the plant announced,
+    else sampled."""
+    command = np.array([[3.0, 0.5, 2.0], [4.0, 0.6, 2.5], [5.0, 0.7, 3.0], [1.0, 0.8, 3.5],
+                        [1.5, 0.9, 4.0]])
     held = command.copy()
     held[:, 0] = np.clip(command[:, 0], -4.5, 4.5)       # saturated at 4.5
     held[2, 1] = held[1, 1]                               # a stale command held
-    held[3, 1] = 0.0                                      # the fallback
-    lagged = command[:, 2] * (1.0 - np.exp(-np.arange(1, 5) / 2.0))
+    held[3, 1] = command[2, 1]                            # the late answer, a period after
+    held[4, 1] = 0.0                                      # the fallback
+    lagged = command[:, 2] * (1.0 - np.exp(-np.arange(1, 6) / 2.0))
     applied = np.column_stack([held[:, 0], held[:, 1], lagged])
-    assert list(cal.held_inputs(applied, command)) == [True, True, False]
-    assert list(cal.held_inputs(applied, None)) == [False, False, False]
+    assert list(input_hold.held_inputs(applied, command)) == [True, True, False]
+    rule = input_hold.input_hold
+    assert rule('applied_command', applied, command).held == (True, True, False)
+    assert rule('command').held == (True, True, True)
+    assert rule('applied_command', applied).held == (False, False, False)
+    assert 'sampled' in rule('applied_command', applied).reasons[0]
+    assert rule('applied_command', applied, None, (True, False, True)).held == (
+        True, False, True)
+    # a later command is no explanation: a_k = c_{k+1} is a lead, not a hold
+    early = command.copy()
+    early[1, 1] = command[3, 1]
+    assert list(input_hold.held_inputs(early, command)) == [True, False, True]
+    with pytest.raises(ValueError, match='source'):
+        rule('cmd')
 
 
 def test_modes_match_the_euler_bernoulli_cantilever() -> None:

@@ -13,11 +13,16 @@ same inputs) from the scenario's initial state and with the scenario's disturban
 
     ŷ_k = y_{max(k − d, 0)}(p) + b                (d: ``sensor_delay``, b: ``bias_<channel>``)
 
-An input is replayed *held* over its period (zero-order hold) when every applied value is one a
-plant holding commands applies (the command, its saturation bound, the previous value: a stale
-command held in real time, or 0: the fallback; :func:`held_inputs`); otherwise (a lagged or
-measured actuator output) it is a signal sampled at the plant's step ends, linear between the
-recorded instants, as the plant applies a lagged input.
+How the inputs are held is the one rule of :mod:`timo_sim_node.core.input_hold` (which
+``timo shadow`` and the shadow node read too): a plant holds its command over the period, so
+``command`` is always replayed held (zero-order hold), through the scenario's actuator model
+when it has one (saturation; a lag's output sampled, :func:`actuated`); ``applied_command`` is
+held per input where every value is explained by the command (the command, its saturation
+bound, an earlier command held in real time, the previous value, the zero fallback) and
+sampled otherwise (a lag's or a measured actuator's output: linear between the recorded
+instants, as the plant takes a lagged input at its step ends); ``applied_command`` alone is
+held as the plant announced it in the bag's metadata (the twin's bags), else sampled, and
+``calibration.json`` says so.
 
 The fit minimises Σ_k Σ_c ((y_k,c − ŷ_k,c)/σ_c)² over the chosen keys (:data:`CALIBRATABLE`;
 default :data:`PHYSICAL_KEYS`) with SciPy's ``least_squares`` (trust-region reflective, bounds):
@@ -26,15 +31,35 @@ the physical parameters and ``disturbance_scale`` as x = ln(p/p_prior), bounded 
 unbounded, with analytic Jacobian columns.  The Jacobian of the others is forward differences
 of whole replays (one per parameter, step :data:`FD_STEP` in x).
 
-Noise levels σ_c
-----------------
+Noise levels σ_c, and a misfit
+------------------------------
 Not known for an arm: estimated.  The first stage weighs each channel by a robust estimate of
-its white-noise level from the data alone (MAD of the second differences, which remove a
-smooth signal sampled at the control rate); every later stage by the RMS of that channel's own
-residual at the previous stage's estimate; the last stage repeats until σ changes by less than
-1 %.  This is maximum likelihood with an unknown noise variance per channel.  σ_c is floored at
-1e-9 of the channel's spread (a noise-free channel must not get an infinite weight).  The final
-σ_c (residual RMS: noise, quantisation and whatever the model misses) is ``noise_sigma``.
+its white-noise level from the data alone (:func:`sensor_noise`: MAD of the second
+differences, which remove a smooth signal sampled at the control rate); every later stage by
+the RMS of that channel's own residual at the previous stage's estimate; the last stage
+repeats until σ changes by less than 1 %.  This is maximum likelihood with an unknown noise
+variance per channel (the weights floored at 1e-9 of the channel's spread).
+
+The residual RMS is what the model leaves, noise and misfit together; the data-only level is
+the sensor's alone.  So after the fit each channel's residual RMS is compared with its
+data-only level: above :data:`MISFIT_FACTOR` (3) times it, the model does not explain that
+channel (an unmodelled lag, a wrong input hold, a wrong model): the calibration is a
+**misfit** (``fit``), no parameter is "well" (``untrusted``), and ``timo calibrate`` says so per
+channel and exits with :data:`MISFIT_EXIT_CODE`.  Why 3: a right model leaves the sensor's
+noise, ratio 1 (quantisation included); the data-only level of a smooth noise-free channel is
+an upper bound (the signal's own curvature at the sampling rate), so a right model stays
+below 1 there; 3 leaves room for the MAD's sampling error (a few % at 10⁴ samples) and for
+noise that is not white, while the misfits seen (a sampled command, an unmodelled 5 ms lag)
+are 30-3000 times the level.  ``noise_sigma`` (what a shadow's band uses) is the data-only
+level, never the residual: a misfit must not widen the bands that would show it.
+
+The data's resolution floors that level (:func:`sensor_noise`): a channel whose values lie
+on a grid of step q (a quantised sensor; found from the data: every value a whole multiple of
+the smallest step between successive samples) has at least the rounding error's q/√12; a
+channel with no noise above float64's resolution and no curvature either (constant: the
+second differences are exactly 0) gets :data:`EXACT_FLOOR` of its scale, the relative
+accuracy that the compiled replay keeps over a long run (the sums' order changes the last
+bits; a band below that would call rounding a fault).
 
 A poor start
 ------------
@@ -92,7 +117,7 @@ from timo_msgs_py import layout
 from timo_msgs_py import topics as twin_topics
 from timo_offline.batch_loop import replay_inputs
 from timo_offline.scenario import PLANT_SECTION, Scenario
-from timo_sim_node.core import PlantParameters, natural_frequencies, realism
+from timo_sim_node.core import PlantParameters, input_hold, natural_frequencies, realism
 from timo_sim_node.core.disturbances import resolve
 
 #: The seven physical parameters of eqs. (2)-(7): ρ, M, EI, Iρ, J, Ih, K (the default keys).
@@ -127,6 +152,16 @@ WEAK_NONLINEARITY = 1.2
 MODES = 5
 #: Relative floor of σ_c: a fraction of the channel's spread.
 SIGMA_FLOOR = 1e-9
+#: A channel's residual RMS above this many times its data-only noise level: a misfit.
+MISFIT_FACTOR = 3.0
+#: Exit status of ``timo calibrate`` on a misfit (without ``--accept-misfit``).
+MISFIT_EXIT_CODE = 3
+#: Noise floor of a channel without noise or curvature, relative to its spread (absolute,
+#: in the channel's unit, when it has none): the module docstring.
+EXACT_FLOOR = 1e-9
+#: Successive differences within this fraction of a whole multiple of the smallest one: the
+#: channel is quantised at that step (float64 sums of k q + b stay far inside it).
+QUANTUM_TOLERANCE = 1e-6
 #: Evaluations allowed to one least-squares fit.
 MAX_EVALUATIONS = 100
 #: Cost of a parameter set the plant refuses (leapfrog bound) or a replay that blows up, per
@@ -216,6 +251,9 @@ class Recording:
     :ivar held: per input, held over its period (True) or sampled (False); module docstring.
     :ivar input_topic: ``applied_command`` or ``command``.
     :ivar period: the control period Tc of the rows, s.
+    :ivar hold: why each input is held or sampled (:mod:`timo_sim_node.core.input_hold`).
+    :ivar notes: what the replay of this recording cannot know (e.g. stale periods of a
+        real-time run recorded without ``applied_command``); in ``calibration.json``.
     """
 
     source: str
@@ -224,6 +262,8 @@ class Recording:
     held: tuple[bool, bool, bool]
     input_topic: str
     period: float
+    hold: input_hold.InputHold | None = None
+    notes: tuple[str, ...] = ()
 
     @property
     def rows(self) -> int:
@@ -302,32 +342,91 @@ def recording_from_run(run, scenario: Scenario) -> Recording:
     if applied is None and command is None:
         raise CalibrationError(f'{source}: neither {twin_topics.APPLIED_COMMAND} nor '
                                f'{twin_topics.COMMAND}: the inputs to replay are missing')
-    topic = twin_topics.APPLIED_COMMAND if applied is not None else twin_topics.COMMAND
-    inputs = applied if applied is not None else command
-    held = tuple(bool(h) for h in held_inputs(inputs, command if applied is not None else None))
-    return _trimmed(Recording(source, measurement, inputs, held, topic, period))
+    announced = getattr(run, 'inputs_announced', None)
+    notes: list[str] = []
+    if applied is not None:
+        hold = input_hold.input_hold(input_hold.APPLIED_COMMAND, applied, command,
+                                     _announced_hold(announced))
+        topic, inputs = twin_topics.APPLIED_COMMAND, applied
+        if command is None:
+            notes.append(hold.reasons[0] if hold.all_held or hold.none_held
+                         else '; '.join(hold.reasons))
+    else:
+        hold = input_hold.input_hold(input_hold.COMMAND)
+        topic = twin_topics.COMMAND
+        inputs, held = actuated(command, scenario.realism.actuator, scenario.plant.time_step,
+                                scenario.steps_per_period)
+        if not all(held):
+            lagged = [f for f, h in zip(layout.COMMAND_FIELDS, held, strict=True) if not h]
+            notes.append('the commands went through the scenario\'s actuator lags ('
+                         + ', '.join(lagged) + '): their outputs are sampled')
+            hold = replace(hold, held=held)
+        stale = _stale_periods(announced)
+        if stale:
+            notes.append(f'the plant announced {stale} periods in which it did not apply the '
+                         'answering command (stale commands held or the zero fallback, real '
+                         f'time): this bag has no {twin_topics.APPLIED_COMMAND}, so those '
+                         'periods replay the wrong input; record applied_command')
+    return _trimmed(Recording(source, measurement, inputs, hold.held, topic, period,
+                              hold=hold, notes=tuple(notes)))
 
 
-def held_inputs(applied: NDArray, command: NDArray | None) -> NDArray[np.bool_]:
-    """Per input: True (zero-order hold) when every applied value is what a plant holding
-    commands applies: the command of that instant, ±its saturation bound, the previous
-    applied value (a real-time plant holding a stale command) or 0 (its fallback without a
-    controller); False (a sampled signal) otherwise, e.g. a lag's output, which moves every
-    period.  Without the command (applied only): False."""
-    if command is None:
-        return np.zeros(layout.COMMAND_SIZE, dtype=bool)
-    out = np.ones(layout.COMMAND_SIZE, dtype=bool)
+def _announced_hold(announced) -> tuple[bool, bool, bool] | None:
+    """Per input, held as the plant announced it (a bag's metadata, ``Run.inputs_announced``:
+    ``{"hold": ["held" | "lagged", ×3], ...}``), or None."""
+    if not isinstance(announced, dict):
+        return None
+    hold = announced.get('hold')
+    if not isinstance(hold, (list, tuple)) or len(hold) != layout.COMMAND_SIZE:
+        return None
+    return tuple(str(h) == 'held' for h in hold)
+
+
+def _stale_periods(announced) -> int:
+    """Periods the plant announced it did not apply the answering command (0 if unknown)."""
+    if not isinstance(announced, dict):
+        return 0
+    total = 0
+    for key in ('stale_periods', 'fallback_periods'):
+        try:
+            total += int(announced.get(key) or 0)
+        except (TypeError, ValueError):
+            pass
+    return total
+
+
+def actuated(command: NDArray[np.float64], model: realism.ActuatorModel, time_step: float,
+             steps: int) -> tuple[NDArray[np.float64], tuple[bool, bool, bool]]:
+    """The inputs a plant holding ``command`` applies through the scenario's actuators
+    (:class:`timo_sim_node.core.realism.Actuators`): each command saturated at its bound and
+    held over its period; a lagged input's output a(t_k) at each period's start, sampled
+    (exact at one plant step a period, linear between the step ends otherwise).
+
+    :return: (R, 3) inputs and, per input, held (True) or sampled (False).
+    """
+    if not model.enabled:
+        return command, (True, True, True)
+    inputs = command.copy()
+    for i, bound in enumerate(model.limits):
+        if bound > 0.0:
+            inputs[:, i] = np.clip(inputs[:, i], -bound, bound)
+    factors = model.lag_factors(time_step)
+    held = tuple(tau <= 0.0 for tau in model.time_constants)
     for i in range(layout.COMMAND_SIZE):
-        a, c = applied[:, i], command[:, i]
-        known = np.isfinite(a)
-        if not known.any():
+        if held[i]:
             continue
-        bound = np.max(np.abs(a[known]))
-        previous = np.concatenate([[np.nan], a[:-1]])
-        explained = ((a == c) | ((np.abs(a) == bound) & (np.abs(c) >= bound))
-                     | (a == previous) | (a == 0.0))
-        out[i] = bool(np.all(explained[known]))
-    return out
+        factor, a = factors[i], 0.0
+        column = inputs[:, i].tolist()
+        out = np.empty(len(column))
+        for k, target in enumerate(column):
+            out[k] = a
+            if target != target:              # no command: the rows past the last one
+                out[k:] = np.nan
+                break
+            for _ in range(steps):            # the same operations as Actuators.advance
+                a = target + (a - target) * factor
+        inputs[:, i] = out
+    return inputs, held
 
 
 def _trimmed(recording: Recording) -> Recording:
@@ -485,6 +584,14 @@ class Calibration:
     seconds: float
     evaluations: int
     delay_profile: dict[int, float] = field(default_factory=dict)
+    #: per channel, the sensor's noise level from the data alone (:func:`sensor_noise`; the
+    #: same array as ``noise_sigma``) and the fit's residual RMS (``rmse``)
+    data_noise: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    residual_rms: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    #: 'ok', or 'misfit' when a channel's residual is above MISFIT_FACTOR × its level
+    fit: str = 'ok'
+    #: channel → residual RMS / level, the misfit channels only
+    misfit: dict[str, float] = field(default_factory=dict)
 
     @property
     def holdout_source(self) -> str | None:
@@ -666,7 +773,8 @@ def noise_floor(recordings: Sequence[Recording]) -> NDArray[np.float64]:
 
 def difference_noise(recordings: Sequence[Recording]) -> NDArray[np.float64]:
     """White-noise σ per channel from the data alone: 1.4826 MAD(Δ²y)/√6 (Δ² y of white noise
-    has variance 6σ²; the MAD ignores the few samples at sharp fronts)."""
+    has variance 6σ²; the MAD ignores the few samples at sharp fronts), at least
+    :func:`noise_floor`."""
     parts = []
     for r in recordings:
         d2 = r.measurement[2:] - 2.0 * r.measurement[1:-1] + r.measurement[:-2]
@@ -674,6 +782,45 @@ def difference_noise(recordings: Sequence[Recording]) -> NDArray[np.float64]:
     d2 = np.concatenate(parts)
     mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
     return np.maximum(1.4826 * mad / math.sqrt(6.0), noise_floor(recordings))
+
+
+def quantum(recordings: Sequence[Recording]) -> NDArray[np.float64]:
+    """Per channel, the step q of the grid its values lie on (every difference between
+    successive samples a whole multiple of the smallest non-zero one, to
+    :data:`QUANTUM_TOLERANCE`), or 0 where they do not (a continuous channel)."""
+    out = np.zeros(layout.MEASUREMENT_SIZE)
+    for c in range(layout.MEASUREMENT_SIZE):
+        steps = np.concatenate([np.abs(np.diff(r.measurement[r.present, c]))
+                                for r in recordings])
+        steps = steps[steps > 0.0]
+        if steps.size < 2:
+            continue
+        q = float(steps.min())
+        multiples = steps / q
+        if np.all(np.abs(multiples - np.rint(multiples)) <= QUANTUM_TOLERANCE
+                  * np.maximum(multiples, 1.0)):
+            out[c] = q
+    return out
+
+
+def sensor_noise(recordings: Sequence[Recording]) -> NDArray[np.float64]:
+    """The sensor's noise level per channel from the data alone, floored at the data's
+    resolution (module docstring): max(:func:`difference_noise`, q/√12 of a quantised
+    channel, :data:`EXACT_FLOOR` × its spread, or EXACT_FLOOR where it has none)."""
+    stacked = np.concatenate([r.measurement[r.present] for r in recordings])
+    spread = np.std(stacked, axis=0)
+    floor = np.where(spread > 0.0, EXACT_FLOOR * spread, EXACT_FLOOR)
+    return np.maximum.reduce([difference_noise(recordings), quantum(recordings) / math.sqrt(12),
+                              floor])
+
+
+def misfit_channels(residual_rms: NDArray[np.float64], level: NDArray[np.float64]
+                    ) -> dict[str, float]:
+    """Channel → residual RMS / data-only level, for every channel above
+    :data:`MISFIT_FACTOR` (module docstring)."""
+    ratio = residual_rms / level
+    return {name: float(ratio[i]) for i, name in enumerate(CHANNELS)
+            if not ratio[i] <= MISFIT_FACTOR}
 
 
 def _window_rows(problem: _Problem, seconds: float, period: float) -> list[int]:
@@ -1000,7 +1147,11 @@ def _result(problem: _Problem, solution, scenario: Scenario, keys: tuple[str, ..
     quantile = float(stdtrit(dof, 0.975))     # Student's t, two-sided 95 %
     values = problem.values_of(x)
     sigma = problem.sigma
-    curvature = _curvature(problem, x, cov, quantile, solution.cost, s2)
+    # residuals all exactly 0 (data without noise, replayed by its own model): the intervals
+    # are points and the cost has no scale to profile
+    exact_fit = not s2 > 0.0
+    curvature = ([(math.nan, math.nan)] * len(problem.keys) if exact_fit
+                 else _curvature(problem, x, cov, quantile, solution.cost, s2))
     parameters: dict[str, ParameterResult] = {}
     for i, k in enumerate(problem.keys):
         half = quantile * sd[i]
@@ -1024,7 +1175,8 @@ def _result(problem: _Problem, solution, scenario: Scenario, keys: tuple[str, ..
             float(relative), float(vif[i]), curvature=curvature[i])
     for i, k in enumerate(problem.keys):
         result = parameters[k]
-        if (result.constrained != 'weak' and k not in profile) or not math.isfinite(sd[i]):
+        if ((result.constrained != 'weak' and k not in profile) or not math.isfinite(sd[i])
+                or exact_fit):
             continue
         low, high, opened = _profile_interval(problem, x, cov, i, quantile, solution.cost, s2)
         if problem.log[i]:
@@ -1058,11 +1210,24 @@ def _result(problem: _Problem, solution, scenario: Scenario, keys: tuple[str, ..
     f_prior = modes(scenario.plant)
     f_fit = modes(calibrated.plant)
     f_ci = _frequency_intervals(problem, x, cov, log_index, quantile, f_fit)
+    level = sensor_noise(recordings)
+    misfit = misfit_channels(rmse, level)
+    if misfit:
+        for result in parameters.values():
+            if result.constrained == 'well':
+                result.constrained = 'untrusted'
     _explain(parameters, corr, problem.keys, calibrated.plant, sigma)
+    if misfit:
+        for result in parameters.values():
+            result.why = ('the model does not explain the data (misfit: '
+                          + ', '.join(misfit) + '), so no interval can be trusted'
+                          + (f'; {result.why}' if result.why else ''))
     return Calibration(
         scenario=scenario, calibrated=calibrated, keys=keys, parameters=parameters,
         values=values, prior_values=prior, correlation=corr, correlation_keys=problem.keys,
-        noise_sigma=sigma.copy(), rmse=rmse, rmse_prior=rmse_prior, holdout_rmse=holdout_rmse,
+        noise_sigma=level.copy(), data_noise=level, residual_rms=rmse,
+        fit='misfit' if misfit else 'ok', misfit=misfit, rmse=rmse, rmse_prior=rmse_prior,
+        holdout_rmse=holdout_rmse,
         frequencies_prior=f_prior, frequencies=f_fit, frequencies_ci95=f_ci,
         cost_per_dof=s2, residual_count=m, stages=stages, recordings=recordings,
         holdout=holdout, seconds=0.0, evaluations=0, delay_profile=delay_profile)
