@@ -33,5 +33,10 @@ setup(
             # where `ros2 run` looks for it.
             'controller_node = timo_controller_node.controller_node:main',
         ],
+        # Controllers by short name (timo_controller_node.plugins.load_controller): any
+        # installed distribution can add its own to this group.
+        'timo.controllers': [
+            'paper = timo_controller_node.plugins:PaperController',
+        ],
     },
 )

@@ -150,3 +150,39 @@ def update_into(state: NDArray[np.float64], m: NDArray[np.float64], g: NDArray[n
     diagnostics[1] = zeta1
     diagnostics[2] = zeta2
     diagnostics[3] = zeta3
+
+
+#: Size of the state vector of :func:`paper_step`: the estimates used in the last command
+#: (8), e and ζ1-3 of that sample (4), the estimates for the next sample (8).
+PAPER_STEP_STATE_SIZE = 2 * STATE_SIZE + DIAGNOSTICS_SIZE
+_NEXT = STATE_SIZE + DIAGNOSTICS_SIZE
+
+
+def paper_initial_vector(gains: ControllerGains) -> NDArray[np.float64]:
+    """x(0) of :func:`paper_step`: the initial estimates, e and ζ NaN (no sample yet)."""
+    x = np.full(PAPER_STEP_STATE_SIZE, np.nan)
+    estimates = np.array([gains.k_hat0, gains.m_hat0, gains.ei_hat0, gains.j_hat0,
+                          gains.ih_hat0, gains.d1_hat0, gains.d2_hat0, gains.d3_hat0])
+    x[:STATE_SIZE] = estimates
+    x[_NEXT:] = estimates
+    return x
+
+
+def paper_parameter_vector(gains: ControllerGains) -> NDArray[np.float64]:
+    """p of :func:`paper_step`: :func:`gains_vector` then Tc (19 entries)."""
+    return np.append(gains_vector(gains), gains.control_period)
+
+
+@njit(cache=True)
+def paper_step(t: float, y: NDArray[np.float64], x: NDArray[np.float64],
+               p: NDArray[np.float64], u: NDArray[np.float64]) -> None:  # pragma: no cover
+    """The plug-in form of :func:`update_into` (``timo_controller_node.plugins`` protocol).
+
+    ``x`` (20,): x[0:8] the estimates used in this command (copied from x[12:20], the held
+    ones), x[8:12] e, ζ1-3 of this sample, x[12:20] the estimates after its Euler step; ``p``
+    (19,): the gains vector then Tc.  The arithmetic is :func:`update_into`'s, so the bits are.
+    """
+    for i in range(STATE_SIZE):
+        x[i] = x[_NEXT + i]
+    update_into(x[_NEXT:], y, p[:GAIN_VECTOR_SIZE], p[GAIN_VECTOR_SIZE], u,
+                x[STATE_SIZE:_NEXT])
