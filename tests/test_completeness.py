@@ -147,7 +147,7 @@ def test_applied_inputs_are_one_per_integrated_period() -> None:
 def test_a_stale_span_is_not_called_complete() -> None:
     """The statuses stopped reaching the recorder 10 s before it stopped, the run not finished:
     nothing missing up to the last status, yet completeness unknown; with samples missing up
-    to there, incomplete, saying that more may be missing."""
+    to there, incomplete, saying that more may be missing.  A status 1 s old is no better."""
     spans = RunSpans()
     spans.observe(status(0, 1), now=0.0)
     spans.observe(status(0, 401), now=1.0)
@@ -157,9 +157,11 @@ def test_a_stale_span_is_not_called_complete() -> None:
     check = spans.check({'boundary_state': segments(periods(0, 300))}, now=11.0)
     assert check['complete'] is False and check['missing'] == {'boundary_state': 100}
     assert check['reason'].endswith('more may be missing')
-    # a recording stopped while the twin runs on (its last status 1 s old) is checked up to it
+    # a recording stopped while the twin runs on (its last status 1 s old) is checked up to
+    # it, but that status is not the run's end: unknown, not complete
     fresh = spans.check({'boundary_state': segments(periods(0, 420))}, now=2.0)
-    assert fresh['complete'] is True and fresh['span'] == 'running'
+    assert fresh['complete'] is None and fresh['span'] == 'running'
+    assert fresh['announced'] == 'mid-run' and 'had not ended' in fresh['reason']
 
 
 def test_without_any_status_completeness_is_unknown() -> None:
@@ -208,3 +210,137 @@ def test_the_bound_of_a_stale_span_counts_what_the_bag_holds() -> None:
     check = spans.check({'boundary_state': segments(periods(0, 100)), 'clock': []}, now=30.0)
     assert check['complete'] is False and check['missing'] == {'boundary_state': 0, 'clock': 1}
     assert check['missing_at_most'] == {'boundary_state': 5900, 'clock': 6001}
+
+
+#: The issue's bag (issue 24, part 7): /clock 1,800 of 2,001 written, 201 stamp gaps counted by
+#: the recorder, and only the plant's start announcement (one sample of each topic) heard.
+ISSUE_CLOCK = periods(0, 2000, skip=set(range(500, 701)))
+
+
+def test_what_the_recorder_counted_lost_is_never_complete() -> None:
+    """Stamp gaps or drops the recorder counted itself make a bag incomplete whatever the span
+    says: the issue's bag (the start announcement only, 1 s old: a span that once passed for
+    the whole run) is False with the 201 gaps, and so is a finished span with 3 samples the
+    recorder's full cache dropped before the bag's first (seen from the run's start, the span
+    counts them too: 3, not 6); the controller's topics in real time (it may leave a
+    measurement unanswered) are the one exception, but never their drops."""
+    spans = RunSpans()
+    spans.observe(status(0, 1), now=0.0)
+    held = segments(ISSUE_CLOCK)
+    assert sum(s.count for s in held) == 1800
+    check = spans.check({'clock': held, 'boundary_state': segments(periods(0, 2000))},
+                        now=1.0, gaps={'clock': 201, 'boundary_state': 0})
+    assert check['expected'] == {'clock': 1, 'boundary_state': 1}       # as in the issue
+    assert check['complete'] is False and check['missing'] == {'clock': 201,
+                                                               'boundary_state': 0}
+    assert check['counted'] == {'clock': 201}
+    assert 'clock 201 (counted by the recorder' in check['reason']
+    assert 'only the plant\'s start announcement' in check['reason']
+    assert check['reason'].endswith('more may be missing')
+
+    spans.observe(status(0, 2001, finished=True), now=2.0)
+    check = spans.check({'boundary_state': segments(periods(3, 2000))}, now=3.0,
+                        dropped={'boundary_state': 3})
+    assert check['complete'] is False and check['missing'] == {'boundary_state': 3}
+    assert 'boundary_state 3 of 2001 (3 before its first sample)' in check['reason']
+    check = spans.check({'clock': held}, now=3.0, gaps={'clock': 201})   # the span agrees
+    assert check['missing'] == {'clock': 201} and 'clock 201 of 2001 (201 inside)' in \
+        check['reason']
+
+    realtime = RunSpans()
+    realtime.observe(status(0, 2001, finished=True, mode='realtime'), now=0.0)
+    answered = segments(periods(0, 2000, skip={7, 8}))
+    check = realtime.check({'command': answered}, now=1.0, gaps={'command': 2})
+    assert check['complete'] is True and check['counted'] == {}
+    check = realtime.check({'command': answered}, now=1.0, gaps={'command': 2},
+                           dropped={'command': 1})
+    assert check['complete'] is False and check['missing'] == {'command': 1}
+    # counted losses with no status at all: incomplete, and the span unknown
+    check = RunSpans().check({'clock': held}, now=0.0, gaps={'clock': 201})
+    assert check['complete'] is False and check['missing'] == {'clock': 201}
+    assert 'never reached the recorder' in check['reason']
+
+
+def test_the_start_announcement_alone_leaves_completeness_unknown() -> None:
+    """Only the plant's status at t = 0 reached the recorder (the end's was lost or came too
+    late) and the bag holds 2,001 gap-free samples: nothing is missing up to that status, but
+    it is not the run's end, fresh (1 s) or stale (10 s): None, with the reason."""
+    spans = RunSpans()
+    spans.observe(status(0, 1), now=0.0)
+    for now, span in ((1.0, 'running'), (10.0, 'stale')):
+        check = spans.check({'boundary_state': segments(periods(0, 2000)),
+                             'clock': segments(periods(0, 2000))}, now=now)
+        assert check['complete'] is None, check
+        assert check['span'] == span and check['announced'] == 'start'
+        assert check['final'] is False and check['missing'] == {'boundary_state': 0,
+                                                                 'clock': 0}
+        if span == 'running':
+            assert check['reason'].startswith('only the plant\'s start announcement of the run')
+        assert check['reason'].endswith('completeness unknown'), check['reason']
+
+
+def test_a_status_before_the_last_period_never_makes_a_bag_complete() -> None:
+    """A 2000-period run: statuses at 1000 periods and at 1999 (one before the last period),
+    fresh, never finished: the bag, whether it ends at either status or holds the whole run,
+    is unknown; the run's end (finished, 2001 samples) makes the same bag complete, and one
+    sample short of it incomplete."""
+    spans = RunSpans()
+    spans.observe(status(0, 1), now=0.0)
+    spans.observe(status(0, 1001), now=1.0)
+    for last in (1000, 2000):
+        check = spans.check({'boundary_state': segments(periods(0, last))}, now=1.5)
+        assert check['complete'] is None and check['announced'] == 'mid-run', check
+        assert 'the run had not ended when the recorder stopped' in check['reason']
+    spans.observe(status(0, 2000), now=2.0)
+    check = spans.check({'boundary_state': segments(periods(0, 2000))}, now=2.1)
+    assert check['complete'] is None and check['missing'] == {'boundary_state': 0}
+    assert 't = 0.999500 s' in check['reason']
+    spans.observe(status(0, 2001, finished=True), now=2.2)
+    check = spans.check({'boundary_state': segments(periods(0, 2000))}, now=2.3)
+    assert check['complete'] is True and check['announced'] == 'end' and check['final']
+    check = spans.check({'boundary_state': segments(periods(0, 1999))}, now=2.3)
+    assert check['complete'] is False and check['missing_after'] == {'boundary_state': 1}
+
+
+def test_the_recorder_waits_for_the_end_only_of_a_started_running_run() -> None:
+    """end_pending (the recorder's drain waits for the end's status while it holds): not
+    before any status, not before the run started, yes while it runs, not while paused, not
+    once it finished or the plant stopped."""
+    spans = RunSpans()
+    assert not spans.end_pending()
+    spans.observe({**status(0, 0), 'started': 'False'}, now=0.0)
+    assert not spans.end_pending()
+    spans.observe({**status(0, 1), 'started': 'True'}, now=0.1)
+    assert spans.end_pending()
+    spans.observe({**status(0, 500), 'started': 'True', 'paused': 'True'}, now=1.0)
+    assert not spans.end_pending()
+    spans.observe({**status(0, 900), 'started': 'True'}, now=2.0)
+    assert spans.end_pending()
+    spans.observe({**status(0, 1001, finished=True), 'started': 'True'}, now=2.5)
+    assert not spans.end_pending()
+    stopped = RunSpans()
+    stopped.observe({**status(0, 300), 'started': 'True', 'stopped': 'True'}, now=0.0)
+    assert not stopped.end_pending()
+
+
+def test_analysis_reads_an_unknown_completeness_as_not_complete() -> None:
+    """timo report's input check (timo_analysis.analysis.input_check) of a bag whose recorder
+    said neither complete nor incomplete (only the start announcement): not complete, and the
+    recorder's reason among the warnings; and the counted losses of the issue's bag, with
+    that span, are missing samples in its account."""
+    import json
+    from types import SimpleNamespace
+
+    from timo_analysis.analysis import input_check
+    from timo_recorder.completeness import COMPLETENESS_KEY
+
+    spans = RunSpans()
+    spans.observe(status(0, 1), now=0.0)
+    unknown = spans.check({'clock': segments(periods(0, 2000))}, now=1.0)
+    lossy = spans.check({'clock': segments(ISSUE_CLOCK)}, now=1.0, gaps={'clock': 201})
+    for check, missing in ((unknown, {}), (lossy, {'clock': 201})):
+        run = SimpleNamespace(custom_data={COMPLETENESS_KEY: json.dumps(check)},
+                              joint_states={}, raw={})
+        verdict = input_check(run)
+        assert not verdict.complete and verdict.missing == missing, verdict
+        assert verdict.warnings == (f'the recorder: {check["reason"]}',), verdict.warnings

@@ -14,13 +14,21 @@ Samples before the first one count as missing only for a run whose start the rec
 (the plant's status at t = 0, published right after the run's first sample): a recorder
 started in the middle of a run holds the rest of it, and says where it started.
 
-The span is only as recent as the last status that reached the recorder.  It is the whole
-run when that status says the run finished, or when it came less than
-:data:`STATUS_FRESH_S` before the recorder stopped (a recording stopped while the twin runs
-on: the bag is checked up to then).  Otherwise the plant's statuses stopped reaching the
-recorder before it stopped (the recorder fell behind and the plant is gone, or the plant was
-killed): what came after is unknown, and the check says so (``complete`` None, or False when
-samples are missing already).
+The span is only as recent as the last status that reached the recorder, and only the run's
+end vouches for a whole run: ``complete`` is True only when the last run's latest status says
+it finished, or that the plant stopped.  Any earlier status (the start announcement at t = 0,
+a status of the 1 Hz timer) says what the plant had published by then, not what came after:
+the bag is checked up to it, and ``complete`` is None with the reason (False when samples are
+missing already).  The reason tells a recording stopped while the twin runs on (the last
+status less than :data:`STATUS_FRESH_S` old, ``span`` ``'running'``) from statuses that
+stopped reaching the recorder before it stopped (``'stale'``: it fell behind and the plant is
+gone, or the plant was killed).  :meth:`RunSpans.end_pending` tells the recorder's drain to
+wait for the end's status: a reliable reader that lost one status (its queue was full) gets
+the later ones only once the lost one is repaired, at the writer's next heartbeat.
+
+What the recorder counted itself (stamp gaps, its full cache's drops, rmw lost events) is
+missing whatever the span says, so such a bag is never complete: the check's ``missing``
+is, per topic, the larger of the two (``counted`` holds the recorder's own count).
 
 Which topics are checked: every topic of :data:`timo_msgs_py.topics.CADENCE` the plant
 announces, and, in lock-step (one command per measurement, by construction), ``command`` and
@@ -74,6 +82,9 @@ class RunSpans:
     #: Wall time (monotonic s) the latest status arrived, and its simulation time (s).
     last_status_at: float | None = None
     last_status_sim_s: str = ''
+    #: The latest status said the run had started / was paused.
+    started: bool = False
+    paused: bool = False
 
     def observe(self, values: Mapping[str, str], now: float | None = None) -> bool:
         """Take one plant status (its diagnostic key/values), received at ``now``
@@ -94,6 +105,9 @@ class RunSpans:
         self.last_status_sim_s = str(values.get('sim_time_s', ''))
         if str(values.get('finished', '')) == 'True' or str(values.get('stopped', '')) == 'True':
             self.finished.add(run)           # its span is final
+        self.started = str(values.get('started', '')) == 'True' or counts.get(
+            topics.BOUNDARY_STATE, 0) > 0
+        self.paused = str(values.get('paused', '')) == 'True'
         try:
             self.planned[run] = int(values.get('periods_total', 0))
         except (TypeError, ValueError):
@@ -114,6 +128,29 @@ class RunSpans:
             return counts.get(topics.BOUNDARY_STATE) if self.mode == 'lockstep' else None
         return counts.get(topic)
 
+    def end_pending(self) -> bool:
+        """The latest run was announced started, not paused, and its end's status has not
+        come: a recorder whose topics went quiet should wait for it (see the module
+        docstring)."""
+        return bool(self.runs) and max(self.runs) not in self.finished and self.started \
+            and not self.paused
+
+    def counted(self, gaps: Mapping[str, int] | None = None,
+                dropped: Mapping[str, int] | None = None) -> dict[str, int]:
+        """The samples the recorder itself counted missing, per topic (only those > 0): the
+        larger of its stamp gaps and what it dropped (full cache, rmw lost events; both can
+        count one sample).  A controller topic's gaps in real time are no loss: the
+        controller answers the newest measurement and may leave one unanswered."""
+        out: dict[str, int] = {}
+        for topic in set(gaps or {}) | set(dropped or {}):
+            gap = int((gaps or {}).get(topic, 0))
+            if topic in ANSWERS and self.mode == 'realtime':
+                gap = 0
+            count = max(gap, int((dropped or {}).get(topic, 0)))
+            if count > 0:
+                out[topic] = count
+        return out
+
     def period_ns(self, topic: str) -> int | None:
         cadence = topics.CADENCE.get(topic)
         if cadence is None or self.control_period_ns is None:
@@ -122,7 +159,8 @@ class RunSpans:
             return self.control_period_ns * (self.profile_decimation or 1)
         return self.control_period_ns
 
-    def check(self, segments: Mapping[str, Sequence[Segment]], now: float | None = None
+    def check(self, segments: Mapping[str, Sequence[Segment]], now: float | None = None,
+              gaps: Mapping[str, int] | None = None, dropped: Mapping[str, int] | None = None
               ) -> dict:
         """Compare each recorded topic's stamp segments with the announced runs, for a
         recorder that stopped taking messages at ``now`` (monotonic s; default: now).
@@ -131,17 +169,28 @@ class RunSpans:
         on (earlier runs the bag does not reach are left out: the recorder was not there).
 
         :param segments: relative topic name → its segments, oldest first.
+        :param gaps: relative topic → samples missing from its stamps, as the recorder counted
+            them; ``dropped``: → samples it lost itself (cache drops, rmw lost events).  Both
+            are missing whatever the span says (:meth:`counted`).
         :return: ``{'complete': bool | None, 'runs': n, 'span': 'finished' | 'running' |
-            'stale' | None, 'expected': {topic: n}, 'missing': {topic: n}, 'missing_before':
-            ..., 'missing_after': ..., 'reason': text}``; ``complete`` is None when no status
-            announced a span, or the last one is stale and nothing is missing up to it.
+            'stale' | None, 'final': bool, 'announced': 'start' | 'mid-run' | 'end' | None,
+            'expected': {topic: n}, 'missing': {topic: n}, 'missing_before': ...,
+            'missing_after': ..., 'counted': ..., 'reason': text}``; ``complete`` is True only
+            for a final span (the run's end) with nothing missing, False when something is
+            missing (by the span or by the recorder's own count), else None.
         """
+        counted = self.counted(gaps, dropped)
         out: dict = {'complete': None, 'runs': len(self.runs), 'statuses': self.statuses,
-                     'span': None, 'expected': {}, 'missing': {}, 'missing_before': {},
-                     'missing_after': {}, 'reason': ''}
+                     'span': None, 'final': False, 'announced': None, 'expected': {},
+                     'missing': {}, 'missing_before': {}, 'missing_inside': {},
+                     'missing_after': {}, 'counted': counted, 'reason': ''}
         if not self.runs:
             out['reason'] = ('no status of the plant announced the run\'s span (its '
                              'diagnostics never reached the recorder): completeness unknown')
+            if counted:
+                out['missing'] = dict(counted)
+                out['complete'] = False
+                out['reason'] = f'{describe(out)}; and {out["reason"]}'
             return out
         order = sorted(self.runs)
         #: topic → (first sample owed, samples held, samples missing) of the last run
@@ -185,11 +234,18 @@ class RunSpans:
                 out['missing'][topic] = missing
                 out['missing_before'][topic] = before
                 out['missing_after'][topic] = after
+                out['missing_inside'][topic] = max(0, missing - before - after)
                 if joined:
                     out.setdefault('joined_after', {})[topic] = joined
+        for topic, count in counted.items():      # the recorder's own count: missing anyway
+            if count > out['missing'].get(topic, 0):
+                out['missing'][topic] = count
         now = time.monotonic() if now is None else now
         age = now - (self.last_status_at if self.last_status_at is not None else now)
-        if order[-1] in self.finished:
+        final = out['final'] = order[-1] in self.finished
+        announced = self.runs[order[-1]].get(topics.BOUNDARY_STATE, 0)
+        out['announced'] = 'end' if final else ('start' if announced <= 1 else 'mid-run')
+        if final:
             out['span'] = 'finished'
         elif age <= STATUS_FRESH_S:
             out['span'] = 'running'
@@ -201,7 +257,9 @@ class RunSpans:
             planned = self.planned[order[-1]]
             out['missing_at_most'] = {}
             for topic, missing in out['missing'].items():
-                cadence = topics.CADENCE[topic]
+                cadence = topics.CADENCE.get(topic)
+                if cadence is None:
+                    continue
                 if topic == topics.APPLIED_COMMAND:
                     total = planned
                 elif cadence == 'profile':
@@ -215,14 +273,22 @@ class RunSpans:
         if lost:
             out['complete'] = False
             out['reason'] = describe(out)
-        elif out['span'] != 'stale':
+        elif final:
             out['complete'] = True
-        if out['span'] == 'stale':
-            stale = (f'the plant\'s statuses stopped reaching the recorder {age:.1f} s before '
-                     f'it stopped (its last: t = {self.last_status_sim_s or "?"} s, run not '
-                     'finished)')
-            out['reason'] = (f'{out["reason"]}; and {stale}: more may be missing' if lost
-                             else f'{stale}: what the plant published after that is unknown')
+        if not final:
+            last = f't = {self.last_status_sim_s or "?"} s'
+            if out['span'] == 'stale':
+                why = (f'the plant\'s statuses stopped reaching the recorder {age:.1f} s before '
+                       f'it stopped (its last: {last}, run not finished)')
+            elif out['announced'] == 'start':
+                why = ('only the plant\'s start announcement of the run (t = 0) reached the '
+                       'recorder, not its end')
+            else:
+                why = (f'the run had not ended when the recorder stopped (the plant\'s last '
+                       f'status: {last}, {age:.1f} s before): the bag is checked up to it')
+            out['reason'] = (f'{out["reason"]}; and {why}: more may be missing' if lost
+                             else f'{why}: what the plant published after that is unknown, '
+                             'completeness unknown')
             if any(out.get('missing_at_most', {}).values()):
                 out['reason'] += ('; at most ' + ', '.join(
                     f'{topic} {n}' for topic, n in out['missing_at_most'].items() if n)
@@ -233,13 +299,19 @@ class RunSpans:
 def describe(check: Mapping) -> str:
     """One line for a check with missing samples (what the recorder logs and the report says)."""
     parts = []
+    counted = check.get('counted') or {}
     for topic, missing in check['missing'].items():
         if not missing:
             continue
         before = check['missing_before'].get(topic, 0)
         after = check['missing_after'].get(topic, 0)
+        inside = check.get('missing_inside', {}).get(topic, missing - before - after)
+        if topic not in check['expected'] or counted.get(topic, 0) > before + inside + after:
+            # more than the span accounts for (it may be older than the bag's end)
+            parts.append(f'{topic} {missing} (counted by the recorder: gaps in its stamps '
+                         'or its own drops)')
+            continue
         where = [f'{before} before its first sample'] if before else []
-        inside = missing - before - after
         if inside > 0:
             where.append(f'{inside} inside')
         if after:
