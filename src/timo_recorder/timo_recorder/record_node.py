@@ -83,6 +83,16 @@ such event in this rclpy).  A recorder that falls behind loses nothing on the re
 as long as the writers' histories still hold what it missed (CONTROL_QOS: 1000 samples, 0.5 s
 at the control rate); beyond that, and always for the best-effort ``clock``, what it missed is
 gone, and counted.  Through the hand-off nothing can be missed but cache drops.
+
+Whole only by the run's end: what the recorder counted lost itself (stamp gaps, cache drops,
+lost events) is missing whatever the plant announced, and only the status of the run's end
+(finished, or the plant stopped) makes ``complete`` true; the start announcement or any later
+status leaves it unknown (None, with the reason), since a status says only what was published
+by then.  So at the stop, once the topics are quiet, the drain waits (within
+``drain_timeout``) for the end's status while the plant's status writer is there and its last
+status said the run was running: a reliable reader that lost one status in a full queue gets
+the later ones only when the writer's next heartbeat repairs it.  Statuses still queued when
+the bag is closed are read then (the container does not spin its recorder at the end).
 """
 from __future__ import annotations
 
@@ -300,6 +310,28 @@ class RecorderNode(Node):
                 if announced is not None:
                     self.inputs_announced = announced
 
+    def _take_statuses(self) -> None:
+        """Read the plant's statuses still queued in the status reader (the container stops
+        its recorder without spinning it again: the plant's final status is there)."""
+        subscription = self._status_subscription
+        try:
+            with subscription.handle:
+                while (taken := subscription.handle.take_message(
+                        subscription.msg_type, subscription.raw)) is not None:
+                    self._on_status(taken[0])
+        except Exception:  # noqa: BLE001 - a reader already gone: the check takes what came
+            pass
+
+    def _plant_announces(self) -> bool:
+        """A plant's status writer (its node, in this namespace) is still matched."""
+        from timo_msgs_py import topics
+        try:
+            return any(info.node_name == topics.PLANT_NODE for info in
+                       self.get_publishers_info_by_topic(
+                           self.resolve_topic_name(topics.DIAGNOSTICS)))
+        except Exception:  # noqa: BLE001 - a context shut down: nothing to wait for
+            return False
+
     def _on_lost(self, topic: str, info) -> None:
         lost = int(getattr(info, 'total_count_change', 1) or 1)
         self.lost_events += lost
@@ -377,17 +409,31 @@ class RecorderNode(Node):
     # --- the end -----------------------------------------------------------------------------
 
     def drain(self, executor) -> None:
-        """Keep taking what DDS still holds until the topics are quiet for ``drain_idle`` s (at
-        most ``drain_timeout`` s); a second signal stops at once."""
+        """Keep taking what DDS still holds until the topics are quiet for ``drain_idle`` s
+        and, while the plant's status writer is there, the status of the run's end has come
+        if the run was running (:meth:`RunSpans.end_pending`: a reliable reader that lost a
+        status in a full queue gets the later ones only at the writer's next heartbeat, ~3 s);
+        at most ``drain_timeout`` s; a second signal stops at once."""
         from timo_msgs_py import runtime
         if not self.subscriptions_dds:
             return
         signals = runtime.signals_received
         start = time.monotonic()
         deadline = start + self.drain_timeout
-        while (runtime.signals_received <= max(signals, 1) and self.context.ok()
-               and time.monotonic() < deadline
-               and time.monotonic() - max(self.last_message, start) < self.drain_idle):
+        waiting = False
+        while runtime.signals_received <= max(signals, 1) and self.context.ok():
+            now = time.monotonic()
+            if now >= deadline:
+                break
+            if now - max(self.last_message, start) >= self.drain_idle:
+                if not (self.spans.end_pending() and self._plant_announces()):
+                    break
+                if not waiting:
+                    waiting = True
+                    self.get_logger().info(
+                        'the topics are quiet; waiting for the plant\'s end-of-run status '
+                        f'(its last here: t = {self.spans.last_status_sim_s or "?"} s; at '
+                        f'most {deadline - now:.1f} s more)')
             executor.spin_once(timeout_sec=0.05)
 
     def finish(self) -> dict:
@@ -413,9 +459,13 @@ class RecorderNode(Node):
             cache_drops[name] = cache.dropped(given)
         counts = self.bag.counts()
         resends = dict(zip(relative, self.resends, strict=True))
+        self._take_statuses()
+        dropped = {name: cache_drops[name] + self.lost_by_topic.get(topic, 0)
+                   for name, topic in zip(relative, self._topics, strict=True)}
         completeness = self.spans.check({
             name: [Segment(*segment) for segment in gap.segments]
-            for name, gap in zip(relative, self._gaps, strict=True) if gap is not None})
+            for name, gap in zip(relative, self._gaps, strict=True) if gap is not None},
+            gaps=gaps, dropped=dropped)
         report = {'output': str(self.bag.directory), 'file': str(self.bag.path),
                   'message_count': self.bag.message_count, 'counts': counts,
                   'lost_events': self.lost_events, 'lost_by_topic': dict(self.lost_by_topic),
