@@ -37,6 +37,10 @@ setup(
         # installed distribution can add its own to this group.
         'timo.controllers': [
             'paper = timo_controller_node.plugins:PaperController',
+            'zero = timo_controller_node.core.baselines:Zero',
+            'pd = timo_controller_node.core.baselines:HubPD',
+            'pd_boundary = timo_controller_node.core.baselines:PDBoundary',
+            'lqg = timo_controller_node.core.baselines:LQG',
         ],
     },
 )
