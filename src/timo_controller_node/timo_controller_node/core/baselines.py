@@ -75,6 +75,8 @@ def resolve_parameters(spec: Spec, params: Mapping[str, float] | None) -> dict[s
 
 
 def _theta_desired() -> dict[str, Any]:
+    # Not named theta_desired: the controller node and the scenario files route that name to
+    # the paper's gains (timo compare gives the scenario's θd to every desired_angle).
     return _param(THETA_DESIRED, -100.0, 100.0, 'rad', 'θd, the desired hub angle')
 
 
@@ -152,7 +154,7 @@ def _vector_of(names: Sequence[str]):
 
 class _HubPDCompiled(_ZeroCompiled):
     step = hub_pd_step
-    parameter_vector = _vector_of(('theta_desired', 'kp', 'kd'))
+    parameter_vector = _vector_of(('desired_angle', 'kp', 'kd'))
 
 
 class HubPD:
@@ -176,7 +178,7 @@ class HubPD:
     """
 
     parameters: Spec = {
-        'theta_desired': _theta_desired(),
+        'desired_angle': _theta_desired(),
         'kp': _param(280.0, 0.0, 1e6, 'N m/rad', 'hub angle gain'),
         'kd': _param(81.0, 0.0, 1e6, 'N m s/rad', 'hub rate gain'),
     }
@@ -185,7 +187,7 @@ class HubPD:
     def __init__(self, params: Mapping[str, float] | None = None, period: float = 5e-4
                  ) -> None:
         v = resolve_parameters(self.parameters, params)
-        self.theta_desired, self.kp, self.kd = v['theta_desired'], v['kp'], v['kd']
+        self.theta_desired, self.kp, self.kd = v['desired_angle'], v['kp'], v['kd']
         self.period = float(period)
 
     def reset(self) -> None:
@@ -214,7 +216,7 @@ def pd_boundary_step(t: float, y: NDArray, x: NDArray, p: NDArray, u: NDArray
 
 class _PDBoundaryCompiled(_ZeroCompiled):
     step = pd_boundary_step
-    parameter_vector = _vector_of(('theta_desired', 'kp', 'kd', 'c1', 'c2', 'link_length'))
+    parameter_vector = _vector_of(('desired_angle', 'kp', 'kd', 'c1', 'c2', 'length'))
 
 
 class PDBoundary:
@@ -247,20 +249,20 @@ class PDBoundary:
     """
 
     parameters: Spec = {
-        'theta_desired': _theta_desired(),
+        'desired_angle': _theta_desired(),
         'kp': _param(280.0, 0.0, 1e6, 'N m/rad', 'hub angle gain'),
         'kd': _param(81.0, 0.0, 1e6, 'N m s/rad', 'hub rate gain'),
         'c1': _param(3.0, 0.0, 1e6, 'N s/m', 'tip damping: u = -c1 ẏ(l)'),
         'c2': _param(1.0, 0.0, 1e6, 'N m s/rad', 'tip rotation damping: γ2 = -c2 φ̇(l)'),
-        'link_length': _param(1.0, 1e-6, 1e6, 'm', 'l, in ẏ(l) = ω̇(l) + l θ̇'),
+        'length': _param(1.0, 1e-6, 1e6, 'm', 'l, in ẏ(l) = ω̇(l) + l θ̇'),
     }
     compiled = _PDBoundaryCompiled
 
     def __init__(self, params: Mapping[str, float] | None = None, period: float = 5e-4
                  ) -> None:
         v = resolve_parameters(self.parameters, params)
-        self.theta_desired, self.kp, self.kd = v['theta_desired'], v['kp'], v['kd']
-        self.c1, self.c2, self.link_length = v['c1'], v['c2'], v['link_length']
+        self.theta_desired, self.kp, self.kd = v['desired_angle'], v['kp'], v['kd']
+        self.c1, self.c2, self.length = v['c1'], v['c2'], v['length']
         self.period = float(period)
 
     def reset(self) -> None:
@@ -272,7 +274,7 @@ class PDBoundary:
     def step(self, t: float, measurement: Sequence[float]) -> tuple[float, float, float]:
         rate = float(measurement[HUB_ANGLE_RATE])
         e = float(measurement[HUB_ANGLE]) - self.theta_desired
-        u = -self.c1 * (float(measurement[TIP_DEFLECTION_RATE]) + self.link_length * rate)
+        u = -self.c1 * (float(measurement[TIP_DEFLECTION_RATE]) + self.length * rate)
         return u, -self.kp * e - self.kd * rate, -self.c2 * float(measurement[TIP_ROTATION_RATE])
 
 
@@ -394,7 +396,7 @@ class LQGDesign:
                              'change its weights or noise levels')
         self.feedback, self.gain = k, gain
         self.transition, self.inputs, self.observation = a, b, c
-        self.theta_desired = values['theta_desired']
+        self.theta_desired = values['desired_angle']
         # x̂ = (I − L C) x̂p + L ỹ;  c = −K x̂;  x̂p' = (A − B K) x̂
         correct = np.eye(n) - gain @ c
         out = np.vstack([-k, closed])
@@ -479,7 +481,7 @@ class LQG:
     """
 
     parameters: Spec = {
-        'theta_desired': _theta_desired(),
+        'desired_angle': _theta_desired(),
         'weight_angle': _param(1e3, 0.0, 1e12, '1/(s rad²)', 'q_e, LQR weight on e²'),
         'weight_tip': _param(1e3, 0.0, 1e12, '1/(s m²)', 'q_w, LQR weight on ω(l)²'),
         'input_weight': _param(1e-3, 1e-12, 1e12, '1/(s N²)', 'r, LQR weight on |c|²'),
