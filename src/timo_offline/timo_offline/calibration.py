@@ -34,7 +34,7 @@ of whole replays (one per parameter, step :data:`FD_STEP` in x).
 Noise levels σ_c, and a misfit
 ------------------------------
 Not known for an arm: estimated.  The first stage weighs each channel by a robust estimate of
-its white-noise level from the data alone (:func:`sensor_noise`: MAD of the second
+its white-noise level from the data alone (:func:`difference_noise`: MAD of the second
 differences, which remove a smooth signal sampled at the control rate); every later stage by
 the RMS of that channel's own residual at the previous stage's estimate; the last stage
 repeats until σ changes by less than 1 %.  This is maximum likelihood with an unknown noise
@@ -50,16 +50,23 @@ noise, ratio 1 (quantisation included); the data-only level of a smooth noise-fr
 an upper bound (the signal's own curvature at the sampling rate), so a right model stays
 below 1 there; 3 leaves room for the MAD's sampling error (a few % at 10⁴ samples) and for
 noise that is not white, while the misfits seen (a sampled command, an unmodelled 5 ms lag)
-are 30-3000 times the level.  ``noise_sigma`` (what a shadow's band uses) is the data-only
-level, never the residual: a misfit must not widen the bands that would show it.
+are 30-3000 times the level.
 
-The data's resolution floors that level (:func:`sensor_noise`): a channel whose values lie
-on a grid of step q (a quantised sensor; found from the data: every value a whole multiple of
-the smallest step between successive samples) has at least the rounding error's q/√12; a
-channel with no noise above float64's resolution and no curvature either (constant: the
-second differences are exactly 0) gets :data:`EXACT_FLOOR` of its scale, the relative
-accuracy that the compiled replay keeps over a long run (the sums' order changes the last
-bits; a band below that would call rounding a fault).
+``noise_sigma`` (what a shadow's band uses) comes from the sensor, never from a misfit: where
+the model explains a channel it is the residual RMS (the maximum-likelihood estimate of the
+sensor's noise, quantisation included: the MAD of a quantised channel's second differences,
+discrete, reads 20-30 % low), never below the data-only level; on a misfit channel it is the
+data-only level, so that a misfit cannot widen the band that would show it.
+
+The data's resolution floors that level (:func:`sensor_noise`).  A channel without noise (exact
+to float64, as a twin's channel is) has a data-only level that is its own signal's second
+difference at the sampling rate: no noise below that can be told from the signal at that
+rate, so it is the floor, and a model that explains the channel stays below it (a shadow's
+band on it is then that wide, not a float64 rounding's).  A channel whose values lie on a grid
+of step q (a quantised sensor; found from the data: every difference between successive
+samples a whole multiple of the smallest one) has at least the rounding error's q/√12 (its
+second differences are mostly exactly 0, and the MAD alone would say 0).  A channel with
+neither noise nor curvature (constant) gets :data:`EXACT_FLOOR` of its spread, or of its unit.
 
 A poor start
 ------------
@@ -361,6 +368,14 @@ def recording_from_run(run, scenario: Scenario) -> Recording:
             notes.append('the commands went through the scenario\'s actuator lags ('
                          + ', '.join(lagged) + '): their outputs are sampled')
             hold = replace(hold, held=held)
+        said = _announced_hold(announced)
+        if said is not None:
+            unmodelled = [f for f, s, h in zip(layout.COMMAND_FIELDS, said, held, strict=True)
+                          if h and not s]
+            if unmodelled:
+                notes.append('the plant announced actuator lags on ' + ', '.join(unmodelled)
+                             + " that the scenario does not model (its *_time_constant): "
+                             'their commands replay held; expect a misfit')
         stale = _stale_periods(announced)
         if stale:
             notes.append(f'the plant announced {stale} periods in which it did not apply the '
@@ -584,8 +599,9 @@ class Calibration:
     seconds: float
     evaluations: int
     delay_profile: dict[int, float] = field(default_factory=dict)
-    #: per channel, the sensor's noise level from the data alone (:func:`sensor_noise`; the
-    #: same array as ``noise_sigma``) and the fit's residual RMS (``rmse``)
+    #: per channel, the sensor's noise level from the data alone (:func:`sensor_noise`) and
+    #: the fit's residual RMS (``rmse``); ``noise_sigma`` is max(residual, level) where the
+    #: model explains the channel and the level on a misfit (module docstring)
     data_noise: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     residual_rms: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     #: 'ok', or 'misfit' when a channel's residual is above MISFIT_FACTOR × its level
@@ -615,6 +631,7 @@ class _Problem:
                                       for k in self.keys])
         self.rows = [r.rows for r in self.recordings]
         self.sigma = np.ones(layout.MEASUREMENT_SIZE)
+        self.floor = np.zeros(layout.MEASUREMENT_SIZE)
         self.delay = int(round(prior[DELAY_KEY]))
 
     # x <-> values
@@ -893,6 +910,7 @@ def _calibrate(recordings: Sequence[Recording], scenario: Scenario, keys: Sequen
                                'parameters')
     stages: list[Stage] = []
     floor = noise_floor(recordings)
+    problem.floor = floor
     problem.sigma = difference_noise(recordings)
     duration = max(r.rows for r in recordings) * period
 
@@ -1133,8 +1151,21 @@ def _result(problem: _Problem, solution, scenario: Scenario, keys: tuple[str, ..
     m, n = jac.shape
     dof = max(m - n, 1)
     s2 = 2.0 * solution.cost / dof
+    # A channel at its σ floor (no noise above float64's: its residual RMS is below 1e-9 of
+    # its spread) has scaled residuals far below 1: pooled into s² it would shrink every
+    # interval by √(share of noisy channels); s² is the noisy channels' own.
+    noisy = problem.sigma > problem.floor * (1.0 + 1e-9)
+    if noisy.any() and not noisy.all():
+        per_channel = solution.fun.reshape(-1, layout.MEASUREMENT_SIZE)
+        used = per_channel[:, noisy]
+        s2 = float(np.sum(used * used)) / max(used.size - n, 1)
     jtj = jac.T @ jac
-    inverse = np.linalg.pinv(jtj, rcond=1e-15, hermitian=True)
+    # inverted with unit diagonal (Jacobi scaling): exact channels' bias columns weigh ~1e18
+    # times a noisy channel's, beyond a plain pseudo-inverse's rcond
+    norms = np.sqrt(np.diag(jtj))
+    norms[~(norms > 0.0)] = 1.0
+    inverse = (np.linalg.pinv(jtj / np.outer(norms, norms), rcond=1e-15, hermitian=True)
+               / np.outer(norms, norms))
     cov = s2 * inverse
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     singular = np.diag(jtj) <= 0.0
@@ -1212,6 +1243,9 @@ def _result(problem: _Problem, solution, scenario: Scenario, keys: tuple[str, ..
     f_ci = _frequency_intervals(problem, x, cov, log_index, quantile, f_fit)
     level = sensor_noise(recordings)
     misfit = misfit_channels(rmse, level)
+    # the shadow's σ: the residual where the model explains the channel (the sensor's noise,
+    # quantisation included), never below the data's own level; that level on a misfit
+    noise = np.where([name in misfit for name in CHANNELS], level, np.maximum(rmse, level))
     if misfit:
         for result in parameters.values():
             if result.constrained == 'well':
@@ -1225,7 +1259,7 @@ def _result(problem: _Problem, solution, scenario: Scenario, keys: tuple[str, ..
     return Calibration(
         scenario=scenario, calibrated=calibrated, keys=keys, parameters=parameters,
         values=values, prior_values=prior, correlation=corr, correlation_keys=problem.keys,
-        noise_sigma=level.copy(), data_noise=level, residual_rms=rmse,
+        noise_sigma=noise, data_noise=level, residual_rms=rmse,
         fit='misfit' if misfit else 'ok', misfit=misfit, rmse=rmse, rmse_prior=rmse_prior,
         holdout_rmse=holdout_rmse,
         frequencies_prior=f_prior, frequencies=f_fit, frequencies_ci95=f_ci,
