@@ -192,9 +192,14 @@ def test_the_message_stream_gives_the_recording_run_bit_for_bit(model) -> None:
     commands as well as applied inputs, a re-sent measurement, an input ahead of its
     measurement) give every row of :func:`run_shadow` exactly, and the same alarms; a stream
     of commands only decides on 'command'."""
+    from timo_sim_node.core import input_hold
+
     stamps, y, applied, record = recording(arm(1.3, 5, f'timo_plant.events={PAYLOAD}'))
     commands = np.column_stack([record['u'], record['gamma1'], record['gamma2']])
-    offline = shadow.run_shadow(model, stamps, y, applied, 'applied_command')
+    # the arm lags every input: the bag's commands do not explain its applied inputs
+    hold = input_hold.input_hold('applied_command', applied, commands)
+    assert hold.none_held
+    offline = shadow.run_shadow(model, stamps, y, applied, 'applied_command', hold=hold)
     stream = shadow.ShadowStream(model)
     rows = []
     for k, stamp in enumerate(stamps.tolist()):
@@ -211,6 +216,10 @@ def test_the_message_stream_gives_the_recording_run_bit_for_bit(model) -> None:
             stream.add_measurement(stamp, y[k])            # a re-send of a row already run
             rows += stream.poll()
     assert stream.source == 'applied_command' and stream.restarts == 0
+    # the same hold, judged online from the first value a lag moved (t = Tc)
+    assert tuple(stream.shadow.first_order_inputs) == offline.first_order_inputs
+    assert stream.hold.held == offline.hold.held
+    assert {t for t, _ in stream.hold_changes} == {int(stamps[1])}
     assert stream.dropped == len(range(3, stamps.size, 200))
     assert [r.stamp_ns for r in rows] == stamps.tolist()
     for name in ('predicted', 'residual', 'normalised', 'cusum', 'levels'):
@@ -396,3 +405,49 @@ def test_no_test_within_settle_time_of_a_start(model) -> None:
     assert model.settle_rows == math.ceil(0.5 / 5e-4 - 1e-9) == 1000
     assert np.all(run.outputs.cusum[:1000] == 0.0) and not run.tested[:1000].any()
     assert np.any(run.outputs.cusum[1000:-1] > 0.0) and run.tested[1000:].all()
+
+
+@pytest.mark.parametrize('case, lag', [('commands only', False), ('applied, lagged', True),
+                                       ('applied, saturated', False)])
+def test_timo_shadow_and_the_node_hold_the_inputs_alike(tmp_path, case, lag) -> None:
+    """The hold of ``timo shadow`` (the whole bag: timo_sim_node.core.input_hold) and of the
+    message stream the node runs (judged as the messages come) agree, per input, on the same
+    bag: an arm recorded with commands only (zero order), an arm whose actuators lag every
+    input (applied_command and command: first order), an arm that saturates its inputs
+    without lag (both topics: zero order, the saturated values explained)."""
+    from timo_analysis.analysis import load_bag, write_run_bag
+    from timo_analysis.shadow import shadow_bag
+
+    extra = ['timo_plant.tip_force_limit=2.0', 'timo_plant.hub_torque_limit=1.0'] \
+        if case == 'applied, saturated' else []
+    if not lag:
+        extra += [f'timo_plant.{n}_time_constant=0.0' for n in layout.COMMAND_FIELDS]
+    scenario = arm(0.3, 3, *extra)
+    record = run_compiled(scenario)
+    names = ['boundary_state', 'command', 'clock']
+    if case != 'commands only':
+        names.append('applied_command')
+    bag = write_run_bag(tmp_path / 'bag', record, topics=names)
+    settings = ['timo_plant.duration=0.3', 'timo_plant.noise_seed=3', *extra]
+    report = shadow_bag(bag, ARM, tmp_path / 'out', overrides=settings, plots=False)
+    offline = report.summary
+    expected = 'first_order' if lag else 'zero_order'
+    assert offline['input_hold'] == expected, offline['input_hold_reasons']
+    assert set(offline['input_hold_per_input'].values()) == {expected}
+    stream = shadow.ShadowStream(report.run.model)
+    run = load_bag(bag)
+    arrays = run.arrays()
+    y = arrays['measurement']
+    stamps = run['boundary_state'].stamp_ns.tolist()
+    for k, stamp in enumerate(stamps):
+        stream.add_measurement(stamp, y[k])
+        stream.poll()
+        stream.add_input('command', stamp, [arrays[n][k] for n in ('u', 'gamma1', 'gamma2')])
+        if case != 'commands only' and k < len(stamps) - 1:
+            stream.add_input('applied_command', stamp, [arrays[f'{n}_applied'][k] for n in (
+                'u', 'gamma1', 'gamma2')])
+        stream.poll()
+    assert stream.source == offline['input_source']
+    assert shadow.hold_per_input(stream.shadow.first_order_inputs) == \
+        offline['input_hold_per_input']
+    assert stream.rows_run >= len(stamps) - 2

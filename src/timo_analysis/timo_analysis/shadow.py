@@ -12,6 +12,11 @@ scenario file (``calibrated.yaml``, or the arm's own parameters) and the noise o
   "ERROR", "channel": name}], "residual_rms": {channel: RMS of measured − predicted over the
   tested rows, in the channel's unit}}``, then what produced them (rows, the stretches run,
   the input source and hold, the noise and innovation σ per channel, the test's constants);
+  the hold (``shadow_input_hold`` 'auto') is the rule every replay reads
+  (:func:`recorded_hold`: commands zero order, applied inputs zero order where the bag's
+  commands explain them or the plant announced them held, first order otherwise), per
+  input: ``input_hold`` 'zero_order' | 'first_order' | 'per_input', ``input_hold_per_input``
+  and ``input_hold_reasons``;
 - ``residuals.png``: per channel, measured − predicted with the band ±3 √S_ii (left) and the
   CUSUM against its WARN and ERROR levels (right), the events and the alarms marked.
 """
@@ -66,6 +71,23 @@ def shadow_inputs(arrays: dict, source: str) -> np.ndarray:
     return np.column_stack([np.asarray(arrays[name], dtype=np.float64) for name in prefix])
 
 
+def recorded_hold(run, arrays: dict, source: str, inputs: np.ndarray):
+    """How the bag's inputs were held (:func:`timo_sim_node.core.input_hold.input_hold`):
+    commands held; applied inputs held where the bag's commands explain every value, else
+    as the plant announced in the bag's metadata (``run.inputs_announced``), else sampled."""
+    from timo_sim_node.core import input_hold
+
+    if source == input_hold.COMMAND:
+        return input_hold.input_hold(source)
+    command = None
+    if len(run.joint_states.get(twin_topics.COMMAND, ())):
+        command = shadow_inputs(arrays, input_hold.COMMAND)
+    announced = run.inputs_announced
+    held = None if announced is None else [h == twin_topics.HOLD_HELD
+                                           for h in announced['hold']]
+    return input_hold.input_hold(source, inputs, command, held)
+
+
 def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
                out: str | Path | None = None, calibration: str | Path | None = None,
                overrides: Sequence[str] = (), namespace: str | None = None,
@@ -109,10 +131,11 @@ def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
         raise BagError(f'{bag}: no {source} messages: the shadow needs the inputs the arm '
                        'applied (applied_command, else command)')
     stamps = run[twin_topics.BOUNDARY_STATE].stamp_ns
+    inputs = shadow_inputs(arrays, source)
+    hold = recorded_hold(run, arrays, source, inputs)
     read = time.perf_counter() - start
     start = time.perf_counter()
-    result = shadow.run_shadow(model, stamps, arrays['measurement'],
-                               shadow_inputs(arrays, source), source)
+    result = shadow.run_shadow(model, stamps, arrays['measurement'], inputs, source, hold=hold)
     seconds = time.perf_counter() - start
     out = Path(out) if out is not None else Path(bag) / 'shadow'
     out.mkdir(parents=True, exist_ok=True)

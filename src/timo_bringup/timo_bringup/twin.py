@@ -243,6 +243,8 @@ class LoopMonitor:
         self._duplicates = 0
         self._malformed = 0
         self.plant_diagnostics: dict[str, str] = {}
+        #: The controller's ERROR message (a plug-in that failed), over DDS only.
+        self.controller_error: str | None = None
         self._raw = {topics.BOUNDARY_STATE: collections.deque(),
                      topics.COMMAND: collections.deque(),
                      topics.BOUNDARY_STATE_TRUE: collections.deque()}
@@ -277,6 +279,8 @@ class LoopMonitor:
         for status in msg.status:
             if status.name == topics.PLANT_NODE:
                 self.plant_diagnostics = {kv.key: kv.value for kv in status.values}
+            elif status.name == topics.CONTROLLER_NODE and status.level == status.ERROR:
+                self.controller_error = status.message
 
     def _decode(self) -> None:
         """Decode what arrived since the last call into ``measurements`` / ``commands``."""

@@ -65,6 +65,24 @@ or plant resumes the loop.
 A command that comes out non-finite (the estimates overflowed) is not published: the error
 says the closed loop diverged and the node exits with status 4.
 
+Controller plug-ins (``controller``, read only, default ``paper``)
+    The spec of :mod:`timo_controller_node.plugins` (a short name of the ``timo.controllers``
+    entry points, ``package.module:Class`` or ``path/to/file.py:Class``), loaded before
+    anything else: a spec that does not load stops the node at start (status 2, one line).
+    ``paper`` runs the laws above with the parameters above.  Any other plug-in gets
+    ``control_period`` (read only) and its own parameters, declared with their defaults,
+    description, unit and bounds (``ros2 param describe``); a change is validated (a finite
+    float within the bounds; a refusal names the rule and keeps the running value) and acts at
+    the next reset of the plant (stamp 0), when a new instance is made.  The paper's gains in
+    the params file are ignored then (one file serves every controller).  Each measurement
+    is answered with the plug-in's ``step`` and ``controller_state`` carries its ``state()``
+    (names of the first call).  A plug-in that raises, returns the wrong shape or a command
+    that is not finite: a zero command (a safe input) is published for that stamp, the error
+    with the stamp is logged and diagnostics go to ERROR with it (``controller_state`` gets
+    nothing for that stamp); the node answers nothing more until the plant is reset (a
+    measurement of t = 0), and stays up.  ``failure`` holds the reason (what ``timo twin``
+    reports, exit status 6).
+
 Wire format: ``boundary_state`` is read raw and decoded by :mod:`timo_msgs_py.cdr` (one
 ``struct`` call; other layouts fall back to a full deserialization with the same checks), and
 ``command`` / ``controller_state`` are published as CDR bytes through
@@ -92,9 +110,10 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
+from timo_controller_node import plugins
 from timo_controller_node.core.gains import ControllerGains
 from timo_controller_node.core.laws import initial_state, update
-from timo_msgs_py import convert, intra, runtime, topics
+from timo_msgs_py import cdr, convert, intra, runtime, topics
 
 #: Exit status when the closed loop diverged (a non-finite command).
 DIVERGED_EXIT_CODE = 4
@@ -181,15 +200,43 @@ class ControllerNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(topics.CONTROLLER_NODE, **kwargs)
         assert set(_PARAMETERS) == {f.name for f in dataclasses.fields(ControllerGains)}
+        self._spec = self.declare_parameter('controller', plugins.PAPER, ParameterDescriptor(
+            description='the controller: a short name of the timo.controllers entry points '
+            '(paper, ...), package.module:Class or path/to/file.py:Class '
+            '(timo_controller_node.plugins); read only', read_only=True)).value
+        # A spec that does not load raises PluginError (a ValueError): the node does not start.
+        cls = plugins.load_controller(self._spec)
+        self._plugin: plugins.Controller | None = None
+        self._plugin_specs: dict[str, plugins.ParameterSpec] = {}
+        #: The reason a plug-in failed (None while it runs): timo twin reports it.
+        self.failure: str | None = None
         defaults = ControllerGains()
-        declared = self.declare_parameters('', [
-            (name, _parameter_value(defaults, name), ParameterDescriptor(
-                description=description, read_only=read_only,
-                floating_point_range=[] if fp_range is None else [fp_range]))
-            for name, (description, fp_range, read_only) in _PARAMETERS.items()
-        ])
-        # A bad value in the params file raises here (ValueError) and the node does not start.
-        self._gains = gains_with(defaults, declared)
+        if issubclass(cls, plugins.PaperController):
+            declared = self.declare_parameters('', [
+                (name, _parameter_value(defaults, name), ParameterDescriptor(
+                    description=description, read_only=read_only,
+                    floating_point_range=[] if fp_range is None else [fp_range]))
+                for name, (description, fp_range, read_only) in _PARAMETERS.items()
+            ])
+            # A bad value in the params file raises here (ValueError): the node does not start.
+            self._gains = gains_with(defaults, declared)
+        else:
+            period = self.declare_parameter('control_period', defaults.control_period,
+                                            ParameterDescriptor(
+                description=_PARAMETERS['control_period'][0].replace(
+                    'the adaptive laws (22)-(27) advance by one forward Euler step of Tc per '
+                    'measurement', "the plug-in's period argument"),
+                read_only=True, floating_point_range=[_POSITIVE])).value
+            self._gains = dataclasses.replace(defaults, control_period=period)
+            self._plugin_specs = plugins.parameter_specs(cls, self._spec)
+            values = {}
+            for name, spec in self._plugin_specs.items():
+                values[name] = self.declare_parameter(name, spec.default, ParameterDescriptor(
+                    description=spec.text(), floating_point_range=_plugin_range(spec))).value
+            # finite and within the bounds, or the node does not start (ValueError)
+            self._plugin = plugins.Controller(self._spec, values, period, cls)
+            self._plugin_values = dict(self._plugin.params)
+            self._state_layout: cdr.JointStateLayout | None = None
         self._start_subscribers = self.declare_parameter(
             'start_subscribers', 1, ParameterDescriptor(
                 description='matched command subscribers (the plant, plus recorders or '
@@ -217,7 +264,10 @@ class ControllerNode(Node):
                 floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6,
                                                          step=0.0)])).value)
         cpu_affinity = runtime.declare_cpu_affinity(self)
-        runtime.warn_undeclared(self)
+        if self._plugin is None:
+            runtime.warn_undeclared(self)
+        else:
+            _warn_undeclared_but_gains(self)
         if runtime.apply_cpu_affinity(cpu_affinity):
             self.get_logger().info(f'on CPU {cpu_affinity}')
         if runtime.middleware_setup:
@@ -256,9 +306,14 @@ class ControllerNode(Node):
         self._diagnostics_timer = self.create_timer(1.0, self._publish_diagnostics,
                                                     clock=steady)
         self.create_timer(0.02, self._check_graph, clock=steady)
-        self.get_logger().info(
-            f'controller ready: Tc = {self._gains.control_period} s, '
-            f'θd = {self._gains.theta_desired} rad')
+        if self._plugin is None:
+            self.get_logger().info(
+                f'controller ready: Tc = {self._gains.control_period} s, '
+                f'θd = {self._gains.theta_desired} rad')
+        else:
+            self.get_logger().info(
+                f'controller {self._spec!r} ready: Tc = {self._gains.control_period} s, '
+                + ', '.join(f'{k} = {v!r}' for k, v in self._plugin_values.items()))
 
     @property
     def gains(self) -> ControllerGains:
@@ -269,6 +324,14 @@ class ControllerNode(Node):
 
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         """On-set callback: accept only if the changed gains construct; store nothing here."""
+        if self._plugin is not None:
+            for p in parameters:
+                if p.name in self._plugin_specs:
+                    try:
+                        self._plugin_specs[p.name].check(p.value)
+                    except ValueError as exc:
+                        return SetParametersResult(successful=False, reason=str(exc))
+            return SetParametersResult(successful=True)
         try:
             gains_with(self._gains, parameters)
         except (ValueError, TypeError) as exc:
@@ -277,6 +340,13 @@ class ControllerNode(Node):
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         """Post-set callback: the change passed validation and is stored; swap the gains in."""
+        if self._plugin is not None:
+            self._plugin_values.update({p.name: float(p.value) for p in parameters
+                                        if p.name in self._plugin_specs})
+            self.get_logger().info(
+                'parameters changed (they act at the next reset of the plant): '
+                + ', '.join(f'{p.name} = {p.value!r}' for p in parameters))
+            return
         self._gains = gains_with(self._gains, parameters)
         self.get_logger().info(
             'parameters changed: ' + ', '.join(f'{p.name} = {p.value!r}' for p in parameters))
@@ -285,6 +355,9 @@ class ControllerNode(Node):
 
     def _on_measurement(self, data: bytes) -> None:
         if self._stopped:
+            return
+        if self._plugin is not None:
+            self._on_measurement_plugin(data)
             return
         try:
             measurement, stamp_ns = convert.measurement_from_cdr(data)
@@ -333,6 +406,93 @@ class ControllerNode(Node):
         self._state = new_state
         self._last_stamp_ns = stamp_ns
         self._answered += 1
+
+    def _on_measurement_plugin(self, data: bytes) -> None:
+        """The hot path of a plug-in: the same bookkeeping as the paper's, ``step`` and
+        ``state()`` of :class:`plugins.Controller`, a failure contained (module docstring)."""
+        try:
+            measurement, stamp_ns = convert.measurement_from_cdr(data)
+        except convert.MalformedMessage as exc:
+            self._refused += 1
+            self.get_logger().warning(f'refused measurement: {exc}', throttle_duration_sec=5.0)
+            return
+        if not self._ready:
+            if not self._start_condition():
+                self._deferred += 1
+                self._held = data
+                return
+            self._ready = True
+            self._held = None
+        last = self._last_stamp_ns
+        if self.failure is not None and stamp_ns != 0:
+            return                          # stopped until the plant is reset
+        if last is not None:
+            if stamp_ns == last and self.failure is None:
+                self._resends += 1
+                self._command_pub.publish_bytes(self._command_cdr)
+                if self._state_cdr:
+                    self._state_pub.publish_bytes(self._state_cdr)
+                return
+            if stamp_ns == 0:
+                if not self._reset_plugin(last):
+                    return
+            elif stamp_ns < last or stamp_ns - last > self._max_jump_ns:
+                self._out_of_order += 1
+                self.get_logger().warning(
+                    f'refused measurement stamped {stamp_ns * 1e-9:.6f} s after '
+                    f'{last * 1e-9:.6f} s: not the plant\'s next measurement (a stray or '
+                    'foreign publisher?)', throttle_duration_sec=5.0)
+                return
+        t = stamp_ns * 1e-9
+        if self._open_loop:
+            command, values = _ZERO_COMMAND, None
+        else:
+            try:
+                command = self._plugin.checked_step(t, measurement)
+                values = self._plugin.state(t)
+            except plugins.ControllerFault as fault:
+                self._fail(stamp_ns, str(fault))
+                return
+        self._command_cdr = data = convert.command_to_cdr(command, stamp_ns)
+        self._command_pub.publish_bytes(data)
+        if values is not None:
+            if self._state_layout is None:
+                self._state_layout = cdr.JointStateLayout(list(values), position=len(values))
+            self._state_cdr = data = self._state_layout.encode(stamp_ns, tuple(values.values()))
+            self._state_pub.publish_bytes(data)
+        self._last_stamp_ns = stamp_ns
+        self._answered += 1
+
+    def _fail(self, stamp_ns: int, reason: str) -> None:
+        """A plug-in fault: a zero command for this stamp, ERROR, nothing more until a reset."""
+        self.failure = reason
+        self.exit_code = plugins.FAULT_EXIT_CODE
+        self._command_cdr = convert.command_to_cdr(_ZERO_COMMAND, stamp_ns)
+        self._command_pub.publish_bytes(self._command_cdr)
+        self._state_cdr = b''
+        self._last_stamp_ns = stamp_ns
+        self.get_logger().error(
+            f'{reason} (measurement stamped {stamp_ns * 1e-9:.6f} s): a zero command was '
+            'sent for it; the run is stopped until the plant is reset (t = 0)')
+        self._publish_diagnostics(error=f'{reason} at stamp {stamp_ns * 1e-9:.6f} s')
+
+    def _reset_plugin(self, last_ns: int) -> bool:
+        """The plant restarted: a new instance with the parameters now set; False if that
+        failed (the failure is reported and kept)."""
+        self._resets += 1
+        try:
+            self._plugin = plugins.Controller(self._spec, self._plugin_values,
+                                              self._gains.control_period, self._plugin.cls)
+        except (plugins.PluginError, ValueError) as error:
+            self._fail(0, str(error))
+            return False
+        self.failure = None
+        self.exit_code = 0
+        self._state_layout = None
+        self.get_logger().info(
+            f'measurement of t = 0 after {last_ns * 1e-9:.6f} s: plant reset, a new '
+            f'{self._spec!r} instance')
+        return True
 
     def _start_condition(self) -> bool:
         """``start_subscribers`` readers of ``command`` and ``start_listeners`` of
@@ -389,6 +549,8 @@ class ControllerNode(Node):
     def _publish_diagnostics(self, error: str = '') -> None:
         refused_now = self._refused - self._refused_at_last_report
         self._refused_at_last_report = self._refused
+        if not error and self.failure is not None:
+            error = self.failure
         if error:
             level, message = DiagnosticStatus.ERROR, error
         elif refused_now:
@@ -412,6 +574,30 @@ class ControllerNode(Node):
                 'theta_desired': self._gains.theta_desired,
             },
             stamp_ns=self.get_clock().now().nanoseconds))
+
+
+def _plugin_range(spec: plugins.ParameterSpec) -> list[FloatingPointRange]:
+    """The ROS range of a plug-in parameter (none when unbounded; a missing side is the
+    largest float, which ROS can hold where it cannot hold an infinity)."""
+    if math.isinf(spec.low) and math.isinf(spec.high):
+        return []
+    big = sys.float_info.max
+    return [FloatingPointRange(from_value=spec.low if math.isfinite(spec.low) else -big,
+                               to_value=spec.high if math.isfinite(spec.high) else big,
+                               step=0.0)]
+
+
+def _warn_undeclared_but_gains(node: Node) -> None:
+    """runtime.warn_undeclared without the paper's gains: a plug-in's node ignores them on
+    purpose (the scenario file carries them for the paper's controller)."""
+    gains = set(_PARAMETERS)
+    overrides = getattr(node, '_parameter_overrides', {})
+    kept = {name: value for name, value in overrides.items() if name not in gains}
+    node._parameter_overrides = kept
+    try:
+        runtime.warn_undeclared(node)
+    finally:
+        node._parameter_overrides = overrides
 
 
 def main(args: list[str] | None = None) -> int:

@@ -350,6 +350,8 @@ def load_controller(spec: str) -> type:
     """
     if spec in _LOADED:
         return _LOADED[spec]
+    if spec == PAPER:               # built in: it runs even where the metadata is missing
+        return PaperController
     cls = _resolve(spec)
     if not inspect.isclass(cls):
         raise PluginError(spec, f'{cls!r} is not a class')
@@ -510,17 +512,20 @@ class Controller:
         self.cls = load_controller(spec) if cls is None else cls
         self.specs = parameter_specs(self.cls, spec)
         self.period = float(period)
-        if isinstance(self.cls, type) and issubclass(self.cls, PaperController):
-            self.params = dict(params or {})
+        self.is_paper = issubclass(self.cls, PaperController)
+        if self.is_paper:
+            # the paper's parameters are its gains (a ControllerGains or a dict of fields)
+            self.params = params if isinstance(params, ControllerGains) else dict(params or {})
         else:
             self.params = validate_parameters(self.specs, params or {}, repr(spec))
-        self.is_paper = issubclass(self.cls, PaperController)
         self.impl = self._make()
         self._state_names: tuple[str, ...] | None = None
 
     def _make(self) -> Any:
         try:
-            return self.cls(dict(self.params), self.period)
+            params = (self.params if isinstance(self.params, ControllerGains)
+                      else dict(self.params))
+            return self.cls(params, self.period)
         except ValueError as error:
             if self.is_paper:
                 raise
@@ -661,7 +666,8 @@ def compiled_form(controller: Controller) -> CompiledForm | None:
     if form is None:
         return None
     spec = controller.spec
-    params = dict(controller.params)
+    params = (controller.params if isinstance(controller.params, ControllerGains)
+              else dict(controller.params))
     try:
         size = int(form.state_size(params))
         x0 = np.ascontiguousarray(form.initial_state(params, controller.period),

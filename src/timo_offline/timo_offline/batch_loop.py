@@ -48,11 +48,19 @@ from timo_controller_node.core.compiled import (
     update_into,
 )
 from timo_controller_node.core.laws import initial_state
+from timo_controller_node.plugins import (
+    CompiledForm,
+    ControllerFault,
+    PluginError,
+    compiled_form,
+)
 from timo_msgs_py import layout
 from timo_offline.closed_loop import (
     CHECKED_QUANTITIES,
     DIVERGENCE_BOUND,
+    ControllerFailed,
     Diverged,
+    _plugin_record,
     assemble_record,
     empty_arrays,
 )
@@ -185,6 +193,102 @@ def closed_loop_compiled(
     return k_end, -1, 0.0
 
 
+def _closed_loop_plugin(
+        w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear, clamped, dt,
+        steps, dist, beam_m, beam_j, tip_mass, tip_inertia, hub_inertia,
+        step, x, p, controller_state, checked, period, open_loop, every, bound,
+        measurement, command, disturbance, energy, beam_energy,
+        w_profile, phi_profile, k_start, k_end,
+        sensor_on, sigma, bias, quantisation, noisy, noise, line, delay, measurement_true,
+        actuator_on, limits, factors, lagged, any_lag, actuator_state, saturated,
+        applied):  # pragma: no cover - compiled
+    """:func:`closed_loop_compiled` with the controller a plug-in's compiled step, called
+    through a function pointer (``timo_controller_node.plugins``, "Compiled form").
+
+    :param step: the plug-in's ``step(t, y, x, p, u)``; ``x`` its state (overwritten), ``p``
+        its parameter vector.
+    :param controller_state: (K+1, S) written with ``x[:S]`` after each row's step (before it
+        in the open loop, where the step is not run).
+    :param checked: the leading entries of ``x`` checked for divergence after the step (the
+        paper's 8 estimates used in the command; 0 for a plug-in).
+
+    :param w, phi, v, phid, hub: the plant state (overwritten), as in ``Plant``.
+    :param dist: (L, 3) disturbances at every plant step time from k_start Tc on, L = the
+        steps of the rows' periods + 1.
+    The other arguments are those of :func:`closed_loop_compiled`.
+    """
+    count = measurement.shape[0]
+    n = w.shape[0] - 1
+    acc = np.zeros((2, n + 1))
+    scratch = np.zeros((3, n + 1))
+    parts = np.zeros(7)
+    zero = np.zeros(3)
+    forcing = np.zeros((steps + 1, 3))
+    applied_now = np.zeros(3)
+    for k in range(k_start, k_end):
+        y = measurement[k]
+        if sensor_on:
+            y_true = measurement_true[k]
+            measure_into(w, phi, v, phid, hub, z, dz, y_true)
+            sense_into(y_true, sigma, bias, quantisation, noisy, noise[k if noisy else 0],
+                       line, k, delay, y)
+        else:
+            measure_into(w, phi, v, phid, hub, z, dz, y)
+            y_true = y
+        disturbance[k, :] = dist[(k - k_start) * steps]
+        energy_into(w, phi, v, phid, hub, dz, beam_m, beam_j, bending, shear, tip_mass,
+                    tip_inertia, hub_inertia, scratch, parts)
+        total = 0.0 + parts[0]
+        for i in range(1, 7):
+            total += parts[i]
+        energy[k] = total
+        beam_energy[k] = parts[0] + parts[1] + parts[2] + parts[3]
+        if k % every == 0:
+            w_profile[k // every, :] = w
+            phi_profile[k // every, :] = phi
+        if open_loop:
+            c = zero
+        else:
+            c = command[k]
+            step(k * period, y, x, p, c)
+        for i in range(controller_state.shape[1]):
+            controller_state[k, i] = x[i]
+        bad = _first_out_of_bounds(y_true, total, x[:checked], c, bound)
+        if bad >= 0:
+            if bad < _MEAS:
+                value = y_true[bad]
+            elif bad == _ENERGY_INDEX:
+                value = total
+            elif bad < _COMMAND_INDEX:
+                value = x[bad - _STATE_INDEX]
+            else:
+                value = c[bad - _COMMAND_INDEX]
+            return k + 1, bad, value
+        if k + 1 < count:
+            first = (k - k_start) * steps
+            window = dist[first:first + steps + 1]
+            if not actuator_on:
+                advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
+                        clamped, dt, c, window, acc)
+            else:
+                lag = actuate_into(c, limits, factors, lagged, any_lag, actuator_state,
+                                   saturated, steps, window, forcing, applied_now)
+                applied[k, :] = applied_now
+                if lag:
+                    advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending,
+                            shear, clamped, dt, zero, forcing, acc)
+                else:
+                    advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending,
+                            shear, clamped, dt, applied_now, window, acc)
+        elif actuator_on:            # the last row: what the actuators would apply now
+            limit_into(c, limits, applied_now)
+            for i in range(3):
+                if lagged[i]:
+                    applied_now[i] = actuator_state[i]
+            applied[k, :] = applied_now
+    return k_end, -1, 0.0
+
+
 @njit(cache=True)
 def replay_compiled(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
                     clamped, dt, steps, dist, inputs, held, measurement
@@ -260,7 +364,7 @@ def _drop_stale_cache() -> None:
     digest.
     """
     digest = None
-    for function in (closed_loop_compiled, replay_compiled):
+    for function in (closed_loop_compiled, replay_compiled, closed_loop_plugin):
         cache = getattr(function, '_cache', None)
         path = getattr(cache, 'cache_path', None)
         if cache is None or path is None:
@@ -279,13 +383,139 @@ def _drop_stale_cache() -> None:
             pass                        # an unwritable cache: numba will not save either
 
 
+
+#: The plug-in loop, compiled once per argument types for any plug-in (the step is a function
+#: pointer of ``plugins.COMPILED_STEP_SIGNATURE``, so numba's on-disk cache serves every one).
+closed_loop_plugin = njit(cache=True)(_closed_loop_plugin)
 _drop_stale_cache()
+
+
+def _step_type():
+    from numba import types
+    vector = types.float64[::1]
+    return types.FunctionType(types.void(types.float64, vector, vector, vector, vector))
+
+
+def _call_plugin_loop(arguments: tuple) -> tuple[int, int, float]:
+    """Run :data:`closed_loop_plugin` (argument 21 is the step) through the overload for
+    these argument types, compiled (or loaded from the cache) on first use."""
+    from numba import typeof
+    signature = tuple(_step_type() if i == _STEP_ARGUMENT else typeof(a)
+                      for i, a in enumerate(arguments))
+    overload = closed_loop_plugin.overloads.get(signature)
+    if overload is None:
+        closed_loop_plugin.compile(signature)
+        overload = closed_loop_plugin.overloads[signature]
+    return overload.entry_point(*arguments)
+
+
+_STEP_ARGUMENT = 21
+
+
+def controller_form(scenario: Scenario) -> CompiledForm | None:
+    """The compiled form of the scenario's controller for one run (None: it has none, it
+    runs only through ``closed_loop.run_scenario``).
+
+    :raises PluginError: the controller does not load or its compiled form fails.
+    """
+    return compiled_form(scenario.make_controller())
 
 
 def run_compiled(scenario: Scenario, open_loop: bool = False,
                  divergence_bound: float = DIVERGENCE_BOUND, views: bool = False
                  ) -> dict[str, NDArray]:
-    """Run ``scenario`` through the compiled loop; the record of ``run_scenario``
+    """Run ``scenario`` through the compiled loop with its controller's compiled form
+    (``timo_controller_node.plugins``); the record of ``run_scenario``, the same bits.
+
+    The paper's controller runs through the same plug-in loop as any other
+    (``core.compiled.paper_step``); :func:`run_compiled_direct` is the loop that calls its
+    laws directly, kept as the bench's reference of what the plug-in call costs.
+
+    :raises Diverged: as ``run_scenario`` does, at the same row with the same reason.
+    :raises ControllerFailed: the plug-in's command is not finite (as ``run_scenario``).
+    :raises PluginError: the controller has no compiled form (run it with ``run_scenario``).
+    """
+    controller = scenario.make_controller()
+    form = compiled_form(controller)
+    if form is None:
+        raise PluginError(scenario.controller, 'has no compiled form (a compiled attribute): '
+                          'it runs through the Python loop (timo_offline.closed_loop.'
+                          'run_scenario; timo sim without --compiled)')
+    paper = controller.is_paper
+    plant = Plant(scenario.plant, initial=scenario.initial_state(),
+                  disturbance=scenario.run.disturbance_function())
+    steps = scenario.steps_per_period
+    count = scenario.periods + 1
+    every = scenario.profile_decimation
+    raw = empty_arrays(count, every, plant.z.size)
+    names = form.state_names
+    cs = np.full((count, len(names)), np.nan)
+    x = form.state
+    sensor = _sensor_arguments(scenario, count)
+    actuator = _actuator_arguments(scenario)
+    events: dict[int, list] = {}
+    for scheduled in scenario.event_schedule():
+        events.setdefault(scheduled.period, []).append(scheduled)
+    starts = [0] + sorted(k for k in events if k < count)
+    checked = STATE_SIZE if paper else 0
+
+    def record_of(rows: int | None) -> dict[str, NDArray]:
+        if paper:
+            raw['estimates'] = cs[:, :STATE_SIZE]
+            raw['diagnostics'] = cs[:, STATE_SIZE:STATE_SIZE + DIAGNOSTICS_SIZE]
+            return assemble_record(raw, scenario, plant.z, open_loop, rows=rows, views=views)
+        return _plugin_record(raw, scenario, plant.z, cs, names,
+                              count if rows is None else rows)
+
+    for k_start, k_end in zip(starts, starts[1:] + [count], strict=True):
+        for scheduled in events.get(k_start, ()):
+            apply_event(plant, scheduled, scenario.disturbance)
+        p = plant.params
+        last = k_end if k_end < count else count - 1
+        times = (k_start * steps + np.arange((last - k_start) * steps + 1)) * p.time_step
+        dist = np.ascontiguousarray(plant.disturbance(times), dtype=np.float64)
+        dz = plant._dz
+        beam_m = np.full(plant.z.size, p.mass_per_length * dz)
+        beam_m[0] = beam_m[-1] = 0.5 * p.mass_per_length * dz
+        beam_j = beam_m * (p.rotary_inertia / p.mass_per_length)
+        arguments = (
+            plant.w, plant.phi, plant.v, plant.phid, plant.hub, plant.z, plant._inv_m,
+            plant._inv_j, plant._inv_hub, dz, p.bending_stiffness, p.shear_stiffness,
+            p.hub_clamped, p.time_step, steps, dist, beam_m, beam_j, p.tip_mass,
+            p.tip_inertia, p.hub_inertia, form.step, x, form.parameters, cs, checked,
+            scenario.control_period, open_loop, every, float(divergence_bound),
+            raw['measurement'], raw['command'], raw['disturbance'], raw['energy'],
+            raw['beam_energy'], raw['w_profile'], raw['phi_profile'], k_start, k_end,
+            *sensor, raw['measurement_true'], *actuator, raw['applied'])
+        assert arguments[_STEP_ARGUMENT] is form.step
+        try:
+            rows, bad, value = _call_plugin_loop(arguments)
+        except Exception as error:  # noqa: BLE001 - a plug-in's compiled step raised
+            if paper:
+                raise
+            raise ControllerFault(scenario.controller, None, f'compiled step raised '
+                                  f'{type(error).__name__}: {error}') from error
+        if bad >= 0:
+            k = rows - 1
+            if (not paper and bad >= len(CHECKED_QUANTITIES) - layout.COMMAND_SIZE
+                    and not np.isfinite(value)):
+                fault = ControllerFault(
+                    scenario.controller, k * scenario.control_period,
+                    'step returned a command that is not finite: (u, γ1, γ2) = '
+                    f'{tuple(float(v) for v in raw["command"][k])}')
+                raise ControllerFailed(fault, k, record_of(k))
+            raise Diverged(scenario, k, count - 1, CHECKED_QUANTITIES[bad],
+                           float(value), divergence_bound, record_of(rows))
+    return record_of(None)
+
+
+def run_compiled_direct(scenario: Scenario, open_loop: bool = False,
+                        divergence_bound: float = DIVERGENCE_BOUND, views: bool = False
+                        ) -> dict[str, NDArray]:
+    """The paper's run through the loop that calls its laws directly
+    (:func:`closed_loop_compiled`, ``core.compiled.update_into`` inlined): the loop before
+    the plug-in API, kept for the bench's ``plugin_overhead`` (the same bits as
+    :func:`run_compiled`); the record of ``run_scenario``
     (``views``: its columns as views into the loop's arrays and no ``scenario_yaml``, see
     ``closed_loop.assemble_record``: what a sweep computes its metrics from).
 
@@ -297,6 +527,9 @@ def run_compiled(scenario: Scenario, open_loop: bool = False,
 
     :raises Diverged: as ``run_scenario`` does, at the same row with the same reason.
     """
+    if not scenario.is_paper:
+        raise PluginError(scenario.controller, "run_compiled_direct runs the paper's "
+                          'controller only (use run_compiled)')
     plant = Plant(scenario.plant, initial=scenario.initial_state(),
                   disturbance=scenario.run.disturbance_function())
     steps = scenario.steps_per_period

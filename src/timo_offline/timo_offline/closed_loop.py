@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from timo_controller_node.core import initial_state, update
+from timo_controller_node.core import initial_state
+from timo_controller_node.plugins import PAPER_STATE_NAMES, ControllerFault
 from timo_msgs_py import layout
 from timo_offline.scenario import ROS_PARAMETERS, Scenario
 from timo_sim_node.core import InitialState, Plant, PlantParameters
@@ -78,6 +79,11 @@ ARRAY_DOCS: dict[str, str] = {
     'event_values': '(E, P) those parameters after each event',
     'event_values_before': '(E, P) those parameters before each event',
     'open_loop': '() bool',
+    'controller': "() str, the controller's spec (timo_controller_node.plugins)",
+    'controller_state': '(K+1, S) the controller\'s state() after answering the row (the '
+                        "paper's: K_hat .. D3_hat, e, zeta1-3, as on controller_state; NaN "
+                        'where not run)',
+    'controller_state_fields': '(S,) names of the controller_state columns',
     'scenario_yaml': '() str, the scenario that produced the run (params-file layout)',
 }
 
@@ -96,6 +102,25 @@ DIVERGENCE_BOUND = 1e6
 CHECKED_QUANTITIES: tuple[str, ...] = (
     *layout.MEASUREMENT_FIELDS, 'energy', 'K_hat', 'M_hat', 'EI_hat', 'J_hat', 'Ih_hat',
     'D1_hat', 'D2_hat', 'D3_hat', 'u', 'gamma1', 'gamma2')
+
+
+_ENERGY = layout.MEASUREMENT_SIZE          # index of 'energy' in CHECKED_QUANTITIES
+_PAPER_ESTIMATES = 8                       # the paper's estimates checked after it
+
+
+class ControllerFailed(ControllerFault):
+    """A run stopped by its controller plug-in (it raised, returned the wrong shape or a
+    command that is not finite): :class:`ControllerFault` with the rows up to the failure.
+
+    :ivar period: the row k whose measurement it was answering.
+    :ivar record: the arrays of :data:`ARRAY_DOCS` of rows 0 .. k − 1 (nothing of row k is
+        recorded as if it were the controller's output).
+    """
+
+    def __init__(self, fault: ControllerFault, period: int, record: dict[str, NDArray]) -> None:
+        super().__init__(fault.spec, fault.time, fault.reason)
+        self.period = period
+        self.record = record
 
 
 class Diverged(RuntimeError):
@@ -195,6 +220,12 @@ def run_scenario(scenario: Scenario, open_loop: bool = False,
     state = initial_state(gains)
     zero = np.zeros(3)
     report_every = max(1, count // 100)
+    controller = None if open_loop else scenario.make_controller()
+    paper = controller.impl if controller is not None and controller.is_paper else None
+    plugin = controller if controller is not None and paper is None else None
+    states: list[list[float]] = []
+    names: tuple[str, ...] = ()
+    checked_state: tuple | list = ()
     for k in range(count):
         if k == next_event:
             for scheduled in events.pop(k):
@@ -218,18 +249,43 @@ def run_scenario(scenario: Scenario, open_loop: bool = False,
             phi_profile[k // every] = plant.phi
         if open_loop:
             c = zero
-        else:
-            c, new_state, diag = update(state, seen, gains, period)
+        elif paper is not None:
+            # the paper's plug-in: laws.update with the estimates held before the sample
+            c = paper.step(k * period, seen)
             command[k] = c
-            diagnostics[k] = diag
-        checked = [*y.tolist(), float(energy[k]), *state, *c]
+            diagnostics[k] = paper.diagnostics
+            checked_state = state
+        else:
+            try:
+                c = plugin.step(k * period, seen)
+                row = plugin.state(k * period)
+            except ControllerFault as fault:
+                raise ControllerFailed(fault, k, _plugin_record(
+                    raw, scenario, plant.z, states, names, k)) from None
+            if k == 0:
+                names = tuple(row)
+            states.append(list(row.values()))
+            command[k] = c
+        checked = [*y.tolist(), float(energy[k]), *checked_state, *c]
         bad = first_out_of_bounds(checked, divergence_bound)
         if bad >= 0:
-            raise Diverged(scenario, k, count - 1, CHECKED_QUANTITIES[bad], float(checked[bad]),
-                           divergence_bound,
-                           assemble_record(raw, scenario, plant.z, open_loop, rows=k + 1))
-        if not open_loop:
-            state = new_state
+            if plugin is not None and bad >= len(checked) - 3 and not math.isfinite(
+                    checked[bad]):
+                try:
+                    plugin.check_finite(k * period, c)
+                except ControllerFault as fault:
+                    raise ControllerFailed(fault, k, _plugin_record(
+                        raw, scenario, plant.z, states[:-1], names, k)) from None
+            record = (assemble_record(raw, scenario, plant.z, open_loop, rows=k + 1)
+                      if plugin is None else
+                      _plugin_record(raw, scenario, plant.z, states, names, k + 1))
+            # a plug-in's row has no estimates: its command follows the energy
+            quantity = CHECKED_QUANTITIES[bad if plugin is None or bad <= _ENERGY
+                                          else bad + _PAPER_ESTIMATES]
+            raise Diverged(scenario, k, count - 1, quantity, float(checked[bad]),
+                           divergence_bound, record)
+        if paper is not None:
+            state = paper.estimates
         if actuators is None:
             if k + 1 < count:
                 plant.advance(steps, c)
@@ -239,7 +295,26 @@ def run_scenario(scenario: Scenario, open_loop: bool = False,
             applied[k] = actuators.applied(c)
         if progress is not None and (k % report_every == 0 or k + 1 == count):
             progress(k, count - 1)
+    if plugin is not None:
+        return _plugin_record(raw, scenario, plant.z, states, names, count)
     return assemble_record(raw, scenario, plant.z, open_loop)
+
+
+def _plugin_record(raw: dict[str, NDArray], scenario: Scenario, z: NDArray,
+                   states: list[list[float]] | NDArray, names: tuple[str, ...], rows: int
+                   ) -> dict[str, NDArray]:
+    """The record of a plug-in's run of ``rows`` rows: its state() rows (a list of rows, or
+    the (K+1, S) array) as ``controller_state``; the paper's estimates and e, ζ NaN (it did not
+    run)."""
+    raw['estimates'][:rows] = math.nan
+    if isinstance(states, np.ndarray):
+        cs = states
+    else:
+        cs = np.full((raw['energy'].shape[0], len(names)), math.nan)
+        if states:
+            cs[:len(states)] = states
+    raw['controller_state'] = cs
+    return assemble_record(raw, scenario, z, False, rows=rows, state_fields=names)
 
 
 def replay_reference(params: PlantParameters, initial: InitialState, disturbance: Disturbance,
@@ -299,14 +374,17 @@ def empty_arrays(count: int, every: int, nodes: int) -> dict[str, NDArray]:
 
 
 def assemble_record(raw: dict[str, NDArray], scenario: Scenario, z: NDArray,
-                    open_loop: bool, rows: int | None = None, views: bool = False
-                    ) -> dict[str, NDArray]:
+                    open_loop: bool, rows: int | None = None, views: bool = False,
+                    state_fields: tuple[str, ...] | None = None) -> dict[str, NDArray]:
     """The record of :data:`ARRAY_DOCS` from the raw arrays of :func:`empty_arrays`.
 
     :param rows: keep only the first ``rows`` rows (a diverged run); None keeps all.
     :param views: columns as views into ``raw`` instead of contiguous copies, and no
-        ``scenario_yaml``: for a caller that only reads the run (a sweep's metrics) before the
-        raw arrays go; the values are the same.
+        ``scenario_yaml`` (nor, for the paper's controller, ``controller_state``, which
+        repeats the estimates and e, ζ): for a caller that only reads the run (a sweep's
+        metrics) before the raw arrays go; the values are the same.
+    :param state_fields: a plug-in's state names (``raw['controller_state']`` holds its
+        columns); None: the paper's (``controller_state`` = estimates then e, ζ).
     """
     import yaml
 
@@ -360,7 +438,14 @@ def assemble_record(raw: dict[str, NDArray], scenario: Scenario, z: NDArray,
         'phi_profile': raw['phi_profile'][:n_profiles],
         **event_arrays(scenario.event_schedule(), count),
         'open_loop': np.array(open_loop),
+        'controller': np.array(scenario.controller),
     }
+    if state_fields is not None:
+        record['controller_state'] = raw['controller_state'][:count]
+        record['controller_state_fields'] = np.array(state_fields, dtype=str)
+    elif not views:
+        record['controller_state'] = np.concatenate([estimates, diagnostics], axis=1)
+        record['controller_state_fields'] = np.array(PAPER_STATE_NAMES)
     if not views:
         record['scenario_yaml'] = np.array(yaml.safe_dump(scenario.to_yaml_dict(),
                                                           sort_keys=False))

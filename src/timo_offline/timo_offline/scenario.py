@@ -30,6 +30,7 @@ from typing import Any
 
 import yaml
 
+from timo_controller_node import plugins
 from timo_controller_node.core import ControllerGains
 from timo_offline import params
 from timo_offline.params import ROS_PARAMETERS, ScenarioError
@@ -80,6 +81,12 @@ class Scenario:
     :param disturbance_scale: factor on d1, d2, d3 (>= 0; 1.0: the named disturbance as is).
     :param realism: actuator limits and lag, sensor model, events (plant-section keys of
         :data:`timo_sim_node.core.realism.KEYS`; default: none, the paper's ideal loop).
+    :param controller: the controller's spec (:mod:`timo_controller_node.plugins`; key
+        ``controller`` of the controller section); ``'paper'``: the paper's, run with
+        ``gains``.  Another controller runs with ``controller_parameters`` and Tc; ``gains``
+        are then the paper's, unused (kept so that one file serves every controller).
+    :param controller_parameters: the plug-in's parameter values given, ``((name, value),
+        ...)`` (the others keep their defaults); empty for the paper's.
     """
 
     plant: PlantParameters = PlantParameters()
@@ -93,8 +100,20 @@ class Scenario:
     profile_decimation: int = RunSettings.profile_decimation
     disturbance_scale: float = RunSettings.disturbance_scale
     realism: Realism = Realism()
+    controller: str = plugins.PAPER
+    controller_parameters: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
+        if self.controller != plugins.PAPER or self.controller_parameters:
+            cls = plugins.load_controller(self.controller)     # PluginError: exit 2
+            if issubclass(cls, plugins.PaperController):
+                if self.controller_parameters:
+                    raise ValueError(f"the paper's controller takes its parameters as gains, "
+                                     f'not {dict(self.controller_parameters)}')
+            else:
+                plugins.validate_parameters(plugins.parameter_specs(cls, self.controller),
+                                            dict(self.controller_parameters),
+                                            repr(self.controller))
         _ = self.run  # validates (the rules live in timo_sim_node.core.run)
         self.event_schedule()  # validates the events against the plant and the run
         if self.duration == 0:
@@ -135,8 +154,26 @@ class Scenario:
         plant = {f.name: getattr(self.plant, f.name) for f in dataclasses.fields(self.plant)}
         plant.update({key: getattr(self, key) for key in RUN_KEYS})
         plant.update(self.realism.changed_values())     # only options that are on
+        controller = self.gains.to_dict()
+        if self.controller != plugins.PAPER:          # the paper's files stay as they were
+            controller['controller'] = self.controller
+            controller.update(self.controller_parameters)
         return {section_keys(PLANT_SECTION)[0]: {ROS_PARAMETERS: plant},
-                section_keys(CONTROLLER_SECTION)[0]: {ROS_PARAMETERS: self.gains.to_dict()}}
+                section_keys(CONTROLLER_SECTION)[0]: {ROS_PARAMETERS: controller}}
+
+    @property
+    def is_paper(self) -> bool:
+        """The paper's controller runs (its gains are ``gains``)."""
+        return (self.controller == plugins.PAPER
+                or issubclass(plugins.load_controller(self.controller),
+                              plugins.PaperController))
+
+    def make_controller(self) -> plugins.Controller:
+        """A new running instance of the scenario's controller (Tc = ``control_period``)."""
+        if self.is_paper:
+            return plugins.Controller(self.controller, self.gains, self.control_period)
+        return plugins.Controller(self.controller, dict(self.controller_parameters),
+                                  self.control_period)
 
 
 def section_keys(name: str) -> tuple[str, ...]:
@@ -213,6 +250,7 @@ _POSITIVE = (0.0, math.inf)
 #: controller_node._PARAMETERS``, then start_subscribers, start_listeners, open_loop,
 #: max_stamp_jump and cpu_affinity, declared one by one after them).
 CONTROLLER_DECLARATIONS = _declarations(
+    params.string('controller'),
     *(params.double(name, *_POSITIVE) for name in ('k1', 'k2', 'k3', 'k4', 'k5')),
     params.double_array('adaptation_gain1'), params.double_array('adaptation_gain2'),
     *(params.double(name, *_POSITIVE)
@@ -272,6 +310,9 @@ def _collect(sections: list[params.Section], overrides: tuple[str, ...] | list[s
         for name, value in section.parameters.items():
             where = f'{source}: line {section.lines.get(name, section.line)}'
             targets = [node for node in nodes if name in params.names(DECLARATIONS[node])]
+            if not targets and CONTROLLER_SECTION in nodes:
+                # maybe a plug-in's parameter: judged once the controller is known
+                targets = [CONTROLLER_SECTION]
             if not targets:
                 raise ScenarioError(f'{where}: {_unknown(nodes, name)}')
             for node in targets:
@@ -352,12 +393,17 @@ def _scenario(merged: _Values, source: str) -> Scenario:
     _core(lambda: shadow.ShadowSettings.from_values(plant_values), plant_values, plant_where,
           source)
     params.check_declared(CONTROLLER_DECLARATIONS, gain_values, gain_where)
+    spec = gain_values.get('controller', plugins.PAPER)
+    plugin_values = plugin_parameters(spec, {k: v for k, v in gain_values.items()
+                                             if k not in CONTROLLER_NAMES}, gain_where,
+                                      source)
     gains = {k: tuple(v) if isinstance(v, list) else v for k, v in gain_values.items()
              if k in GAIN_FIELDS}
     controller = _core(lambda: ControllerGains(**gains), gain_values, gain_where, source)
     _check_controller_node_settings(gain_values, gain_where, source)
     try:
-        return Scenario(plant=plant, gains=controller, realism=options, **run)
+        return Scenario(plant=plant, gains=controller, realism=options, **run,
+                        controller=spec, controller_parameters=plugin_values)
     except ValueError as error:
         if str(error).startswith(realism.EVENTS):     # an event outside the run or the plant
             place = plant_where.get(realism.EVENTS, source)
@@ -369,6 +415,52 @@ def _scenario(merged: _Values, source: str) -> Scenario:
 
 PLANT_FIELDS = frozenset(PlantParameters.field_names())
 GAIN_FIELDS = frozenset(f.name for f in dataclasses.fields(ControllerGains))
+CONTROLLER_NAMES = frozenset(params.names(CONTROLLER_DECLARATIONS))
+
+
+def plugin_declarations(spec: str) -> tuple[params.Declaration, ...]:
+    """What the controller node declares for the plug-in ``spec``'s parameters (doubles
+    within their bounds); none for the paper's (its gains are declared always).
+
+    :raises PluginError: the spec does not load.
+    """
+    cls = plugins.load_controller(spec)
+    if issubclass(cls, plugins.PaperController):
+        return ()
+    return tuple(params.double(p.name, p.low if math.isfinite(p.low) else None,
+                               p.high if math.isfinite(p.high) else None)
+                 for p in plugins.parameter_specs(cls, spec).values())
+
+
+def plugin_parameters(spec: str, values: dict[str, Any], where: dict[str, str], source: str
+                      ) -> tuple[tuple[str, float], ...]:
+    """The plug-in parameter values of a controller section: ``values`` are the names the
+    controller node does not always declare; each must be one of ``spec``'s parameters (a
+    name it does not declare is refused with a did-you-mean: the node would ignore it), of
+    the node's type (a double) and within its rule.
+
+    :raises ScenarioError: where the refused value was set, and why.
+    """
+    declarations = plugin_declarations(spec)
+    declared = params.names(declarations)
+    for name in values:
+        if name not in declared:
+            known = [*declared, *(n for n in CONTROLLER_NAMES if n not in RCLPY_KEYS)]
+            close = difflib.get_close_matches(name, known, n=1)
+            hint = (f'did you mean {close[0]!r}?' if close else
+                    'it declares: ' + (', '.join(declared) or 'none'))
+            raise ScenarioError(
+                f'{where.get(name, source)}: unknown {CONTROLLER_SECTION} parameter {name!r} '
+                f'for controller {spec!r} ({hint} A node ignores a parameter it does not '
+                'declare and runs its default)')
+    params.check_declared(declarations, values, where)
+    specs = plugins.parameter_specs(plugins.load_controller(spec), spec) if declared else {}
+    for name, value in values.items():
+        try:
+            specs[name].check(value)
+        except ValueError as error:
+            raise ScenarioError(f'{where.get(name, source)}: {error}', str(error)) from None
+    return tuple(sorted((name, float(value)) for name, value in values.items()))
 
 
 @functools.cache
@@ -410,7 +502,15 @@ def with_values(base: Scenario, values: dict[tuple[str, str], Any], where: str =
     :raises ScenarioError: ``<where>: <section>.<name> = <value>: <the node's reason>``.
     """
     changed: dict[str, dict[str, Any]] = {PLANT_SECTION: {}, CONTROLLER_SECTION: {}}
+    spec = values.get((CONTROLLER_SECTION, 'controller'), base.controller)
+    plugin_values = dict(base.controller_parameters) if spec == base.controller else {}
+    plugin_given: dict[str, Any] = {}
     for (section, name), value in values.items():
+        if section == CONTROLLER_SECTION and (name == 'controller'
+                                              or name not in CONTROLLER_NAMES):
+            if name != 'controller':
+                plugin_given[name] = value
+            continue
         if name not in varied_keys(section):
             declaration(section, name)              # an unknown name: "did you mean"
             raise ScenarioError(f'{where}: {section}.{name} is a setting of the node, not of '
@@ -447,8 +547,16 @@ def with_values(base: Scenario, values: dict[tuple[str, str], Any], where: str =
         gains = _core(lambda: dataclasses.replace(base.gains, **{
             k: tuple(v) if isinstance(v, list) else v for k, v in gain_values.items()}),
             gain_values, gain_where, where)
+    if (CONTROLLER_SECTION, 'controller') in values:
+        params.check_declared(CONTROLLER_DECLARATIONS, {'controller': spec},
+                              {'controller': f'{where}: {CONTROLLER_SECTION}.controller = '
+                                             f'{spec!r}'})
+    plugin_values.update(plugin_parameters(
+        spec, plugin_given, {name: f'{where}: {CONTROLLER_SECTION}.{name} = {value!r}'
+                             for name, value in plugin_given.items()}, where))
     try:
-        return Scenario(plant=plant, gains=gains, realism=options, **run)
+        return Scenario(plant=plant, gains=gains, realism=options, **run, controller=spec,
+                        controller_parameters=tuple(sorted(plugin_values.items())))
     except ValueError as error:
         if str(error).startswith(realism.EVENTS):
             place = plant_where.get(realism.EVENTS, where)
@@ -484,7 +592,9 @@ def _split_override(text: str) -> tuple[str, str, str]:
     if not sep or not dot or section not in (PLANT_SECTION, CONTROLLER_SECTION) or not name:
         raise ScenarioError(f'--set {text}: must look like {PLANT_SECTION}.<name>=<value> or '
                             f'{CONTROLLER_SECTION}.<name>=<value>')
-    if name not in params.names(DECLARATIONS[section]):
+    if name not in params.names(DECLARATIONS[section]) and section != CONTROLLER_SECTION:
+        # a controller name the node does not always declare may be a plug-in's parameter:
+        # the scenario judges it once the controller is known
         raise ScenarioError(f'--set {text}: {_unknown((section,), name)}')
     return section, name, value
 

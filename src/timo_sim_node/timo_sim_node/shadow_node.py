@@ -16,7 +16,10 @@ reached by remapping::
 
 Topics (relative names of :mod:`timo_msgs_py.topics`): reads ``real/boundary_state`` (the
 arm's measurement), ``real/applied_command`` and ``real/command`` (its inputs: the applied
-ones when the arm publishes them, else the commands; ``shadow_input_source``); publishes, in
+ones when the arm publishes them, else the commands; ``shadow_input_source``; both are read
+when the arm has both, and the hold of the applied ones is judged against the commands as
+they come: :class:`~timo_sim_node.core.shadow.ShadowStream`, logged once and at each switch,
+``input_hold`` and ``input_hold_<input>`` in diagnostics); publishes, in
 its own namespace and stamped with the arm's stamps, ``boundary_state`` (the prediction
 ŷ_k = C x̂_{k|k−1} + b of each measurement before it is corrected by it), ``residual``
 (:data:`timo_msgs_py.layout.RESIDUAL_FIELDS`: measured − predicted, normalised, NIS, CUSUM
@@ -71,6 +74,8 @@ class ShadowMode:
         self.stream = shadow.ShadowStream(self.model)
         self.counts = dict(refused_messages=0)
         self._last_stamp: int | None = None
+        self._hold_logged = False
+        self._changes_logged = 0
         self._pub_prediction = intra.Publisher(node, JointState, topics.BOUNDARY_STATE,
                                                topics.CONTROL_QOS)
         self._pub_residual = intra.Publisher(node, JointState, topics.RESIDUAL,
@@ -126,6 +131,26 @@ class ShadowMode:
         self.stream.add_input(source, stamp, values)
         self._run()
 
+    def _log_hold(self) -> None:
+        """Say once how the inputs are held, and each input switched to first order."""
+        stream = self.stream
+        if stream.shadow is None:
+            return
+        log = self.node.get_logger()
+        if not self._hold_logged:
+            self._hold_logged = True
+            first = stream.shadow.first_order_inputs
+            log.info(f'shadow: inputs from {stream.source}, '
+                     f'{shadow.hold_name(first).replace("_", " ")} hold ('
+                     + ', '.join(f'{n} {h.replace("_", " ")}' for n, h in
+                                 shadow.hold_per_input(first).items())
+                     + f'): {"; ".join(sorted(set(stream.hold.reasons)))}')
+        for stamp, name in stream.hold_changes[self._changes_logged:]:
+            log.warn(f'shadow: applied_command {name} at t = {stamp / 1e9:.6g} s is not '
+                     'explained by the command (a lag or a measured actuator output): '
+                     'first-order hold from here')
+        self._changes_logged = len(stream.hold_changes)
+
     def _refused(self, error: Exception) -> None:
         self.counts['refused_messages'] += 1
         self.node.get_logger().warn(f'refused message: {error}', throttle_duration_sec=1.0)
@@ -134,7 +159,9 @@ class ShadowMode:
         """Run the rows that are ready; publish each row's prediction and residual, and the
         diagnostics at once when a row raised an alarm."""
         alarmed = False
-        for row in self.stream.poll():
+        rows = self.stream.poll()
+        self._log_hold()
+        for row in rows:
             stamp = row.stamp_ns
             self._pub_prediction.publish_bytes(
                 convert.measurement_to_cdr(row.predicted.tolist(), stamp))
@@ -170,6 +197,7 @@ class ShadowMode:
         self.model = model
         self.stream = shadow.ShadowStream(model)
         self._last_stamp = None
+        self._hold_logged, self._changes_logged = False, 0
         response.success = True
         response.message = 'shadow restarted: starts again at the next measurement'
         node.get_logger().info(response.message)
@@ -182,7 +210,7 @@ class ShadowMode:
             'mode': 'shadow',
             'input_source': stream.source or 'undecided',
             'input_hold': ('' if stream.shadow is None
-                           else 'first_order' if stream.shadow.first_order else 'zero_order'),
+                           else shadow.hold_name(stream.shadow.first_order_inputs)),
             'rows_run': stream.rows_run,
             'restarts': stream.restarts,
             'dropped_resends': stream.dropped,
@@ -191,6 +219,9 @@ class ShadowMode:
             'sim_time_s': '' if self._last_stamp is None else f'{self._last_stamp / 1e9:.6f}',
             **self.counts,
         }
+        if stream.shadow is not None:
+            for name, hold in shadow.hold_per_input(stream.shadow.first_order_inputs).items():
+                values[f'input_hold_{name}'] = hold
         g = stream.shadow.g if stream.shadow is not None else None
         for i, name in enumerate(layout.MEASUREMENT_FIELDS):
             values[f'level_{name}'] = shadow.LEVEL_NAMES[int(levels[i])]

@@ -23,6 +23,11 @@ def add_twin_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--set', dest='overrides', action='append', default=[],
                         metavar='SECTION.NAME=VALUE',
                         help='override a value of that node (timo_plant.duration=5.0)')
+    parser.add_argument('--controller', metavar='SPEC',
+                        help='the controller (timo_controller_node.plugins: paper, the '
+                        'default, a short name, package.module:Class or path/to/file.py:Class); '
+                        'the same as --set timo_controller.controller=SPEC. A plug-in that '
+                        'fails stops the run: one line, exit status 6')
     parser.add_argument('--layout', choices=('composed', 'processes'), default='composed',
                         help='composed (default): one process; processes: one per node')
     parser.add_argument('--mode', choices=('lockstep', 'realtime'), default=None,
@@ -61,6 +66,9 @@ def _run(args: argparse.Namespace) -> int:
     )
 
     overrides = list(args.overrides)
+    if args.controller is not None:
+        from timo_cli.verbs.sim import controller_override
+        overrides.insert(0, controller_override(args.controller))
     try:
         if args.namespace:
             from timo_cli.arguments import checked_namespace
@@ -92,11 +100,24 @@ def _run(args: argparse.Namespace) -> int:
     run = _composed if args.layout == 'composed' else _processes
     result = run(args, path, plant_params, ctrl_params, final_stamp, timeout, log_dir,
                  progress, scenario.periods)
+    failure = result.pop('controller_failure', None)
     result = _report(result, args, scenario, mode, log_dir, final_stamp)
     from timo_bringup.twin import run_status
+    if failure:
+        from timo_controller_node.plugins import FAULT_EXIT_CODE
+        print(f'timo twin: the run stopped: {failure} (logs in {log_dir})', file=sys.stderr)
+        return FAULT_EXIT_CODE
 
     ok = result['completed'] or result['stopped_by_signal']
     return run_status(result['exit_codes']) or (0 if ok else 1)
+
+
+def _plugin_failure(message: str | None) -> str | None:
+    """The controller's ERROR message if it says a plug-in failed (the node's
+    ``plugins.ControllerFault`` text), else None (a divergence or a conflict: its own status)."""
+    if message and message.startswith('controller ') and ' failed' in message:
+        return message
+    return None
 
 
 def _done(monitor, final_stamp, progress, total, last_report: list[int]) -> bool:
@@ -147,6 +168,11 @@ def _composed(args, path, plant_params, ctrl_params, final_stamp, timeout, log_d
         if timeout is not None and time.monotonic() - start > timeout:
             state['timed_out'] = True
             return True
+        failure = next((n.failure for n in state['nodes'] if getattr(n, 'failure', None)),
+                       None)
+        if failure:                             # a plug-in failed: do not wait for the end
+            state['controller_failure'] = failure
+            return True
         return _done(monitor, final_stamp, progress, total, last_report)
 
     code = container.run(roles, ros_args, until=until, on_started=started)
@@ -161,7 +187,8 @@ def _composed(args, path, plant_params, ctrl_params, final_stamp, timeout, log_d
     return {'exit_codes': {'container': code}, 'wall_s': wall,
             'arrays': monitor.arrays(exact=True),
             'diagnostics': diagnostics, 'duplicates': monitor.duplicates,
-            'diverged': getattr(plant, 'diverged', None)}
+            'diverged': getattr(plant, 'diverged', None),
+            'controller_failure': state.get('controller_failure')}
 
 
 def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_dir, progress,
@@ -216,6 +243,8 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
             if runtime.stop_requested.is_set() or any(
                     p.poll() is not None for p in procs.values()):
                 return True
+            if _plugin_failure(monitor.controller_error):   # do not wait for the end
+                return True
             return _done(monitor, final_stamp, progress, total, last_report)
 
         monitor.spin_until(done, timeout if timeout is not None else float('inf'))
@@ -232,10 +261,11 @@ def _processes(args, path, plant_params, ctrl_params, final_stamp, timeout, log_
                                            else 10.0)
         arrays = monitor.arrays(exact=True)
         diagnostics = dict(monitor.plant_diagnostics)
+        failure = _plugin_failure(monitor.controller_error)
         monitor.destroy()
         rclpy.try_shutdown()
     return {'exit_codes': codes, 'wall_s': wall, 'arrays': arrays, 'diagnostics': diagnostics,
-            'duplicates': monitor.duplicates}
+            'duplicates': monitor.duplicates, 'controller_failure': failure}
 
 
 def _announce_live(log: Path, proc) -> None:

@@ -69,6 +69,7 @@ Arrays: :func:`timo_sim_node.core.shadow_compiled.shadow_rows` (compiled, what t
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -81,7 +82,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from timo_msgs_py import layout
-from timo_sim_node.core import reference
+from timo_sim_node.core import input_hold, reference
 from timo_sim_node.core.discretisation import lumped_masses
 from timo_sim_node.core.observers import measure_into
 from timo_sim_node.core.parameters import PlantParameters
@@ -123,8 +124,9 @@ class ShadowSettings:
         mode at full amplitude) passes, in which a model off by 0.5-2 % shows as alarms.
     :param input_source: 'auto' (applied_command when the arm publishes it, else command),
         'applied_command' or 'command'.
-    :param input_hold: 'auto' (first order on applied inputs, zero order on commands),
-        'zero_order' or 'first_order'.
+    :param input_hold: 'auto' (per input, as :mod:`timo_sim_node.core.input_hold` rules:
+        zero order where the input is held, first order where it is sampled; see
+        :func:`first_order_inputs`), 'zero_order' or 'first_order' (all three).
     :param channels: the channels tested, names separated by spaces or commas ('' : all ten;
         every channel is still used for the correction).
     :param calibration: path of a ``calibration.json`` whose ``noise_sigma`` gives the noise
@@ -230,8 +232,9 @@ def _key_docs() -> dict[str, tuple[Any, str, tuple[type, Any, Any] | None]]:
                        'transient, a start from rest) (>= 0)',
         'input_source': "shadow: the arm's inputs: 'auto' (applied_command when published, "
                         "else command), 'applied_command' or 'command'",
-        'input_hold': "shadow: inputs between samples: 'auto' (first order on applied "
-                      "inputs, zero order on commands), 'zero_order' or 'first_order'",
+        'input_hold': "shadow: inputs between samples: 'auto' (per input: zero order where "
+                      'held, first order where sampled, timo_sim_node.core.input_hold), '
+                      "'zero_order' or 'first_order'",
         'channels': "shadow: the channels tested, e.g. 'hub_angle_rate tip_deflection_rate' "
                     "('' : all ten)",
         'calibration': "shadow: calibration.json whose noise_sigma sets each channel's noise, "
@@ -642,16 +645,23 @@ class ShadowFilter:
     advances them over rows (the node's one row, or a whole recording).
 
     :param model: :func:`build_model`.
-    :param first_order: first-order hold of the inputs between samples (else zero order).
+    :param first_order: per input (u, γ1, γ2), first-order hold between samples (else zero
+        order); one bool for all three.
     :param backend: ``'numba'`` (:func:`~.shadow_compiled.shadow_rows`) or ``'numpy'``
         (:func:`shadow_rows_reference`).
     """
 
-    def __init__(self, model: ShadowModel, first_order: bool, backend: str = 'numba') -> None:
+    def __init__(self, model: ShadowModel, first_order: bool | Sequence[bool],
+                 backend: str = 'numba') -> None:
         if backend not in ('numba', 'numpy'):
             raise ValueError(f"backend = {backend!r} is not known: must be 'numba' or 'numpy'")
         self.model = model
-        self.first_order = bool(first_order)
+        #: (3,) bool, per input: first-order hold (the node may switch one on mid-stream)
+        self.first_order_inputs = np.array(
+            [bool(first_order)] * 3 if isinstance(first_order, (bool, np.bool_))
+            else [bool(f) for f in first_order], dtype=np.bool_)
+        if self.first_order_inputs.shape != (3,):
+            raise ValueError(f'first_order = {first_order!r}: one flag per input (3)')
         self.backend = backend
         p = model.params
         self._plant = Plant(p, model.run.initial_state(p), 'zero', backend=backend)
@@ -662,6 +672,11 @@ class ShadowFilter:
         self.g = np.zeros(layout.MEASUREMENT_SIZE)
         self.level = np.zeros(layout.MEASUREMENT_SIZE, dtype=np.int64)
         self.started = False
+
+    @property
+    def first_order(self) -> bool:
+        """Whether any input is held first order (a row then needs its own input)."""
+        return bool(self.first_order_inputs.any())
 
     @property
     def state(self) -> tuple[NDArray, ...]:
@@ -689,7 +704,7 @@ class ShadowFilter:
                  plant._inv_j, plant._inv_hub, plant._dz, p.bending_stiffness,
                  p.shear_stiffness, p.hub_clamped, p.time_step, m.run.steps_per_period,
                  m.gain, m.bias, self._inv_std, self._s_inv, self._use, s.cusum_offset,
-                 s.warn_threshold, s.error_threshold, s.ceiling, self.first_order,
+                 s.warn_threshold, s.error_threshold, s.ceiling, self.first_order_inputs,
                  measurement, inputs, dist, k_start, k_end, predict_first, alarm_from, self.g,
                  self.level, out.predicted, out.residual, out.normalised, out.nis, out.cusum,
                  out.levels)
@@ -711,7 +726,8 @@ def warm_up() -> None:
     shadow_rows(plant.w, plant.phi, plant.v, plant.phid, plant.hub, plant.z, plant._inv_m,
                 plant._inv_j, plant._inv_hub, plant._dz, 1.0, 1.0, False, 5e-4, 1,
                 np.zeros((size, 10)), np.zeros(10), np.ones(10), np.eye(10),
-                np.ones(10, dtype=np.bool_), 1.0, 1.0, 2.0, 4.0, True, np.zeros((2, 10)),
+                np.ones(10, dtype=np.bool_), 1.0, 1.0, 2.0, 4.0, np.ones(3, dtype=np.bool_),
+                np.zeros((2, 10)),
                 np.zeros((2, 3)), np.zeros((2, 3)), 1, 2, True, 0, np.zeros(10),
                 np.zeros(10, dtype=np.int64), out.predicted, out.residual, out.normalised,
                 out.nis, out.cusum, out.levels)
@@ -732,11 +748,10 @@ def shadow_rows_reference(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, be
         if k > k_start or predict_first:
             first = (k - 1 - base) * steps
             previous, current = inputs[k - 1], inputs[k]
-            if first_order:
-                applied = previous[None, :] * (1.0 - frac)[:, None] + current[None, :] * frac[
-                    :, None]
-            else:
-                applied = np.tile(previous, (steps + 1, 1))
+            # per input: linear from a_{k-1} to a_k (first order), else a_{k-1} held
+            ramp = previous[None, :] * (1.0 - frac)[:, None] + current[None, :] * frac[:, None]
+            applied = np.where(np.asarray(first_order)[None, :], ramp,
+                               np.tile(previous, (steps + 1, 1)))
             # (u, γ1, γ2) into the disturbance columns (d1 + u, d2 + γ2, d3 + γ1)
             forcing = dist[first:first + steps + 1] + applied[:, [0, 2, 1]]
             reference.advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending,
@@ -787,13 +802,28 @@ def rises(previous: NDArray[np.int64], current: NDArray[np.int64], t: float) -> 
             for i in np.flatnonzero(current > previous)]
 
 
-def first_order_hold(settings: ShadowSettings, source: str) -> bool:
-    """Whether the inputs are held first order: ``input_hold``, or on 'auto' first order for
-    applied inputs (a sampled continuous actuator output) and zero order for commands (what a
-    controller's output is between samples)."""
+def first_order_inputs(settings: ShadowSettings, hold: input_hold.InputHold
+                       ) -> tuple[bool, bool, bool]:
+    """Per input (u, γ1, γ2), whether the shadow holds it first order: ``input_hold``
+    'zero_order' or 'first_order' for all three, or on 'auto' the rule every replay reads
+    (:mod:`timo_sim_node.core.input_hold`): what it holds is held zero order (a command; an
+    applied input the commands explain; one the plant announced held), what it samples is
+    held first order (a lag's output, a measured actuator signal)."""
     if settings.input_hold == 'auto':
-        return source == 'applied_command'
-    return settings.input_hold == 'first_order'
+        return tuple(not h for h in hold.held)
+    return (settings.input_hold == 'first_order',) * 3
+
+
+def hold_name(first_order: Sequence[bool]) -> str:
+    """'zero_order', 'first_order' (every input) or 'per_input'."""
+    flags = [bool(f) for f in first_order]
+    return 'first_order' if all(flags) else 'zero_order' if not any(flags) else 'per_input'
+
+
+def hold_per_input(first_order: Sequence[bool]) -> dict[str, str]:
+    """Input name (``layout.COMMAND_FIELDS``) → 'zero_order' or 'first_order'."""
+    return {name: 'first_order' if f else 'zero_order'
+            for name, f in zip(layout.COMMAND_FIELDS, first_order, strict=True)}
 
 
 @dataclass
@@ -809,12 +839,19 @@ class ShadowRun:
 
     model: ShadowModel
     source: str
-    first_order: bool
+    #: per input, held first order (else zero order), and why (``hold.reasons``)
+    first_order_inputs: tuple[bool, bool, bool]
+    hold: input_hold.InputHold
     t: NDArray[np.float64]
     outputs: ShadowOutputs
     tested: NDArray[np.bool_]
     segments: list[tuple[int, int]]
     alarms: list[Alarm]
+
+    @property
+    def first_order(self) -> bool:
+        """Whether any input was held first order."""
+        return any(self.first_order_inputs)
 
     @property
     def first_alarm_t(self) -> float | None:
@@ -840,7 +877,10 @@ class ShadowRun:
             't_end': float(self.t[-1]) if self.t.size else None,
             'segments': [[float(self.t[b]), float(self.t[e])] for b, e in self.segments],
             'input_source': self.source,
-            'input_hold': 'first_order' if self.first_order else 'zero_order',
+            'input_hold': hold_name(self.first_order_inputs),
+            'input_hold_per_input': hold_per_input(self.first_order_inputs),
+            'input_hold_reasons': dict(zip(layout.COMMAND_FIELDS, self.hold.reasons,
+                                           strict=True)),
             'noise_sigma': dict(zip(CHANNELS, map(float, self.model.noise_sigma), strict=True)),
             'innovation_std': dict(zip(CHANNELS, map(float, self.model.innovation_std),
                                        strict=True)),
@@ -853,21 +893,28 @@ class ShadowRun:
 
 
 def run_shadow(model: ShadowModel, stamps_ns: NDArray[np.int64], measurement: NDArray,
-               inputs: NDArray, source: str, backend: str = 'numba') -> ShadowRun:
+               inputs: NDArray, source: str, backend: str = 'numba',
+               hold: input_hold.InputHold | None = None) -> ShadowRun:
     """Run a recording through the shadow: each stretch of rows without a gap (consecutive
     stamps one control period apart, finite measurements and the inputs the rows need) in
     one call of :meth:`ShadowFilter.rows`, from a start (:meth:`ShadowModel.initial_state`).
 
     :param stamps_ns: (R,) the measurements' stamps; ``measurement`` (R, 10); ``inputs``
         (R, 3) the inputs applied from each stamp on (NaN where there is none).
-    :param source: 'applied_command' or 'command' (what ``inputs`` are; sets the hold).
+    :param source: 'applied_command' or 'command' (what ``inputs`` are).
+    :param hold: how the inputs are held (:func:`timo_sim_node.core.input_hold.input_hold`
+        of the recording; default: that rule without other evidence: commands held, applied
+        inputs sampled); :func:`first_order_inputs` reads it.
     """
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     measurement = np.ascontiguousarray(measurement, dtype=np.float64)
     inputs = np.ascontiguousarray(inputs, dtype=np.float64)
     rows = stamps.size
-    first_order = first_order_hold(model.settings, source)
-    shadow = ShadowFilter(model, first_order, backend=backend)
+    if hold is None:
+        hold = input_hold.input_hold(source)
+    per_input = first_order_inputs(model.settings, hold)
+    first_order = any(per_input)
+    shadow = ShadowFilter(model, per_input, backend=backend)
     out = ShadowOutputs.empty(rows)
     tested = np.zeros(rows, dtype=bool)
     period_ns = round(model.run.control_period * 1e9)
@@ -902,7 +949,8 @@ def run_shadow(model: ShadowModel, stamps_ns: NDArray[np.int64], measurement: ND
             alarms.extend(rises(before, levels[row], float(stamps[k + row]) / 1e9))
         segments.append((k, end))
         k = end + 1
-    return ShadowRun(model=model, source=source, first_order=first_order, t=stamps / 1e9,
+    return ShadowRun(model=model, source=source, first_order_inputs=per_input, hold=hold,
+                     t=stamps / 1e9,
                      outputs=out, tested=tested, segments=segments, alarms=alarms)
 
 
@@ -913,6 +961,8 @@ GAP_ROWS = 200
 DIST_BLOCK = 1000
 #: Inputs kept per source before the old ones are forgotten.
 PRUNE_AT = 64
+#: Commands the online hold rule remembers (a stale command held is one of these).
+COMMAND_MEMORY = 2000
 
 
 @dataclass
@@ -943,6 +993,20 @@ class ShadowStream:
     else its command once a command for a later stamp than the first measurement arrived
     without any applied_command (the arm publishes applied_command k before measurement k+1,
     which the command k+1 answers).
+
+    The hold (``input_hold`` 'auto'; the rule of :mod:`timo_sim_node.core.input_hold`, read
+    as the messages come): commands are held zero order.  Applied inputs beside commands (the
+    node reads both) start held, and row k then waits for a_k and for c_k (or for y_{k+1}:
+    a real-time arm may leave y_k unanswered), so that a_k is judged before the row runs: an
+    input whose a_k is not one a plant holding commands applies (c_k, ±the largest |a| so
+    far where |c_k| reaches it, one of the last :data:`COMMAND_MEMORY` commands, a_{k−1}, 0:
+    :func:`~timo_sim_node.core.input_hold.held_inputs`; a value at that largest |a| waits
+    for a_{k+1}, saturated only if a_{k+1} does not exceed it) is held first order from row k on
+    (``hold_changes``; the node logs each once).  For the same messages this is the hold
+    ``timo shadow`` finds over the whole bag, from the first unexplained value on (an arm
+    that lags an input from t = 0 gives the same numbers; one whose first unexplained value
+    comes late ran its earlier rows zero order).  Applied inputs without any command when the
+    filter starts: first order (the node does not read the arm's announcement).
     """
 
     def __init__(self, model: ShadowModel, backend: str = 'numba') -> None:
@@ -968,6 +1032,13 @@ class ShadowStream:
         self.restarts = 0
         self.dropped = 0
         self.alarms: list[Alarm] = []
+        #: How the inputs are held (set when the filter starts) and the per-input switches to
+        #: first order of the online rule: (stamp ns, input name), in order.
+        self.hold: input_hold.InputHold | None = None
+        self.hold_changes: list[tuple[int, str]] = []
+        self._judging = False                        # applied inputs judged row by row
+        self._bound = np.zeros(3)                    # largest |a| so far, per input
+        self._recent: collections.deque = collections.deque(maxlen=COMMAND_MEMORY)
 
     @property
     def levels(self) -> NDArray[np.int64]:
@@ -985,29 +1056,98 @@ class ShadowStream:
 
     def add_input(self, source: str, stamp_ns: int, values: Sequence[float]) -> None:
         """An input (u, γ1, γ2) of ``source`` 'applied_command' or 'command'."""
-        self._inputs[source][stamp_ns] = np.asarray(values, dtype=np.float64)
+        array = self._inputs[source][stamp_ns] = np.asarray(values, dtype=np.float64)
+        if source == 'command':
+            self._recent.append((stamp_ns, array))
         if self.source is None:
             if source == 'applied_command':
                 self.source = source
             elif self._measurements and stamp_ns > min(self._measurements):
                 self.source = 'command'
 
+    def _new_filter(self) -> ShadowFilter:
+        """The filter, with the hold the messages so far allow (class docstring)."""
+        settings = self.model.settings
+        if self.source == 'command':
+            self.hold = input_hold.input_hold(input_hold.COMMAND)
+        elif self._inputs['command']:
+            # held until a value says otherwise; judged row by row
+            self.hold = input_hold.InputHold(input_hold.APPLIED_COMMAND, (True,) * 3,
+                                             (input_hold.REASON_EXPLAINED,) * 3)
+            self._judging = settings.input_hold == 'auto'
+        else:
+            self.hold = input_hold.input_hold(input_hold.APPLIED_COMMAND)
+        return ShadowFilter(self.model, first_order_inputs(settings, self.hold), self.backend)
+
+    def _explained(self, stamp: int, i: int, value: float) -> bool | None:
+        """Whether applied value ``value`` of input ``i`` at ``stamp`` is one a plant holding
+        commands applies (the per-value test of ``input_hold.held_inputs``, online), or None
+        while that needs the next applied value: a value at the largest |a| so far with
+        |c_k| beyond it is saturated only if the next one does not exceed it (a lag's output
+        climbing towards a large command is also the largest so far)."""
+        applied = self._inputs['applied_command']
+        command = self._inputs['command'].get(stamp)
+        c = np.nan if command is None else float(command[i])
+        previous = applied.get(stamp - self._period)
+        if (value == c or value == 0.0
+                or (previous is not None and value == float(previous[i]))
+                or any(value == float(v[i]) for s, v in self._recent if s < stamp)):
+            return True
+        bound = max(self._bound[i], abs(value))
+        if abs(value) == bound and abs(c) >= bound:
+            following = applied.get(stamp + self._period)
+            if following is None:
+                return None
+            return abs(float(following[i])) <= bound
+        return False
+
+    def _judge(self, stamp: int) -> bool:
+        """Before row ``stamp`` runs: switch each held input whose a_k is not explained to
+        first order (from this row on); False (nothing changed) while a value needs the
+        next one to be judged."""
+        shadow = self.shadow
+        value = self._inputs['applied_command'][stamp]
+        verdicts = [True if shadow.first_order_inputs[i]
+                    else self._explained(stamp, i, float(value[i])) for i in range(3)]
+        if any(v is None for v in verdicts):
+            return False
+        self._bound = np.maximum(self._bound, np.abs(value))
+        for i in range(3):
+            if verdicts[i]:
+                continue
+            shadow.first_order_inputs[i] = True
+            self.hold_changes.append((stamp, layout.COMMAND_FIELDS[i]))
+            held = list(self.hold.held)
+            reasons = list(self.hold.reasons)
+            held[i], reasons[i] = False, input_hold.REASON_UNEXPLAINED
+            self.hold = input_hold.InputHold(self.hold.source, tuple(held), tuple(reasons))
+        if not any(self.hold.held):
+            self._judging = False
+        return True
+
+    def _judgeable(self, stamp: int) -> bool:
+        """Whether a_k of ``stamp`` can be judged: it is here, and c_k or y_{k+1} is."""
+        return (stamp in self._inputs['applied_command']
+                and (stamp in self._inputs['command']
+                     or stamp + self._period in self._measurements))
+
     def poll(self) -> list[Row]:
         """Run every row that can run now; return them in stamp order."""
         if self.source is None:
             return []
         if self.shadow is None:
-            self.shadow = ShadowFilter(self.model, first_order_hold(self.model.settings,
-                                                                    self.source), self.backend)
+            self.shadow = self._new_filter()
         done: list[Row] = []
         inputs = self._inputs[self.source]
-        first_order = self.shadow.first_order
         while True:
+            first_order = self.shadow.first_order or self._judging
             if self._expected is None:
                 if not self._measurements:
                     break
                 stamp = min(self._measurements)
-                if first_order and stamp not in inputs:
+                if ((first_order and stamp not in inputs)
+                        or (self._judging and not (self._judgeable(stamp)
+                                                   and self._judge(stamp)))):
                     if not self._gap(stamp):
                         break
                     self._measurements.pop(stamp)
@@ -1016,7 +1156,9 @@ class ShadowStream:
                 continue
             stamp = self._expected
             ready = (stamp in self._measurements and stamp - self._period in inputs
-                     and (not first_order or stamp in inputs))
+                     and (not first_order or stamp in inputs)
+                     and (not self._judging or (self._judgeable(stamp)
+                                                and self._judge(stamp))))
             if not ready:
                 if self._gap(stamp):
                     self.restarts += 1
@@ -1038,6 +1180,7 @@ class ShadowStream:
         self._measurements.clear()
         for table in self._inputs.values():
             table.clear()
+        self._recent.clear()
         self.restarts += 1
 
     def _start(self, stamp: int) -> Row:
@@ -1105,6 +1248,7 @@ __all__ = ['CHANNELS', 'ERROR', 'INPUT_HOLDS', 'INPUT_SOURCES', 'KEYS', 'LEVEL_N
            'MAX_SHADOW_SEGMENTS', 'OK', 'WARN', 'Alarm', 'Row', 'ShadowFilter', 'ShadowModel',
            'ShadowOutputs', 'ShadowRun', 'ShadowSettings', 'ShadowStream', 'build_model',
            'calibration_file', 'calibration_mismatches', 'calibration_notes',
-           'check_calibrated_model', 'disturbance_samples', 'first_order_hold', 'noise_levels',
+           'check_calibrated_model', 'disturbance_samples', 'first_order_inputs', 'hold_name',
+           'hold_per_input', 'noise_levels',
            'read_calibration', 'read_calibration_noise',
            'run_shadow', 'shadow_rows_reference', 'step_of_stamp', 'unused_options']

@@ -10,10 +10,11 @@ input (u, γ1, γ2) the arm applied from t_k on, or its command):
 
 1. **predict** (k > k_start, or ``predict_first``): integrate the model from t_{k−1} to t_k with
    the plant kernel (:func:`timo_sim_node.core.kernel.advance`: the arm's own scheme, eqs.
-   2-7) under the disturbance samples ``dist`` and the input a_{k−1} held (zero-order hold) or
-   going linearly from a_{k−1} to a_k (first-order hold: a sampled continuous input, the
-   arm's actuator lag); the inputs are folded into the disturbance samples (d1 + u, d2 + γ2,
-   d3 + γ1) as the arm's own lag does, so an exact model reproduces the arm's bits;
+   2-7) under the disturbance samples ``dist`` and, per input (``first_order``: (3,) bool),
+   a_{k−1} held (zero-order hold) or going linearly from a_{k−1} to a_k (first-order hold: a
+   sampled continuous input, the arm's actuator lag); the inputs are folded into the
+   disturbance samples (d1 + u, d2 + γ2, d3 + γ1) as the arm's own lag does, so an exact
+   model reproduces the arm's bits;
 2. **compare**: the predicted measurement ŷ_k = C x̂_{k|k−1} + b (the boundary observers of
    :mod:`timo_sim_node.core.observers`, plus the sensor bias b the model expects), the
    innovation ν_k = y_k − ŷ_k, z_k,i = ν_k,i / √S_ii and νᵀ S⁻¹ ν;
@@ -41,20 +42,16 @@ from timo_sim_node.core.observers import measure_into
 def predict_into(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear, clamped,
                  dt, steps, first_order, previous, current, dist, first, forcing,
                  acc):  # pragma: no cover - compiled
-    """Integrate one control period of ``steps`` plant steps with the input going from
-    ``previous`` (a_{k−1}) to ``current`` (a_k) (first-order hold) or held at ``previous``;
-    ``dist[first:first + steps + 1]`` are the disturbance samples (d1, d2, d3)."""
+    """Integrate one control period of ``steps`` plant steps with each input i going from
+    ``previous`` (a_{k−1}) to ``current`` (a_k) where ``first_order[i]`` (first-order hold)
+    or held at ``previous``; ``dist[first:first + steps + 1]`` are the disturbance samples
+    (d1, d2, d3)."""
     for j in range(steps + 1):
-        if first_order:
-            frac = j / steps
-            keep = 1.0 - frac
-            u = previous[0] * keep + current[0] * frac
-            g1 = previous[1] * keep + current[1] * frac
-            g2 = previous[2] * keep + current[2] * frac
-        else:
-            u = previous[0]
-            g1 = previous[1]
-            g2 = previous[2]
+        frac = j / steps
+        keep = 1.0 - frac
+        u = previous[0] * keep + current[0] * frac if first_order[0] else previous[0]
+        g1 = previous[1] * keep + current[1] * frac if first_order[1] else previous[1]
+        g2 = previous[2] * keep + current[2] * frac if first_order[2] else previous[2]
         forcing[j, 0] = dist[first + j, 0] + u
         forcing[j, 1] = dist[first + j, 1] + g2
         forcing[j, 2] = dist[first + j, 2] + g1
