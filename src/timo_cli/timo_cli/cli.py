@@ -63,6 +63,7 @@ VERBS: list[str] = [
     'timo_cli.verbs.topic:add_topic_parser',
     'timo_cli.verbs.shm:add_shm_parser',
     'timo_cli.verbs.demo:add_demo_parser',
+    'timo_cli.verbs.controller:add_controller_parser',
     'timo_cli.cli:add_info_parser',
 ]
 
