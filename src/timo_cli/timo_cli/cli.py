@@ -53,6 +53,7 @@ VERBS: list[str] = [
     'timo_cli.verbs.sim:add_sim_parser',
     'timo_cli.verbs.stability:add_stability_parser',
     'timo_cli.verbs.sweep:add_sweep_parser',
+    'timo_cli.verbs.compare:add_compare_parser',
     'timo_cli.verbs.calibrate:add_calibrate_parser',
     'timo_cli.verbs.twin:add_twin_parser',
     'timo_cli.verbs.record:add_record_parser',
