@@ -34,11 +34,14 @@ run (noise seed 2, θd = 0.9 rad), then:
 The last line is
 
     RESULT calibrate_s=<wall s> max_rel_error_well=<x> ci_coverage=<k/7>
-    shadow_cycles_per_s=<n> detection_delay_s=<s> false_alarms=<n>
+    command_only_max_z=<z> shadow_cycles_per_s=<n> detection_delay_s=<s> false_alarms=<n>
 
 (one line): ``max_rel_error_well`` the largest |estimate/truth − 1| over the seven physical
 parameters marked "well", ``ci_coverage`` how many of the seven 95 % intervals hold the truth
-on the 19 s run, ``detection_delay_s`` the worst delay over the payload and bias-step runs,
+on the 19 s run, ``command_only_max_z`` the largest |estimate − truth| / (95 % half-width /
+1.96) over the seven of the command-only arm (``truth_arm_command.yaml``: no actuator model,
+its bag boundary_state, command and clock; ~2 for honest intervals), ``detection_delay_s``
+the worst delay over the payload and bias-step runs,
 ``false_alarms`` every alarm on the healthy runs and before the event on the others.  Targets:
 calibrate_s ≤ 60 on 2 cores, max_rel_error_well ≤ 0.02, ci_coverage 7/7,
 shadow_cycles_per_s ≥ 4000 (2× real time), detection_delay_s ≤ 0.5, false_alarms 0.  A miss
@@ -71,6 +74,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 TRUTH_ARM = REPO / 'src' / 'timo_bringup' / 'config' / 'truth_arm.yaml'
+#: The arm as most arms give their data (issue 24): no actuator model, so a bag of
+#: boundary_state, command and clock; noise on five channels, a bias, a quantised hub angle.
+COMMAND_ARM = REPO / 'src' / 'timo_bringup' / 'config' / 'truth_arm_command.yaml'
 EVENT_T = 10.0
 HEALTHY_SEEDS = range(101, 111)
 PAYLOAD_SEEDS = range(201, 211)
@@ -166,6 +172,51 @@ def _coverage(count: int, keys: tuple[str, ...], duration: float = 5.0, first: i
           f'once in {int(inside.all(axis=1).sum())}/{count} runs, where the runs\' own '
           f'correlations give {np.mean(chances):.2f} for honest intervals (0.95⁷ = 0.70 if '
           f'independent); max error {max(errors):.2e}')
+
+
+def _command_only(root: Path, keys: tuple[str, ...]) -> float:
+    """The command-only arm (:data:`COMMAND_ARM`), its 19 s run as a bag of boundary_state,
+    command and clock, calibrated like the other (the seven and a bias per channel); prints
+    each of the seven's z = (ln estimate − ln truth)/sd (sd: the 95 % half-width / 1.96) and
+    the fit's verdict; returns the largest |z| (~2 expected for honest intervals)."""
+    import yaml
+
+    from timo_analysis.analysis import write_run_bag
+    from timo_cli.cli import main as timo
+    from timo_offline import calibration as cal
+    from timo_offline.batch_loop import run_compiled
+    from timo_offline.scenario import load_scenario
+
+    truth = yaml.safe_load(COMMAND_ARM.read_text())['/**/timo_plant']['ros__parameters']
+    bag = write_run_bag(root / 'command_arm', run_compiled(load_scenario(COMMAND_ARM)),
+                        topics=('boundary_state', 'command', 'clock'))
+    began = time.perf_counter()
+    code = timo(['calibrate', str(bag), '--out', str(root / 'command_out'), '--params',
+                 ','.join(keys), '--quiet', '--no-plots'])
+    document = json.loads((root / 'command_out' / 'calibration.json').read_text())
+    print(f'command-only arm (19 s, {COMMAND_ARM.name}): timo calibrate exit {code}, fit '
+          f'{document.get("fit", "?")}, {time.perf_counter() - began:.1f} s; inputs '
+          f'{document["inputs"][0]["topic"]} held {document["inputs"][0]["held"]}', flush=True)
+    worst = 0.0
+    for key in cal.PHYSICAL_KEYS:
+        entry = document['parameters'][f'timo_plant.{key}']
+        z = _standardised(entry['estimate'], entry['ci95'], truth[key], 1.959964)
+        worst = max(worst, abs(z))
+        print(f'  {key:18s} truth {truth[key]:<10g} estimate {entry["estimate"]:.9g} '
+              f'(z {z:+.2f}) 95 % [{entry["ci95"][0]:.9g}, {entry["ci95"][1]:.9g}] '
+              f'{entry["constrained"]}')
+    biases = []
+    for key in cal.BIAS_KEYS:
+        entry = document['parameters'][f'timo_plant.{key}']
+        sd = (entry['ci95'][1] - entry['ci95'][0]) / 2.0 / 1.959964
+        error = entry['estimate'] - float(truth.get(key, 0.0))
+        biases.append(f'{key[5:]} {error / sd:+.2f}' if sd > 0 else f'{key[5:]} exact')
+    print('  the biases\' z (the noisy channels\' ~N(0, 1): their estimates are the mean of '
+          'the noise): ' + ', '.join(biases))
+    print('  the seven are pinned by the five exact channels (their residuals are float64 '
+          'rounding, below the 1e-9-of-spread floor their intervals rest on): |z| << 1 there '
+          'means conservative intervals, not luck', flush=True)
+    return worst
 
 
 def _shadow(root: Path, calibration: Path) -> dict:
@@ -269,12 +320,14 @@ def main() -> int:
         accuracy = _accuracy(document, seven, seven_wall, len(keys))
         if args.profile:
             _profiled(bag, keys)
+        command_only_z = _command_only(tmp, keys)
         figures = None if args.no_shadow else _shadow(tmp, tmp / 'out')
     max_error, covered, ratios = accuracy
     checks = [('calibrate_s <= 60', wall <= 60.0),
               ('max_rel_error_well <= 0.02', max_error <= 0.02),
               ('ci_coverage 7/7', covered == 7),
-              ('holdout RMSE <= 1.2 sigma', max(ratios) <= 1.2)]
+              ('holdout RMSE <= 1.2 sigma', max(ratios) <= 1.2),
+              ('command_only_max_z <= 3.92 (2x the 95 % half-width)', command_only_z <= 3.92)]
     if figures is not None:
         checks += [('shadow_cycles_per_s >= 4000', figures['rate'] >= 4000),
                    ('detection_delay_s <= 0.5', figures['delay'] <= 0.5),
@@ -284,7 +337,7 @@ def main() -> int:
     if args.coverage:
         _coverage(args.coverage, keys, args.coverage_duration, args.coverage_seed)
     line = (f'RESULT calibrate_s={wall:.1f} max_rel_error_well={max_error:.2e} '
-            f'ci_coverage={covered}/7')
+            f'ci_coverage={covered}/7 command_only_max_z={command_only_z:.2f}')
     if figures is not None:
         line += (f' shadow_cycles_per_s={figures["rate"]:.0f} '
                  f'detection_delay_s={figures["delay"]:.4f} '

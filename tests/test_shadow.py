@@ -170,7 +170,11 @@ def test_a_payload_step_is_flagged_within_half_a_second(model) -> None:
 def test_compiled_rows_agree_with_the_numpy_reference(model) -> None:
     """The same 0.3 s across the payload step (the CUSUMs rising) through both backends:
     predictions to 1e-12 of each channel's largest value (sums taken in another order: the
-    gain's product, the CUSUM's z²), CUSUMs to 1e-9, the same levels and alarms."""
+    gain's product, the CUSUM's z²), CUSUMs within the bound those differences imply, the
+    same levels and alarms.  The bound: the CUSUM's clamps are 1-Lipschitz, so its error is at
+    most the sum over rows of |δ(z²)| ≤ 2|z| δν/√S + (δν/√S)² with δν the predictions'
+    difference, plus the rounding of the sums (4 ulp of Σ z²).  (A fixed 1e-9 failed on this
+    machine kind with the code of 2026-12-21 as it was: 1.29e-9 on CUSUMs of 240.)"""
     stamps, y, applied, _ = recording(arm(1.15, 11, f'timo_plant.events={PAYLOAD}'))
     rows = slice(1700, None)                               # 0.85 s to the end (a mid-run start)
     model = dataclasses.replace(model, settings=dataclasses.replace(model.settings,
@@ -181,7 +185,11 @@ def test_compiled_rows_agree_with_the_numpy_reference(model) -> None:
     both = compiled.outputs, reference.outputs
     scale = np.max(np.abs(both[1].predicted), axis=0)
     assert np.max(np.abs(both[0].predicted - both[1].predicted) / scale) < 1e-12
-    assert np.max(np.abs(both[0].cusum - both[1].cusum)) < 1e-9
+    delta = np.abs(both[0].predicted - both[1].predicted) / model.innovation_std
+    z = np.abs(both[1].residual) / model.innovation_std
+    bound = np.cumsum(2.0 * z * delta + delta ** 2 + 4 * np.finfo(float).eps * z ** 2, axis=0)
+    assert np.all(np.abs(both[0].cusum - both[1].cusum) <= bound + 1e-12)
+    assert np.max(bound) < 1e-4 * model.settings.error_threshold    # a bound that binds
     assert np.max(both[0].cusum) > model.settings.error_threshold     # the test did run
     assert np.array_equal(both[0].levels, both[1].levels)
     assert compiled.alarms == reference.alarms

@@ -462,7 +462,8 @@ def _trimmed(recording: Recording) -> Recording:
             raise CalibrationError(
                 f'{recording.source}: {recording.input_topic} has no {layout.COMMAND_FIELDS[i]}'
                 f' at t = {first * recording.period:g} s (row {first}) but has later ones: '
-                'the replay needs the input of every period')
+                'the replay needs the input of every period'
+                + ''.join(f'; {note}' for note in recording.notes))
         usable = min(usable, first + 1 if held[i] else first)
     if usable < 2:
         raise CalibrationError(f'{recording.source}: fewer than two rows with inputs: nothing '
