@@ -91,7 +91,7 @@ def recorded_hold(run, arrays: dict, source: str, inputs: np.ndarray):
 def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
                out: str | Path | None = None, calibration: str | Path | None = None,
                overrides: Sequence[str] = (), namespace: str | None = None,
-               plots: bool = True) -> ShadowReport:
+               plots: bool = True, accept_misfit: bool = False) -> ShadowReport:
     """Run the shadow over a bag and write ``shadow.json`` and the plots (module docstring).
 
     :param scenario: the model, a params file (default: the paper's scenario); its plant
@@ -100,7 +100,9 @@ def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
     :param calibration: a ``calibration.json`` whose ``noise_sigma`` gives the noise per
         channel (default: the scenario's ``shadow_calibration``, else its sensor keys), or
         the output directory of ``timo calibrate``: its ``calibrated.yaml`` is then the model
-        (``scenario`` must be None) and its ``calibration.json`` the noise.
+        (``scenario`` must be None) and its ``calibration.json`` the noise.  A calibration
+        marked ``"fit": "misfit"`` is refused unless ``accept_misfit`` (or the scenario's
+        ``shadow_accept_misfit``).
     :raises ShadowError: a model or settings the shadow cannot run (exit status 2).
     :raises BagError: a bag that fails its checks or holds no arm (exit status 1).
     """
@@ -113,6 +115,8 @@ def shadow_bag(bag: str | Path, scenario: str | Path | None = None,
     model_scenario, settings = load_shadow_scenario(scenario, tuple(overrides))
     if calibration is not None:
         settings = dataclasses.replace(settings, calibration=str(calibration))
+    if accept_misfit:
+        settings = dataclasses.replace(settings, accept_misfit=True)
     try:
         model = shadow.build_model(model_scenario.plant, model_scenario.run,
                                    model_scenario.realism.sensor, settings)

@@ -297,7 +297,10 @@ def build_configuration(values: dict[str, Any]
     node = NodeSettings(**{k: values[k] for k in fields_of(NodeSettings)})
     options = Realism.from_values({k: values[k] for k in realism.KEYS})
     options.schedule(plant, run.disturbance_scale, run.control_period, run.duration)
-    shadow.ShadowSettings.from_values(values)
+    shadow_settings = shadow.ShadowSettings.from_values(values)
+    if values['mode'] == 'shadow':
+        # its calibration read (a misfit refused unless accepted): a refusal keeps the value
+        shadow.check_calibration(shadow_settings)
     return plant, run, node, options
 
 

@@ -6,8 +6,11 @@ its lock-step or real-time loop.  Its own parameters are the model (the plant se
 params file: ``calibrated.yaml`` of ``timo calibrate``, or an arm's known parameters) and the
 ``shadow_*`` settings; ``shadow_calibration`` names the output directory ``DIR`` of ``timo
 calibrate`` (the noise of its ``calibration.json``; the node's parameters must be its
-``calibrated.yaml``, checked at start) or a ``calibration.json`` alone; the arm it follows is
-reached by remapping::
+``calibrated.yaml``, checked at start) or a ``calibration.json`` alone.  A calibration that
+``timo calibrate`` marked ``"fit": "misfit"`` (its model does not explain the arm's data) is
+refused in one line naming the file and the channels: at start (exit status 2), when
+``shadow_calibration`` is set (the running value kept) and at ``reset``, unless
+``shadow_accept_misfit:=true``.  The arm it follows is reached by remapping::
 
     plant_node --ros-args -r __ns:=/shadow --params-file DIR/calibrated.yaml -p mode:=shadow \\
         -p shadow_calibration:=DIR \\

@@ -28,7 +28,12 @@ def add_shadow_parser(subparsers: argparse._SubParsersAction) -> None:
                         "the model and its calibration.json's noise_sigma each channel's "
                         'noise (then no --scenario); or a calibration.json alone, for the '
                         "noise of the --scenario model (default: the scenario's "
-                        'shadow_calibration, else its noise_<q> keys)')
+                        'shadow_calibration, else its noise_<q> keys); a calibration marked '
+                        '"fit": "misfit" is refused (exit 2) unless --accept-misfit')
+    parser.add_argument('--accept-misfit', action='store_true',
+                        help='use a calibration marked "fit": "misfit" by timo calibrate all '
+                        'the same (its model did not explain the data: expect alarms that are '
+                        "the model's own)")
     parser.add_argument('--set', dest='overrides', action='append', default=[],
                         metavar='SECTION.NAME=VALUE',
                         help='override one scenario value, e.g. '
@@ -59,7 +64,8 @@ def _run(args: argparse.Namespace) -> int:
 
     report = shadow_bag(args.bag, scenario=args.scenario, out=args.out,
                         calibration=args.calibration, overrides=args.overrides,
-                        namespace=args.namespace, plots=not args.no_plots)
+                        namespace=args.namespace, plots=not args.no_plots,
+                        accept_misfit=args.accept_misfit)
     s = report.summary
     for note in s['notes']:
         print(f'timo shadow: note: {note}', file=sys.stderr)

@@ -132,7 +132,10 @@ class ShadowSettings:
     :param calibration: path of a ``calibration.json`` whose ``noise_sigma`` gives the noise
         per channel, or of a ``timo calibrate`` output directory (its ``calibration.json``;
         the model must then be its ``calibrated.yaml``: checked) ('' : the model's own
-        ``noise_<q>`` and ``quantisation_<q>``).
+        ``noise_<q>`` and ``quantisation_<q>``).  A calibration marked ``"fit": "misfit"``
+        (``timo calibrate``: the model does not explain the data) is refused.
+    :param accept_misfit: use a calibration marked misfit all the same (its noise levels are
+        the data's, but its model missed something: expect alarms that are the model's).
     """
 
     tip_force_noise: float = 0.01
@@ -148,6 +151,7 @@ class ShadowSettings:
     input_hold: str = 'auto'
     channels: str = ''
     calibration: str = ''
+    accept_misfit: bool = False
 
     def __post_init__(self) -> None:
         for name in ('tip_force_noise', 'hub_torque_noise', 'tip_torque_noise',
@@ -172,6 +176,9 @@ class ShadowSettings:
         self.tested_channels()
         if not isinstance(self.calibration, str):
             raise ValueError(f'{PREFIX}calibration = {self.calibration!r} must be a path (text)')
+        if not isinstance(self.accept_misfit, (bool, np.bool_)):
+            raise ValueError(f'{PREFIX}accept_misfit = {self.accept_misfit!r} must be true or '
+                             'false')
 
     def tested_channels(self) -> tuple[bool, ...]:
         """Per channel of :data:`CHANNELS`: tested or not (ValueError for an unknown name)."""
@@ -240,13 +247,16 @@ def _key_docs() -> dict[str, tuple[Any, str, tuple[type, Any, Any] | None]]:
         'calibration': "shadow: calibration.json whose noise_sigma sets each channel's noise, "
                        'or the output directory of timo calibrate (its calibration.json; the '
                        "model must be its calibrated.yaml) ('' : the noise_<q> and "
-                       'quantisation_<q> keys)',
+                       'quantisation_<q> keys); one marked "fit": "misfit" is refused',
+        'accept_misfit': 'shadow: true: use a shadow_calibration marked "fit": "misfit" all '
+                         "the same (timo calibrate's model did not explain the data; default "
+                         'false: refused)',
     }
     out: dict[str, tuple[Any, str, tuple[type, Any, Any] | None]] = {}
     defaults = ShadowSettings()
     for f in fields(ShadowSettings):
         value = getattr(defaults, f.name)
-        if isinstance(value, str):
+        if isinstance(value, (str, bool)):
             declared = None
         elif f.name == 'variance_ratio':
             declared = (float, 1.0, 1e6)
@@ -296,12 +306,40 @@ def read_calibration(path: str | Path) -> dict[str, Any]:
     return document
 
 
-def read_calibration_noise(path: str | Path) -> dict[str, float]:
+#: How each reader of a calibration is told to accept a misfit (named in the refusal).
+ACCEPT_MISFIT = f'timo shadow --accept-misfit, or {PREFIX}accept_misfit:=true for the node'
+
+
+def misfit_refusal(document: Mapping[str, Any], path: str | Path) -> str | None:
+    """The one-line refusal of a calibration marked ``"fit": "misfit"`` (naming the file, the
+    channels with their factors and how to accept it), or None: ``"fit": "ok"``, or a
+    calibration written before ``fit`` existed (read as before).  ValueError for a ``fit``
+    that is neither."""
+    fit = document.get('fit', 'ok')
+    if fit == 'ok':
+        return None
+    if fit != 'misfit':
+        raise ValueError(f'{path}: fit = {fit!r} is not known: must be \'ok\' or \'misfit\'')
+    misfit = document.get('misfit')
+    channels = ', '.join(
+        f'{name} {factor:.3g}×' if isinstance(factor, (int, float)) else str(name)
+        for name, factor in (misfit.items() if isinstance(misfit, dict) else ()))
+    return (f'{path}: the calibration is marked "fit": "misfit" (residual RMS / data noise: '
+            f'{channels or "channels not listed"}): its model does not explain the arm\'s data, '
+            f'so a shadow on it would alarm on its own error; recalibrate, or accept it with '
+            f'{ACCEPT_MISFIT}')
+
+
+def read_calibration_noise(path: str | Path, accept_misfit: bool = False) -> dict[str, float]:
     """``noise_sigma`` of a ``calibration.json`` or of a ``timo calibrate`` output directory
     (issue 20's layout: channel name → σ in the channel's unit); ValueError naming the file
-    and what is wrong."""
+    and what is wrong, or (unless ``accept_misfit``) that it is marked misfit
+    (:func:`misfit_refusal`)."""
     document = read_calibration(path)
     path = calibration_file(path)
+    refusal = misfit_refusal(document, path)
+    if refusal is not None and not accept_misfit:
+        raise ValueError(refusal)
     sigma = document.get('noise_sigma')
     if not isinstance(sigma, dict):
         raise ValueError(f'{path}: has no "noise_sigma" object (channel name → σ)')
@@ -362,20 +400,37 @@ def check_calibrated_model(directory: str | Path, params: PlantParameters, run: 
             f'--scenario), or give {CALIBRATION_FILE} itself for its noise alone')
 
 
+def check_calibration(settings: ShadowSettings) -> None:
+    """The settings' calibration can be used (readable, with a noise level per channel, not
+    marked misfit unless accepted): the plant node checks this when ``shadow_calibration``
+    or ``shadow_accept_misfit`` is set, so that a refusal keeps the running value.
+    ValueError naming the file and why."""
+    if settings.calibration:
+        read_calibration_noise(settings.calibration, settings.accept_misfit)
+
+
 def calibration_notes(settings: ShadowSettings, params: PlantParameters, run: RunSettings,
                       sensor: SensorModel) -> list[str]:
     """Notes (logged, and in ``shadow.json``) on a ``calibration.json`` given for its noise
-    whose fitted values the model does not have (a directory refuses that instead)."""
-    if not settings.calibration or Path(settings.calibration).is_dir():
+    whose fitted values the model does not have (a directory refuses that instead), and on a
+    calibration marked misfit that was accepted."""
+    if not settings.calibration:
         return []
+    document = read_calibration(settings.calibration)
+    accepted = misfit_refusal(document, calibration_file(settings.calibration))
+    notes = [] if accepted is None else [
+        f'{calibration_file(settings.calibration)} is marked "fit": "misfit", used as '
+        f'{PREFIX}accept_misfit asked: its model does not explain the arm\'s data']
+    if Path(settings.calibration).is_dir():
+        return notes
     mismatches = calibration_mismatches(read_calibration(settings.calibration), params, run,
                                         sensor)
     if not mismatches:
-        return []
-    return [f'the model is not the one {settings.calibration} calibrated ('
-            + ', '.join(mismatches[:3]) + (f' and {len(mismatches) - 3} more'
-                                           if len(mismatches) > 3 else '')
-            + '): only its noise_sigma is used']
+        return notes
+    return notes + [f'the model is not the one {settings.calibration} calibrated ('
+                    + ', '.join(mismatches[:3]) + (f' and {len(mismatches) - 3} more'
+                                                   if len(mismatches) > 3 else '')
+                    + '): only its noise_sigma is used']
 
 
 def unused_options(options: Realism) -> list[str]:
@@ -522,7 +577,7 @@ def build_model(params: PlantParameters, run: RunSettings, sensor: SensorModel,
     if noise_sigma is None:
         calibration = None
         if settings.calibration:
-            calibration = read_calibration_noise(settings.calibration)
+            calibration = read_calibration_noise(settings.calibration, settings.accept_misfit)
             if Path(settings.calibration).is_dir():
                 check_calibrated_model(settings.calibration, params, run, sensor)
         noise_sigma = noise_levels(sensor, calibration)
