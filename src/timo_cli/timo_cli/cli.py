@@ -145,8 +145,10 @@ def main(args: Sequence[str] | None = None) -> int:
         return 2
     command = getattr(namespace, '_command', 'timo')
     try:
-        return int(namespace.func(namespace) or 0)
+        code = int(namespace.func(namespace) or 0)
     except KeyboardInterrupt:
+        if args is None:                         # the process's own command line: it ends
+            _ignore_interrupts_while_ending()
         print(f'{command}: interrupted', file=sys.stderr)
         return 130
     except BrokenPipeError:                     # `timo bag info BAG | head`: the reader left
@@ -159,6 +161,24 @@ def main(args: Sequence[str] | None = None) -> int:
         code, message = found
         print(f'{command}: {message}', file=sys.stderr)
         return code
+    if args is None:
+        _ignore_interrupts_while_ending()
+    return code
+
+
+def _ignore_interrupts_while_ending() -> None:
+    """The verb is done and the process ends: Ctrl-C is ignored from now on, unless a thread
+    that the interpreter waits for is still running (Ctrl-C must still stop a hang there).
+    The interpreter's teardown takes ~0.6 s after a verb that loaded numba, SciPy and
+    matplotlib (``timo calibrate``), and CPython resets Python-level SIGINT handlers (its own
+    included) to the default action before it: a Ctrl-C there killed the process by the
+    signal (status −2, no "interrupted" line, even after a whole run).  An ignored signal
+    stays ignored."""
+    import signal
+    import threading
+
+    if all(t.daemon or t is threading.main_thread() for t in threading.enumerate()):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _user_error(error: Exception) -> tuple[int, str] | None:
