@@ -159,6 +159,19 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
     assert not (tmp_path / 'out' / 'comparison.json').exists()
 
 
+def test_a_sweep_refuses_a_controller_without_compiled_form(tmp_path, plugin_file):
+    """The sweep engine runs the compiled loop only: a Python-only plug-in is refused before
+    anything runs (every row would fail), with one line naming it."""
+    spec_path = tmp_path / 'sweep.yaml'
+    spec_path.write_text(SWEEP)
+    done = _timo('compare', '--controllers', f'paper,{plugin_file}:MyPD', '--sweep',
+                 str(spec_path), '--serial', '--out', str(tmp_path / 'out'), timeout=120)
+    assert done.returncode == 2
+    line, = done.stderr.strip().splitlines()
+    assert 'MyPD' in line and 'has no compiled form' in line
+    assert not (tmp_path / 'out').exists()
+
+
 def test_parse_controllers():
     assert parse_controllers(' paper , lqg,a/b.py:C ') == ('paper', 'lqg', 'a/b.py:C')
 

@@ -128,7 +128,7 @@ def _verdict(controllers: dict, statuses: dict[str, str]) -> int:
 
 
 def _sweep(args: argparse.Namespace, controllers: tuple[str, ...], out) -> int:
-    from timo_offline.compare import compare_sweep
+    from timo_offline.compare import CompareError, compare_sweep
     from timo_offline.sweep import SweepError, load_sweep
 
     try:
@@ -141,7 +141,7 @@ def _sweep(args: argparse.Namespace, controllers: tuple[str, ...], out) -> int:
         document = compare_sweep(spec, controllers, out, scheduler=args.scheduler,
                                  workers=args.workers, serial=args.serial, quiet=args.quiet,
                                  yes=args.yes, plots=not args.no_plots)
-    except SweepError as error:
+    except (SweepError, CompareError) as error:
         print(f'timo compare: {error}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:

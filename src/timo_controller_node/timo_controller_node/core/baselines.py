@@ -478,6 +478,9 @@ class LQG:
     late tip RMS 3.354e-4 m, |e(19)| 7.195e-4 rad, peaks |u| 22.5 N, |γ1| 3.4 N m,
     |γ2| 11.9 N m (at the start, while the observer learns the initial shape).  The design
     (two Riccati equations on 4N + 2 = 82 states) takes ~1 s and is cached per parameters.
+    Knowing the plant is also its weakness: over the ±50 % plant draws of
+    ``plant_pm50.sweep.yaml`` with the model left nominal, 62 of 200 runs diverged (the
+    paper's adaptive law and pd_boundary: none; bench/controllers.py).
     """
 
     parameters: Spec = {
