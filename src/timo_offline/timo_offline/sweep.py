@@ -25,25 +25,36 @@ Keys are ``timo_plant.<name>`` or ``timo_controller.<name>``: any parameter a sc
 ``disturbance_scale``, realism options, gains, initial estimates).  The values are typed as a
 params file types them (``1e3`` is a double, ``3`` an integer, ``'3.0'`` a string).
 
+The controller (:mod:`timo_controller_node.plugins`) is the key ``timo_controller.controller``:
+fixed in ``base.set`` (``[timo_controller.controller=pd]``) or on the grid, a list of specs
+(``[paper, lqg, my_pkg.mod:Mine, path/to/mine.py:Mine]``; each must load, once).  A plug-in's
+parameter (``timo_controller.kp``) is a key, on the grid or drawn, when every controller of
+the sweep declares it; its values are checked with each of them (the narrowest bounds).  A
+point of a controller without a compiled form runs through the Python loop
+(``closed_loop.run_scenario``, ~40x slower; the row's ``loop`` is ``python``, else
+``compiled``); the paper's stability conditions are computed for the paper's points only.
+
 **Checked before anything runs** (:func:`load_sweep`, with the scenario loader's rules and
-declarations, :mod:`timo_offline.scenario`): every key names a parameter a scenario holds
-("did you mean" for a typo; a node setting such as ``busy_wait`` is refused: it would repeat one
-run); every grid value, set alone on the base, is a valid scenario; every random draw's support
-lies in its parameter's range and its ends and middle are valid scenarios.  A normal draw has
-unbounded support: ``{normal: [mean, std]}`` is taken when mean ± 6 std lies inside the range
-(a draw outside, probability 2e-9, is an ``invalid`` row naming the value), else refused with a
-pointer to the truncated form ``{normal: [mean, std, low, high]}``, whose support is exactly
-[low, high].  What only a run can tell (a combination of values that makes no valid plant, a
-run that diverges) is a row.  A sweep whose runs would take more than a day is refused before
-it starts, with its size and an estimate of its time; ``--yes`` or a ``max_runs`` key at least
-its size lets it run.
+declarations, :mod:`timo_offline.scenario`): every key names a parameter a scenario holds ("did
+you mean" for a typo; a node setting such as ``busy_wait`` is refused: it would repeat one run;
+so is a plug-in parameter that a controller of the sweep does not declare); every grid value,
+set alone on the base, is a valid scenario; every random draw's support lies in its parameter's
+range and its ends and middle are valid scenarios. A normal draw has unbounded support:
+``{normal: [mean, std]}`` is taken when mean ± 6 std lies inside the range (a draw outside,
+probability 2e-9, is an ``invalid`` row naming the value), else refused with a pointer to the
+truncated form ``{normal: [mean, std, low, high]}``, whose support is exactly [low, high]. What
+only a run can tell (a combination of values that makes no valid plant, a run that diverges) is
+a row. A sweep whose runs would take more than a day is refused before it starts, with its size
+and an estimate of its time; ``--yes`` or a ``max_runs`` key at least its size lets it run.
 
 Each run is one row: its index, run id (a hash of its full scenario and the loop kind, so the
 same run has the same id in any sweep), the swept values, ``status`` (``ok``, ``diverged``,
-``invalid`` for a point that makes no valid scenario, ``failed`` for any other error) and
-``reason``, the metrics of :func:`timo_analysis.report.metrics_from_arrays`, ``converged``, the
-verdict of each stability condition and the linearised decay rate (:mod:`.stability`), and
-where its wall time went (``simulation_s``, ``stability_s``, ``metrics_s``, ``wall_time_s``).
+``invalid`` for a point that makes no valid scenario, ``failed`` for any other error, a
+plug-in's fault included: it raised, returned the wrong shape or a command that is not finite)
+and ``reason`` (for a fault: the controller, the stamp and what it did), ``loop``, the metrics
+of :func:`timo_analysis.report.metrics_from_arrays`, ``converged``, the verdict of each
+stability condition and the linearised decay rate (:mod:`.stability`), and where its wall time
+went (``simulation_s``, ``stability_s``, ``metrics_s``, ``wall_time_s``).
 
 Scale: points are made one by one as batches are needed (draws in chunks from the generator
 states of :class:`_DrawStreams`), at most a few batches are in flight, and rows go to
@@ -63,6 +74,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import hashlib
 import itertools
 import json
@@ -81,8 +93,10 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from timo_controller_node import plugins
 from timo_offline import params
 from timo_offline.scenario import (
+    CONTROLLER_NAMES,
     CONTROLLER_SECTION,
     PAPER_SCENARIO,
     PLANT_SECTION,
@@ -91,6 +105,7 @@ from timo_offline.scenario import (
     ScenarioError,
     declaration,
     parse_override,
+    plugin_declarations,
     scenario_from_dict,
     set_value,
     unknown_parameter,
@@ -233,14 +248,26 @@ class Point:
 
 # --- reading and checking a sweep file ------------------------------------------------------
 
-def _key(text: Any, where: str) -> tuple[str, str]:
-    """(section, name) of a swept key: one a scenario holds (the loader's declarations)."""
+#: The sweep key of the controller itself (a grid of specs, or fixed in ``base.set``).
+CONTROLLER_KEY = f'{CONTROLLER_SECTION}.controller'
+
+
+def _key(text: Any, where: str, controllers: Sequence[str] = (plugins.PAPER,)
+         ) -> tuple[str, str]:
+    """(section, name) of a swept key: one a scenario holds (the loader's declarations), the
+    controller itself, or a parameter every controller of the sweep (``controllers``)
+    declares."""
     if not isinstance(text, str):
         raise SweepError(f'{where}: key {text!r} must be a string SECTION.NAME')
     section, dot, name = text.partition('.')
     if not dot or section not in (PLANT_SECTION, CONTROLLER_SECTION) or not name:
         raise SweepError(f'{where}: key {text!r} must look like {PLANT_SECTION}.<name> or '
                          f'{CONTROLLER_SECTION}.<name>')
+    if text == CONTROLLER_KEY:
+        return section, name
+    if section == CONTROLLER_SECTION and name not in CONTROLLER_NAMES:
+        _plugin_key(text, name, controllers, where)
+        return section, name
     if name not in varied_keys(section):
         try:
             declaration(section, name)
@@ -253,10 +280,71 @@ def _key(text: Any, where: str) -> tuple[str, str]:
     return section, name
 
 
-def _base_value(spec_base: Scenario, key: str) -> Any:
-    section, name = _key(key, 'random')
+def _declared_by(controllers: Sequence[str]) -> dict[str, tuple[str, ...]]:
+    """The plug-in parameter names each controller declares (none for the paper's: its gains
+    are the node's own parameters)."""
+    return {spec: params.names(plugin_declarations(spec)) for spec in controllers}
+
+
+def _plugin_key(text: str, name: str, controllers: Sequence[str], where: str) -> None:
+    """Refuse a plug-in parameter key that some controller of the sweep does not declare (its
+    node would ignore it: those rows would repeat one run), with a did-you-mean."""
+    declared = _declared_by(controllers)
+    missing = [spec for spec, names in declared.items() if name not in names]
+    if not missing:
+        return
+    if not any(declared.values()):          # the paper's alone: the loader's own message
+        raise SweepError(f'{where}.{text}: {unknown_parameter(CONTROLLER_SECTION, name)}')
+    having = [spec for spec in declared if spec not in missing]
+    if having:
+        raise SweepError(
+            f'{where}.{text}: {name!r} is a parameter of controller '
+            f'{", ".join(map(repr, having))} but not of {", ".join(map(repr, missing))}: a '
+            'swept key must be a parameter of every controller of the sweep (sweep the '
+            'others in a sweep file of their own)')
+    known = list(dict.fromkeys([*varied_keys(CONTROLLER_SECTION), 'controller',
+                                *(n for names in declared.values() for n in names)]))
+    close = difflib.get_close_matches(name, known, n=1)
+    own = sorted({n for names in declared.values() for n in names})
+    who = 'the controller declares' if len(declared) == 1 else 'they declare'
+    hint = (f'did you mean {close[0]!r}?' if close else
+            f'{who}: {", ".join(own) or "no parameters of its own"};')
+    raise SweepError(
+        f'{where}.{text}: unknown {CONTROLLER_SECTION} parameter {name!r} for controller '
+        f'{", ".join(map(repr, declared))} ({hint} a sweep varies the paper\'s gains, '
+        f'{CONTROLLER_KEY} and the parameters every controller of the sweep declares)')
+
+
+def _plugin_spec(controllers: Sequence[str], name: str, key: str) -> params.Declaration:
+    """The declaration (type, range) of plug-in parameter ``name``: the narrowest range of
+    the controllers of the sweep."""
+    lows, highs = [], []
+    for spec in controllers:
+        item = next(d for d in plugin_declarations(spec) if d.name == name)
+        if item.floating_point_range is not None:
+            low, high = sorted(item.floating_point_range[:2])
+            lows.append(low)
+            highs.append(high)
+    if not lows:
+        return params.double(name)
+    return params.double(name, max(lows), min(highs))
+
+
+def _base_value(spec_base: Scenario, key: str, controllers: Sequence[str] = (plugins.PAPER,)
+                ) -> Any:
+    section, name = _key(key, 'random', controllers)
     if section == PLANT_SECTION and name in REALISM_KEYS:   # a scenario lists only those on
         return spec_base.realism.values()[name]
+    if section == CONTROLLER_SECTION and name not in CONTROLLER_NAMES:
+        given = dict(spec_base.controller_parameters)
+        values = {given[name] if name in given and spec == spec_base.controller else
+                  plugins.parameter_specs(plugins.load_controller(spec), spec)[name].default
+                  for spec in controllers}
+        if len(values) > 1:
+            raise SweepError(f'random.{key}: a relative draw needs one base value, the '
+                             f'controllers of the sweep have {sorted(values)}: use uniform '
+                             'or normal')
+        return values.pop()
     for section_key, body in spec_base.to_yaml_dict().items():
         if section_key.endswith(section):
             return body['ros__parameters'].get(name)
@@ -269,7 +357,8 @@ def _number(value: Any, where: str) -> float:
     return float(value)
 
 
-def _draw(key: str, spec: Any, base: Scenario) -> Draw:
+def _draw(key: str, spec: Any, base: Scenario, controllers: Sequence[str] = (plugins.PAPER,)
+          ) -> Draw:
     where = f'random.{key}'
     if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in DRAW_KINDS:
         raise SweepError(f'{where} = {spec!r} must be one of {{uniform: [low, high]}}, '
@@ -286,7 +375,7 @@ def _draw(key: str, spec: Any, base: Scenario) -> Draw:
         if not 0.0 < fraction < 1.0:
             raise SweepError(f'{where}.relative = {args!r} is out of range: must be in (0, 1) '
                              '(a fraction: 0.5 is ±50 %)')
-        value = _base_value(base, key)
+        value = _base_value(base, key, controllers)
         if isinstance(value, bool) or not isinstance(value, float):
             raise SweepError(f'{where}: a relative draw needs a float base value, '
                              f'{key} is {value!r}')
@@ -313,22 +402,34 @@ def _draw(key: str, spec: Any, base: Scenario) -> Draw:
     return Draw('normal', numbers[0], numbers[1])
 
 
-def _check_value(base: Scenario, section: str, name: str, value: Any, where: str) -> None:
+def _check_value(base: Scenario, section: str, name: str, value: Any, where: str,
+                 controllers: Sequence[str] = ()) -> None:
     """Refuse a value that, set alone on the base, makes no valid scenario (the loader's
-    rules: the declaration's type and range, then the cores')."""
-    try:
-        with_values(base, {(section, name): value}, where)
-    except ScenarioError as error:
-        raise SweepError(str(error)) from None
+    rules: the declaration's type and range, then the cores'); a plug-in parameter's value
+    with each controller of the sweep (``controllers``), a controller's spec must load."""
+    changes = [{(section, name): value}]
+    if section == CONTROLLER_SECTION and name not in CONTROLLER_NAMES and controllers:
+        changes = [{(CONTROLLER_SECTION, 'controller'): spec, (section, name): value}
+                   for spec in controllers]
+    for change in changes:
+        try:
+            with_values(base, change, where)
+        except plugins.PluginError as error:
+            raise SweepError(f'{where}: {error}') from None
+        except ScenarioError as error:
+            raise SweepError(str(error)) from None
 
 
-def _check_draw(base: Scenario, key: str, draw: Draw) -> None:
+def _check_draw(base: Scenario, key: str, draw: Draw,
+                controllers: Sequence[str] = (plugins.PAPER,)) -> None:
     """Refuse a draw whose support leaves the parameter's declared range, or whose ends or
     middle make no valid scenario (rules no range states: ``> 0``, a multiple of the time
     step, ...)."""
-    section, name = _key(key, 'random')
+    section, name = _key(key, 'random', controllers)
     where = f'random.{key}'
-    declared = declaration(section, name)
+    declared = (_plugin_spec(controllers, name, key)
+                if section == CONTROLLER_SECTION and name not in CONTROLLER_NAMES
+                and key != CONTROLLER_KEY else declaration(section, name))
     if declared.type not in (params.DOUBLE, None):
         raise SweepError(f'{where}: a random draw gives floats, {key} is a {declared.type} '
                          'parameter (vary it on a grid)')
@@ -345,7 +446,8 @@ def _check_draw(base: Scenario, key: str, draw: Draw) -> None:
                              f'the range of {key}, [{lowest:g}, {highest:g}]{hint}')
     for value in (low, 0.5 * (low + high), high):
         _check_value(base, section, name, float(value),
-                     f'{where} = {draw.describe()}: the value {value:g} of its support')
+                     f'{where} = {draw.describe()}: the value {value:g} of its support',
+                     controllers)
 
 
 def base_document(scenario: str | Path | None, overrides: Sequence[str], relative_to: Path
@@ -393,6 +495,31 @@ def load_sweep(path: str | Path, extra_overrides: Sequence[str] = ()) -> SweepSp
                          ) from None
 
 
+def _grid_controllers(grid: dict[Any, Any], base: Scenario) -> tuple[str, ...]:
+    """The controllers a sweep runs: its grid over :data:`CONTROLLER_KEY` (each spec must
+    load, and a spec may appear once), else the base's."""
+    values = grid.get(CONTROLLER_KEY)
+    if values is None:
+        return (base.controller,)
+    if not isinstance(values, list) or not values:
+        raise SweepError(f'grid.{CONTROLLER_KEY} = {values!r} must be a non-empty list of '
+                         'controller specs')
+    for i, value in enumerate(values):
+        where = f'grid.{CONTROLLER_KEY}[{i}]'
+        if not isinstance(value, str):
+            raise SweepError(f'{where} = {value!r} must be a controller spec (a short name, '
+                             "'package.module:Class' or 'path/to/file.py:Class')")
+        try:
+            plugins.load_controller(value)
+        except plugins.PluginError as error:
+            raise SweepError(f'{where}: {error}') from None
+    twice = sorted({v for v in values if values.count(v) > 1})
+    if twice:
+        raise SweepError(f'grid.{CONTROLLER_KEY}: {twice} appear more than once (every point '
+                         'would be run twice)')
+    return tuple(values)
+
+
 def _positive_int(raw: dict[str, Any], name: str, default: Any) -> Any:
     value = raw.get(name, default)
     if value is not None and (isinstance(value, bool) or not isinstance(value, int)
@@ -420,22 +547,24 @@ def _parse_sweep(raw: Any, source: str, folder: Path, extra_overrides: Sequence[
     grid_raw = raw.get('grid') or {}
     if not isinstance(grid_raw, dict):
         raise SweepError(f'grid = {grid_raw!r} must map keys to lists of values')
+    controllers = _grid_controllers(grid_raw, base_scenario)
     grid = []
     for key, values in grid_raw.items():
-        section, name = _key(key, 'grid')
+        section, name = _key(key, 'grid', controllers)
         if not isinstance(values, list) or not values:
             raise SweepError(f'grid.{key} = {values!r} must be a non-empty list of values')
         for i, value in enumerate(values):
-            _check_value(base_scenario, section, name, value, f'grid.{key}[{i}]')
+            _check_value(base_scenario, section, name, value, f'grid.{key}[{i}]',
+                         controllers)
         grid.append((key, tuple(values)))
     random_raw = raw.get('random') or {}
     if not isinstance(random_raw, dict):
         raise SweepError(f'random = {random_raw!r} must map keys to draws')
     random = []
     for key, spec in random_raw.items():
-        _key(key, 'random')
-        draw = _draw(key, spec, base_scenario)
-        _check_draw(base_scenario, key, draw)
+        _key(key, 'random', controllers)
+        draw = _draw(key, spec, base_scenario, controllers)
+        _check_draw(base_scenario, key, draw, controllers)
         random.append((key, draw))
     both = {k for k, _ in grid} & {k for k, _ in random}
     if both:
@@ -645,25 +774,35 @@ def stability_columns(scenario: Scenario) -> dict[str, Any]:
 
 def run_point(point: Point, open_loop: bool, stability: bool,
               converged: tuple[tuple[str, float], ...]) -> dict[str, Any]:
-    """One row: the run through the compiled loop, its metrics (from the loop's arrays, no
-    copies), verdicts and where the wall time went.  Never raises: every error becomes the
-    row's ``status`` and ``reason``."""
+    """One row: the run through the compiled loop (the Python loop, ``closed_loop.
+    run_scenario``, for a controller without a compiled form: column ``loop``), its metrics
+    (from the loop's arrays, no copies), verdicts and where the wall time went.  The paper's
+    stability conditions only for the paper's controller.  Never raises: every error becomes
+    the row's ``status`` and ``reason`` (a plug-in's fault: ``failed`` with its line)."""
     from timo_analysis.report import METRIC_DOCS, metrics_from_arrays
-    from timo_offline.batch_loop import run_compiled
-    from timo_offline.closed_loop import Diverged
+    from timo_controller_node.plugins import ControllerFault, PluginError
+    from timo_offline.batch_loop import controller_form, run_compiled
+    from timo_offline.closed_loop import Diverged, run_scenario
 
     start = time.perf_counter()
     row: dict[str, Any] = {'index': point.index, 'run_id': point.run_id, **point.params,
                            'status': 'ok', 'reason': '', 'diverged': False,
-                           'diverged_at': None, 'converged': False}
+                           'diverged_at': None, 'converged': False, 'loop': None}
     metrics: dict[str, Any] = {name: None for name in METRIC_DOCS}
     simulated = measured = start
+    paper = True
     if point.scenario is None:
         row.update(status='invalid', reason=point.error)
     else:
         scenario = point.scenario
         try:
-            record = run_compiled(scenario, open_loop=open_loop, views=True)
+            paper = scenario.is_paper
+            if paper or controller_form(scenario) is not None:
+                row['loop'] = 'compiled'
+                record = run_compiled(scenario, open_loop=open_loop, views=True)
+            else:                       # ~40x slower a run: the row says which loop ran
+                row['loop'] = 'python'
+                record = run_scenario(scenario, open_loop=open_loop)
             simulated = time.perf_counter()
             metrics = metrics_from_arrays(record, theta_desired=scenario.gains.theta_desired)
             del record
@@ -675,12 +814,15 @@ def run_point(point: Point, open_loop: bool, stability: bool,
             simulated = measured = time.perf_counter()
             row.update(status='diverged', reason=diverged.reason, diverged=True,
                        diverged_at=diverged.time)
+        except (ControllerFault, PluginError) as fault:   # its line names the controller
+            simulated = measured = time.perf_counter()
+            row.update(status='failed', reason=str(fault))
         except Exception as error:  # noqa: BLE001 - a failed run is a row, never a crash
             simulated = measured = time.perf_counter()
             row.update(status='failed', reason=f'{type(error).__name__}: {error}')
     row.update(metrics)
     checked = time.perf_counter()
-    if stability and point.scenario is not None:
+    if stability and point.scenario is not None and paper:
         try:
             row.update(stability_columns(point.scenario))
         except Exception as error:  # noqa: BLE001
@@ -688,7 +830,7 @@ def run_point(point: Point, open_loop: bool, stability: bool,
         checked = time.perf_counter()
     row['simulation_s'] = simulated - start
     row['metrics_s'] = measured - simulated
-    row['stability_s'] = checked - measured if stability else 0.0
+    row['stability_s'] = checked - measured if stability and paper else 0.0
     row['wall_time_s'] = time.perf_counter() - start
     row['worker'] = f'{socket.gethostname()}:{os.getpid()}'
     return row
@@ -867,12 +1009,34 @@ STABILITY_S = 0.012
 ROW_S = 0.004
 
 
+#: The Python loop's time over the compiled loop's (1.54 s against 0.038 s, README).
+PYTHON_LOOP_FACTOR = 40.0
+
+
+def _python_share(spec: SweepSpec) -> float:
+    """The fraction of the sweep's controllers that have no compiled form (they run through
+    the Python loop)."""
+    specs = dict(spec.grid).get(CONTROLLER_KEY) or (spec.base.controller,)
+    slow = 0
+    for name in specs:
+        try:
+            cls = plugins.load_controller(name)
+        except plugins.PluginError:
+            continue
+        if not issubclass(cls, plugins.PaperController) and getattr(
+                cls, 'compiled', None) is None:
+            slow += 1
+    return slow / len(specs)
+
+
 def estimated_run_seconds(spec: SweepSpec) -> float:
     """A rough cost of one run, to size the batches and to refuse a sweep of more than a day:
-    the loop by its steps and nodes, the stability search, the metrics and bookkeeping."""
+    the loop by its steps and nodes (the Python loop's for a controller without a compiled
+    form), the stability search, the metrics and bookkeeping."""
     scenario = spec.base
     loop = LOOP_S_PER_STEP_NODE * scenario.periods * scenario.steps_per_period * (
         scenario.plant.segments + 1)
+    loop *= 1.0 + (PYTHON_LOOP_FACTOR - 1.0) * _python_share(spec)
     return loop + (STABILITY_S if spec.stability else 0.0) + ROW_S
 
 
