@@ -24,7 +24,11 @@ import pytest
 from numba import njit
 
 from timo_controller_node.core import baselines
-from timo_controller_node.core.baselines import BASELINES, LQG, PDBoundary, lqg_design
+from timo_controller_node.core.baselines import BASELINES as CORE_BASELINES
+from timo_controller_node.core.baselines import PDBoundary
+from timo_offline.lqg import LQG, lqg_design
+
+BASELINES = {**CORE_BASELINES, 'lqg': LQG}
 from timo_msgs_py import layout
 from timo_sim_node.core import Plant, PlantParameters
 from timo_sim_node.core.kernel import advance

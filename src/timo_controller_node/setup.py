@@ -34,13 +34,12 @@ setup(
             'controller_node = timo_controller_node.controller_node:main',
         ],
         # Controllers by short name (timo_controller_node.plugins.load_controller): any
-        # installed distribution can add its own to this group.
+        # installed distribution can add its own to this group (lqg: timo_offline's).
         'timo.controllers': [
             'paper = timo_controller_node.plugins:PaperController',
             'zero = timo_controller_node.core.baselines:Zero',
             'pd = timo_controller_node.core.baselines:HubPD',
             'pd_boundary = timo_controller_node.core.baselines:PDBoundary',
-            'lqg = timo_controller_node.core.baselines:LQG',
         ],
     },
 )

@@ -15,6 +15,7 @@
   <exec_depend>timo_analysis</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <!-- dask, distributed, pyarrow, threadpoolctl (timo sweep): pip install them from
        requirements/runtime.txt, as mcap for the recorder -->

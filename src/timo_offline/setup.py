@@ -26,5 +26,8 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [],
+        # the LQG baseline builds its model from the plant's discretisation, which the
+        # controller package never imports (timo_offline.lqg)
+        'timo.controllers': ['lqg = timo_offline.lqg:LQG'],
     },
 )
