@@ -12,6 +12,12 @@ Nothing recorded is lost: the scenario is checked before anything starts; each r
 into ``<out>/.partial/<bag>`` and only complete runs move to ``<out>/<bag>``; earlier bags and
 reports in ``--out`` are replaced only with ``--overwrite`` (``make demo`` passes it), else the
 demo refuses to start.  A node's refusal (a parameter out of range) is printed with its reason.
+
+``--controller SPEC`` (:mod:`timo_controller_node.plugins`; the same as ``--set
+timo_controller.controller=SPEC``) runs the closed loop with another controller: the same
+scenario, bags and report.  A plug-in that fails (raises, returns the wrong shape or a command
+that is not finite) stops the demo at once with the controller's line (the stamp and the
+reason) and exit status 6; its bag stays in ``.partial``, never taken for a run.
 """
 from __future__ import annotations
 
@@ -27,6 +33,9 @@ FINISHED = re.compile(r'run finished at t = ')
 PROGRESS = re.compile(r'progress: t = ([0-9.e+-]+) s \((\d+)/(\d+) periods\)')
 #: Log lines that say why a node stopped (a refused parameter, a divergence, a conflict).
 REASONS = re.compile(r'\[(?:ERROR|FATAL)\] \[[^]]*\] \[[^]]*\]: (.*)')
+#: The controller node's line for a plug-in's fault (``plugins.ControllerFault``): the node
+#: stays up for a reset, so the demo stops on the line, not on an exit.
+FAULT = re.compile(r"\[ERROR\] \[[^]]*\] \[[^]]*\]: (controller '.*' failed.*)")
 LABELS = (('open loop', True), ('closed loop', False))
 
 
@@ -37,6 +46,10 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--scenario', metavar='FILE', help='scenario YAML (default: paper)')
     parser.add_argument('--set', dest='overrides', action='append', default=[],
                         metavar='SECTION.NAME=VALUE', help='override one value')
+    parser.add_argument('--controller', metavar='SPEC',
+                        help="the closed loop's controller: paper (the default), a short name "
+                        '(timo controller list), package.module:Class or path/to/file.py:Class; '
+                        'the same as --set timo_controller.controller=SPEC')
     parser.add_argument('--out', default='bags', metavar='DIR',
                         help='where the bags and the report go (default: bags/)')
     parser.add_argument('--domain', type=int, default=None, metavar='ID',
@@ -107,6 +120,10 @@ def record_run(path: Path, bag: Path, open_loop: bool, env: dict[str, str],
                 announced = _announce(log_dir, label)
             if FINISHED.search(text):
                 break
+            fault = _plugin_fault(log_dir)
+            if fault:
+                from timo_controller_node.plugins import FAULT_EXIT_CODE
+                raise NodeStopped(f'the controller stopped the run: {fault}', FAULT_EXIT_CODE)
             for name, proc in procs.items():
                 if proc.poll() is not None:
                     raise NodeStopped(_why(name, proc.returncode, log_dir), proc.returncode)
@@ -148,6 +165,15 @@ def _announce(log_dir: Path, label: str) -> bool:
     return False
 
 
+def _plugin_fault(log_dir: Path) -> str | None:
+    """The controller node's fault line in the run's logs, if a plug-in failed."""
+    for log in sorted(log_dir.glob('*.log')):
+        found = FAULT.search(log.read_text(errors='replace'))
+        if found:
+            return found.group(1)
+    return None
+
+
 def _why(name: str, code: int, log_dir: Path) -> str:
     """'<name> exited early (<code>): <the error lines of the logs>'."""
     reasons = []
@@ -167,6 +193,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f'timo demo: --domain {args.domain} is out of range: a ROS_DOMAIN_ID is 0 to 232',
               file=sys.stderr)
         return 2
+    if args.controller is not None:
+        from timo_cli.verbs.sim import controller_override
+        args.overrides.insert(0, controller_override(args.controller))
     try:
         scenario = load_scenario(args.scenario, tuple(args.overrides))
         overrides = node_overrides(args.overrides)
@@ -210,6 +239,9 @@ def _run(args: argparse.Namespace) -> int:
                 return run_status(codes)
     except NodeStopped as error:
         print(f'timo demo: {error}', file=sys.stderr)
+        from timo_controller_node.plugins import FAULT_EXIT_CODE
+        if error.status == FAULT_EXIT_CODE:
+            return FAULT_EXIT_CODE
         return run_status({'node': error.status})
     except RuntimeError as error:
         print(f'timo demo: {error}', file=sys.stderr)
@@ -233,7 +265,8 @@ def _run(args: argparse.Namespace) -> int:
         shutil.rmtree(report_dir)
     report = write_report([bags['closed loop'], bags['open loop']], report_dir,
                           theta_desired=scenario.gains.theta_desired)
-    print(f'timo demo: done in {time.monotonic() - start:.0f} s ({args.layout})')
+    controller = '' if scenario.controller == 'paper' else f', controller {scenario.controller}'
+    print(f'timo demo: done in {time.monotonic() - start:.0f} s ({args.layout}{controller})')
     for label, bag in bags.items():
         print(f'  {label:12s} bag: {bag}/  (timo bag info {bag})')
     print(f'  report:          {report.out}/  (metrics.md, metrics.json, '
