@@ -159,17 +159,33 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
     assert not (tmp_path / 'out' / 'comparison.json').exists()
 
 
-def test_a_sweep_refuses_a_controller_without_compiled_form(tmp_path, plugin_file):
-    """The sweep engine runs the compiled loop only: a Python-only plug-in is refused before
-    anything runs (every row would fail), with one line naming it."""
+def test_a_sweep_runs_a_controller_without_compiled_form_in_the_python_loop(tmp_path,
+                                                                            plugin_file):
+    """A Python-only plug-in in a sweep runs through the Python loop (the sweep engine's
+    fallback): its rows say loop 'python', and their metrics are those of the same point run
+    on its own with closed_loop.run_scenario."""
+    from timo_offline.closed_loop import run_scenario
+
     spec_path = tmp_path / 'sweep.yaml'
-    spec_path.write_text(SWEEP)
-    done = _timo('compare', '--controllers', f'paper,{plugin_file}:MyPD', '--sweep',
-                 str(spec_path), '--serial', '--out', str(tmp_path / 'out'), timeout=120)
-    assert done.returncode == 2
-    line, = done.stderr.strip().splitlines()
-    assert 'MyPD' in line and 'has no compiled form' in line
-    assert not (tmp_path / 'out').exists()
+    spec_path.write_text(SWEEP.replace('duration=1.0', 'duration=0.2'))
+    out = tmp_path / 'out'
+    spec = f'{plugin_file}:MyPD'
+    done = _timo('compare', '--controllers', f'paper,{spec}', '--sweep', str(spec_path),
+                 '--serial', '--quiet', '--no-plots', '--out', str(out), timeout=300)
+    assert done.returncode == 0, done.stderr
+    document = json.loads((out / 'comparison.json').read_text())
+    assert document['controllers'][spec]['ok'] == 4
+    folder = next(p for p in out.iterdir() if p.is_dir() and (p / 'rows.jsonl').exists()
+                  and 'MyPD' in p.name)
+    rows = [json.loads(x) for x in (folder / 'rows.jsonl').read_text().splitlines()]
+    assert {r['loop'] for r in rows} == {'python'}
+    base = load_scenario(None, ('timo_plant.duration=0.2',))
+    row = min(rows, key=lambda r: r['index'])
+    scenario = scenario_for(dataclasses.replace(
+        base, plant=base.plant.replace(tip_mass=row['timo_plant.tip_mass'],
+                                       hub_inertia=row['timo_plant.hub_inertia'])), spec)
+    want = metrics_from_arrays(run_scenario(scenario), theta_desired=base.gains.theta_desired)
+    assert row['tip_deflection_rms_late'] == want['tip_deflection_rms_late']
 
 
 def test_parse_controllers():

@@ -494,23 +494,16 @@ def compare_sweep(spec, controllers: Sequence[str], out: str | Path, *,
     document (and the sweep results under ``_results``).
 
     :raises PluginError: a spec does not load (before anything runs).
-    :raises CompareError: a controller without a compiled form (before anything runs).
     :raises SweepError: a sweep too large (before anything runs).
     """
     import contextlib
     import logging
 
     from timo_offline import sweep as engine
-    from timo_offline.batch_loop import controller_form
     from timo_offline.sweep_report import write_outputs
 
     out = Path(out)
     specs = {name: controller_sweep(spec, name) for name in controllers}    # all load first
-    for name, controller_spec in specs.items():
-        if controller_form(controller_spec.base) is None:
-            raise CompareError(f'controller {name!r} has no compiled form (a compiled '
-                               'attribute): the sweep engine runs the compiled loop only; '
-                               'compare it on one scenario (without --sweep)')
     engine.check_size(dataclasses.replace(spec, samples=spec.samples * len(controllers)),
                       1 if serial else (workers or engine.default_workers()), yes)
     results = {}
