@@ -3,14 +3,14 @@ the ``timo`` command, must end with one line that names the problem, a non-zero 
 and no traceback; and nothing the user recorded may be lost or overwritten on the way.
 
 Table-driven: scenario files and ``--set`` values (through ``timo sim``, ``stability``,
-``twin`` and ``demo``, which must all refuse them before anything starts), and bags (through
-``timo bag info``, ``play``, ``report`` and ``bag repair``): cut short at every record
-boundary and inside every record, bit-flipped in every kind of record, zero-byte, random, a
-foreign MCAP, a missing or wrong ``metadata.yaml``.  Most cases call ``timo_cli.cli.main``
-in this process (an exception escaping it would be the traceback a user sees); the last
-tests run the installed ``timo`` as a user does.  The oracles are independent of the code
-under test: record places from the MCAP framing walked here (tests/bag_cases.py), message
-counts from the mcap package's own StreamReader with CRC validation.
+``twin``, ``demo``, ``calibrate`` and ``compare``, which must all refuse them before anything
+starts), and bags (through ``timo bag info``, ``play``, ``report`` and ``bag repair``): cut
+short at every record boundary and inside every record, bit-flipped in every kind of record,
+zero-byte, random, a foreign MCAP, a missing or wrong ``metadata.yaml``.  Most cases call
+``timo_cli.cli.main`` in this process (an exception escaping it would be the traceback a user
+sees); the last tests run the installed ``timo`` as a user does.  The oracles are independent
+of the code under test: record places from the MCAP framing walked here (tests/bag_cases.py),
+message counts from the mcap package's own StreamReader with CRC validation.
 """
 from __future__ import annotations
 
@@ -151,7 +151,8 @@ BAD_SETS = [
 #: The verbs that read a scenario, each as it must refuse before starting anything.
 SCENARIO_VERBS = [('sim', '--out', 'never.npz'), ('stability',), ('twin', '--quiet'),
                   ('demo', '--out', 'never_bags'),
-                  ('calibrate', 'never_bag', '--out', 'never_calibration')]
+                  ('calibrate', 'never_bag', '--out', 'never_calibration'),
+                  ('compare', '--controllers', 'paper,zero', '--out', 'never_comparison')]
 
 
 def _scenario_file(tmp_path: Path, content: str | bytes) -> Path:
@@ -176,6 +177,7 @@ def test_a_bad_scenario_file_is_one_line_naming_the_file(name, content, message,
         assert message in line and str(path) in line, (verb, line)
     assert not (tmp_path / 'never.npz').exists() and not (tmp_path / 'never_bags').exists()
     assert not (tmp_path / 'never_calibration').exists()
+    assert not (tmp_path / 'never_comparison').exists()
 
 
 @pytest.mark.parametrize('text, message', BAD_SETS, ids=[case[0] for case in BAD_SETS])
