@@ -350,7 +350,11 @@ def _stamps(bag: Path, name: str) -> list[int]:
 
 def _stall_recorder(periods: int):
     """A ``during`` hook: once the recorder holds the first 100 periods, stop it (proven
-    stopped), let the loop run ``periods`` periods on (read off its clock), resume it."""
+    stopped), let the loop run ``periods`` periods on (read off its clock), then stop the
+    controller too (proven: the lock-step loop waits for its answer) until the probe has the
+    plant's next status (its 1 Hz timer's, with the loop's period count: published while the
+    recorder is stopped, after those periods), and resume both: a status is always published
+    into the stopped recorder's queue, full or not, whenever the timer ticks."""
     def stall(twin: Twin) -> None:
         assert twin.probe.wait_for_stamp(100 * TC_NS, 60.0), (twin.probe.latest,
                                                               twin.plant_log.read_text())
@@ -358,8 +362,19 @@ def _stall_recorder(periods: int):
         stopped_at = twin.probe.latest
         assert twin.probe.wait_for_stamp(stopped_at + periods * TC_NS, 60.0), \
             twin.plant_log.read_text()
+        stop_proven(twin.controller)
+        after = stopped_at // TC_NS + periods
+        assert twin.probe.spin_until(
+            lambda: int(twin.probe.plant.get('periods_done', -1)) >= after, 60.0), \
+            (twin.probe.plant, twin.plant_log.read_text())
         resume(twin.recorder)
+        resume(twin.controller)
     return stall
+
+
+#: The negative control's sizing: Fast DDS's built-in one (this test process names the twin's
+#: profile for its children: not for these).
+BUILTIN_SIZING = {'FASTDDS_BUILTIN_TRANSPORTS': 'DEFAULT', 'FASTRTPS_DEFAULT_PROFILES_FILE': None}
 
 
 @pytest.mark.ros
@@ -367,12 +382,10 @@ def test_a_stopped_recorder_loses_no_clock_with_the_twins_fast_dds_sizing(tmp_pa
     """timo_msgs_py.fastdds: with the twin's shared-memory segment, port queue and health
     check, a recorder stopped (SIGSTOP, proven in /proc) while the loop runs 300 periods on
     (about 1,700 messages: read off the loop's clock, not the wall's, so a slow machine makes
-    the stall longer, never shorter) finds all of them waiting, the best-effort /clock
-    included: no drop, every period once, the bag complete against the plant's span.
-    Negative control, Fast DDS's built-in sizing (FASTDDS_BUILTIN_TRANSPORTS=DEFAULT, which
-    the twin leaves to the user): the same stall overflows its 512-descriptor port queue
-    (after ~90 periods) and loses clock messages, counted.  (The reliable topics are repaired
-    from the writers' histories, 1000 deep, in both.)"""
+    the stall longer, never shorter) and the plant publishes a status finds all of them
+    waiting, the best-effort /clock included: no drop, every period once, the bag complete
+    against the plant's span.  The negative control is
+    :func:`test_a_recorder_with_fast_dds_builtin_sizing_loses_clock_and_says_so`."""
     report = _recorded_run(tmp_path / 'twin', tmp_path / 'twin' / 'stopped', 1.0,
                            during=_stall_recorder(300), run_timeout=120.0, stop_timeout=60.0)
     assert report['drops'] == 0, report
@@ -381,16 +394,30 @@ def test_a_stopped_recorder_loses_no_clock_with_the_twins_fast_dds_sizing(tmp_pa
         assert _stamps(tmp_path / 'twin' / 'stopped', name) == [
             k * TC_NS for k in range(2001)], name
 
-    # (this test process names the twin's profile for its children: not for these)
-    report = _recorded_run(tmp_path / 'builtin', tmp_path / 'builtin' / 'stopped', 1.0,
-                           during=_stall_recorder(300), run_timeout=120.0, stop_timeout=60.0,
-                           environment={'FASTDDS_BUILTIN_TRANSPORTS': 'DEFAULT',
-                                        'FASTRTPS_DEFAULT_PROFILES_FILE': None})
+
+@pytest.mark.ros
+def test_a_recorder_with_fast_dds_builtin_sizing_loses_clock_and_says_so(tmp_path) -> None:
+    """The negative control of the test above, the same stall with Fast DDS's built-in sizing
+    (FASTDDS_BUILTIN_TRANSPORTS=DEFAULT, which the twin leaves to the user): the stall
+    overflows the recorder's 512-descriptor port queue (after ~90 periods), so it loses clock
+    messages, counted, and the plant's status published in the stall (the reliable topics are
+    repaired from the writers' histories, 1000 deep, but a reliable reader delivers nothing of
+    a writer past a lost sample until that writer's next heartbeat, ~3 s, repairs it: the
+    end's status comes that late).  Every time: the recorder calls the bag incomplete (never
+    complete, whatever status it holds: issue 24 saw complete true with only the start's), its
+    missing clock samples are the gaps it counted, the reliable topics miss nothing, and its
+    drain waited for the end's status (``span`` finished)."""
+    bag = tmp_path / 'builtin' / 'stopped'
+    report = _recorded_run(tmp_path / 'builtin', bag, 1.0, during=_stall_recorder(300),
+                           run_timeout=120.0, stop_timeout=60.0, environment=BUILTIN_SIZING,
+                           recorder_params={'drain_timeout': 30.0})
+    check = report['completeness']
     assert report['stamp_gaps']['clock'] > 100, report
-    assert report['completeness']['missing']['clock'] == report['stamp_gaps']['clock']
-    assert report['complete'] is False
+    assert report['complete'] is False, check
+    assert check['missing']['clock'] == report['stamp_gaps']['clock'], check
     for name in ('boundary_state', 'command', 'disturbance', 'controller_state'):
-        assert report['completeness']['missing'][name] == 0, name
+        assert check['missing'][name] == 0, name
+    assert check['span'] == 'finished' and check['expected']['boundary_state'] == 2001, check
 
 
 @pytest.mark.ros
