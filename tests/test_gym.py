@@ -1,0 +1,222 @@
+"""timo_gym: the twin as a Gymnasium env (issue 26).
+
+The independent truths: gymnasium's own env checker; ``timo sim``'s closed loop
+(:func:`timo_offline.closed_loop.run_scenario`), which the env stepped with the paper
+controller's commands must reproduce bit for bit; the sweep's range rules; N single envs
+against the vector env; a policy with hand-written weights computed by hand.
+"""
+from __future__ import annotations
+
+import ast
+import math
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from timo_gym.env import DEFAULT_BOUNDS, ActionError, FlexibleArmEnv, RewardError
+from timo_gym.registration import ENV_ID, register_envs
+from timo_msgs_py import layout
+from timo_offline.closed_loop import run_scenario
+from timo_offline.scenario import Scenario
+from timo_offline.sweep import SweepError
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = Scenario(duration=0.25)        # 500 periods
+
+
+@pytest.fixture(scope='module', autouse=True)
+def registered():
+    register_envs()
+
+
+def test_entry_point_is_declared_in_setup_py():
+    """The ``gymnasium.envs`` entry point (what registers the env on install) names the
+    registration function, which exists and registers the id."""
+    tree = ast.parse((ROOT / 'src/timo_gym/setup.py').read_text())
+    groups = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.keyword) and node.arg == 'entry_points':
+            groups = ast.literal_eval(node.value)
+    assert groups['gymnasium.envs'] == ['timo = timo_gym.registration:register_envs']
+    assert ENV_ID in gymnasium.registry
+    assert gymnasium.registry[ENV_ID].vector_entry_point == \
+        'timo_gym.vector:FlexibleArmVectorEnv'
+
+
+def test_check_env_passes():
+    """gymnasium's checker: spaces, reset/step outputs, seeding, render, close twice."""
+    env = gymnasium.make(ENV_ID, scenario=SHORT, render_mode='rgb_array',
+                         extras=('hub_error', 'last_action'), history=2)
+    check_env(env.unwrapped, skip_render_check=False)
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == (2 * 14,)
+    image = env.render()
+    assert image.shape == (240, 320, 3) and image.dtype == np.uint8
+    assert (image != 255).any()           # the link is drawn
+    env.close()
+
+
+def _paper_through_env(scenario: Scenario, seed: int = 0):
+    """The env stepped with the paper controller's commands from its own observations."""
+    env = gymnasium.make(ENV_ID, scenario=scenario)
+    controller = scenario.make_controller()
+    bounds = env.unwrapped.bounds
+    obs, _ = env.reset(seed=seed)
+    rows, k = [obs], 0
+    while True:
+        command = np.asarray(controller.step(k * scenario.control_period, obs))
+        assert np.all(np.abs(command) <= bounds)
+        obs, reward, terminated, truncated, _ = env.step(command / bounds)
+        assert math.isfinite(reward)
+        rows.append(obs)
+        k += 1
+        if terminated or truncated:
+            return np.array(rows), terminated, truncated
+
+
+def test_paper_controller_through_the_env_is_timo_sim_bit_for_bit():
+    """Every observation equals the run's measurement (boundary_state), row by row, to the
+    last bit; the episode truncates at the duration (K + 1 rows), not terminates."""
+    scenario = Scenario(duration=1.0)
+    record = run_scenario(scenario)
+    rows, terminated, truncated = _paper_through_env(scenario)
+    assert truncated and not terminated
+    assert rows.shape == record['measurement'].shape
+    assert np.array_equal(rows, record['measurement'])
+
+
+def test_paper_controller_through_the_env_with_realism_bit_for_bit():
+    """With the sensor model (noise from a pinned seed, quantisation, delay) and actuator
+    limits and lag, the observations equal ``measurement`` of the run."""
+    scenario = Scenario(duration=0.2, realism=_realism())
+    record = run_scenario(scenario)
+    env = gymnasium.make(ENV_ID, scenario=scenario, bounds=DEFAULT_BOUNDS)
+    controller = scenario.make_controller()
+    obs, _ = env.reset(seed=5, options={'noise_seed': scenario.realism.sensor.seed})
+    rows = [obs]
+    for k in range(scenario.periods):
+        command = np.asarray(controller.step(k * scenario.control_period, obs))
+        obs, *_ = env.step(command / env.unwrapped.bounds)
+        rows.append(obs)
+    assert np.array_equal(np.array(rows), record['measurement'])
+    assert not np.array_equal(record['measurement'], record['measurement_true'])
+
+
+def _realism():
+    from timo_sim_node.core.realism import ActuatorModel, Realism, SensorModel
+    noise = (1e-4,) * layout.MEASUREMENT_SIZE
+    return Realism(actuator=ActuatorModel(limits=(8.0, 32.0, 2.0),
+                                          time_constants=(0.0, 0.002, 0.0)),
+                   sensor=SensorModel(noise=noise, quantisation=(1e-5,) * 10, delay=1, seed=7))
+
+
+def _rollout(env, seed, steps=40, options=None):
+    obs, info = env.reset(seed=seed, options=options)
+    rows = [obs]
+    actions = np.random.default_rng(99).uniform(-1, 1, (steps, 3))
+    for a in actions:
+        obs, reward, *_ = env.step(a)
+        rows.append(np.append(obs, reward))
+    return np.concatenate(rows), info
+
+
+def test_seeding_determinism_and_randomisation_within_ranges():
+    """The same seed gives the same episode (draws, noise, observations); another seed other
+    draws; every draw within its range; pinned plant parameters win over the draws."""
+    scenario = Scenario(duration=0.05, realism=_realism())
+    randomise = {'timo_plant.tip_mass': {'relative': 0.5},
+                 'timo_plant.hub_inertia': {'uniform': [0.5, 2.0]}}
+    env = gymnasium.make(ENV_ID, scenario=scenario, randomise=randomise)
+    first, info1 = _rollout(env, 123)
+    again, info2 = _rollout(env, 123)
+    other, info3 = _rollout(env, 456)
+    assert np.array_equal(first, again) and info1['parameters'] == info2['parameters']
+    assert info3['parameters'] != info1['parameters'] and not np.array_equal(first, other)
+    tip_mass = scenario.plant.tip_mass
+    for seed in range(20):
+        _, info = env.reset(seed=seed)
+        drawn = info['parameters']
+        assert 0.5 * tip_mass <= drawn['timo_plant.tip_mass'] <= 1.5 * tip_mass
+        assert 0.5 <= drawn['timo_plant.hub_inertia'] <= 2.0
+        assert env.unwrapped.scenario.plant.tip_mass == drawn['timo_plant.tip_mass']
+    _, info = env.reset(seed=1, options={'plant': {'tip_mass': 0.3}, 'hub_angle': 0.5,
+                                         'disturbance': 'zero'})
+    assert env.unwrapped.scenario.plant.tip_mass == 0.3
+    assert env.unwrapped.scenario.disturbance == 'zero'
+    assert info['measurement_true'][layout.HUB_ANGLE] == 0.5
+
+
+@pytest.mark.parametrize('randomise, message', [
+    ({'timo_plant.tip_mass': {'uniform': [2.0, 1.0]}}, 'needs low < high'),
+    ({'timo_plant.tip_mass': {'uniform': [-1.0, 1.0]}}, 'tip_mass'),
+    ({'timo_plant.no_such': {'relative': 0.1}}, 'no_such'),
+    ({'timo_plant.tip_mass': {'relative': 1.5}}, 'must be in (0, 1)'),
+])
+def test_bad_range_is_refused_before_anything_runs(randomise, message):
+    """The sweep's rules refuse the range when the env is made (SweepError naming it)."""
+    with pytest.raises(SweepError, match=message.replace('(', r'\(').replace(')', r'\)')):
+        FlexibleArmEnv(scenario=SHORT, randomise=randomise)
+
+
+@pytest.mark.parametrize('action, message', [
+    (np.array([np.nan, 0.0, 0.0]), 'not finite'),
+    (np.zeros(4), r'shape \(4,\)'),
+    (np.zeros((1, 3)), r'shape \(1, 3\)'),
+])
+def test_bad_action_is_a_clear_error_and_the_env_is_unchanged(action, message):
+    """A NaN or misshapen action raises ActionError; the next good steps give what an env
+    that never saw it gives."""
+    env = FlexibleArmEnv(scenario=SHORT)
+    clean = FlexibleArmEnv(scenario=SHORT)
+    env.reset(seed=0)
+    clean.reset(seed=0)
+    good = np.array([0.1, -0.2, 0.3])
+    env.step(good)
+    clean.step(good)
+    with pytest.raises(ActionError, match=message):
+        env.step(action)
+    for _ in range(3):
+        a, b = env.step(good), clean.step(good)
+        assert np.array_equal(a[0], b[0]) and a[1] == b[1] and a[4]['period'] == b[4]['period']
+
+
+def test_reward_default_pluggable_and_checked(tmp_path, monkeypatch):
+    """The default reward by hand; a 'module:function' reward is used; a reward answering
+    NaN is refused when the env is made."""
+    env = FlexibleArmEnv(scenario=SHORT)
+    env.reset(seed=0)
+    a = np.array([0.5, -1.0, 0.0])
+    obs, reward, *_ = env.step(a)
+    tip = obs[layout.TIP_DEFLECTION] / 0.1
+    hub = (obs[layout.HUB_ANGLE] - SHORT.gains.theta_desired) / 0.1
+    assert reward == pytest.approx(-(tip ** 2 + hub ** 2 + 0.01 * 1.25 / 3), rel=1e-12)
+    (tmp_path / 'my_reward_mod.py').write_text(
+        'def reward(y, a, target):\n    return float(y[0] - target + 10 * a[1])\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for reward in ('my_reward_mod:reward', lambda y, a, t: float(y[0] - t + 10 * a[1])):
+        env = FlexibleArmEnv(scenario=SHORT, reward=reward)
+        env.reset(seed=0)
+        obs, value, *_ = env.step(a)
+        assert value == obs[0] - SHORT.gains.theta_desired - 10.0
+    with pytest.raises(RewardError, match='finite float'):
+        FlexibleArmEnv(scenario=SHORT, reward=lambda y, a, t: math.nan)
+    with pytest.raises(RewardError, match='does not load'):
+        FlexibleArmEnv(scenario=SHORT, reward='no_such_module:f')
+
+
+def test_divergence_terminates_and_envelope():
+    """Full hub torque drives θ out of the envelope |θ − θd| ≤ 0.5 rad: terminated (not
+    truncated), with the reason; a step after it is refused."""
+    env = gymnasium.make(ENV_ID, scenario=SHORT, envelope={'hub_error': 0.5})
+    env.reset(seed=0)
+    for _ in range(SHORT.periods):
+        obs, _, terminated, truncated, info = env.step(np.array([0.0, 1.0, 0.0]))
+        if terminated or truncated:
+            break
+    assert terminated and not truncated and 'envelope' in info['reason']
+    assert abs(obs[layout.HUB_ANGLE] - SHORT.gains.theta_desired) > 0.5
+    with pytest.raises(RuntimeError, match='reset'):
+        env.unwrapped.step(np.zeros(3))
