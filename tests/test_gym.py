@@ -220,3 +220,64 @@ def test_divergence_terminates_and_envelope():
     assert abs(obs[layout.HUB_ANGLE] - SHORT.gains.theta_desired) > 0.5
     with pytest.raises(RuntimeError, match='reset'):
         env.unwrapped.step(np.zeros(3))
+
+
+VECTOR_KWARGS = {'scenario': Scenario(duration=0.01),        # 20 periods an episode
+                 'randomise': {'timo_plant.tip_mass': {'relative': 0.5},
+                               'timo_plant.disturbance_scale': {'uniform': [0.0, 2.0]}},
+                 'extras': ('hub_error', 'last_action'),
+                 'envelope': {'hub_error': 0.1005}}    # θ(0) − θd = 0.1
+
+
+def test_vector_env_equals_single_envs_on_the_same_seeds():
+    """make_vec gives the native vector env; over 70 steps (3 episodes and a half of each of
+    4 envs, some ending early by the envelope under full torque) its observations, rewards and
+    flags equal 4 single envs seeded s + i, reset by hand as NEXT_STEP says: the step after an
+    episode ended is the reset (action ignored, reward 0, no flags)."""
+    num = 4
+    vec = gymnasium.make_vec(ENV_ID, num_envs=num, **VECTOR_KWARGS)
+    from timo_gym.vector import FlexibleArmVectorEnv
+    assert isinstance(vec, FlexibleArmVectorEnv)
+    assert vec.metadata['autoreset_mode'] == gymnasium.vector.AutoresetMode.NEXT_STEP
+    singles = [FlexibleArmEnv(**VECTOR_KWARGS) for _ in range(num)]
+    obs, _ = vec.reset(seed=11)
+    expected = np.array([env.reset(seed=11 + i)[0] for i, env in enumerate(singles)])
+    assert np.array_equal(obs, expected)
+    rng = np.random.default_rng(0)
+    done = np.zeros(num, dtype=bool)
+    ended = resets = 0
+    for _ in range(70):
+        actions = rng.uniform(-1, 1, (num, 3))
+        actions[1, 1] = 1.0                 # env 1 leaves the envelope before the duration
+        obs, reward, terminated, truncated, _ = vec.step(actions)
+        for i, env in enumerate(singles):
+            if done[i]:
+                single = env.reset()[0], 0.0, False, False
+                resets += 1
+            else:
+                single = env.step(actions[i])[:4]
+            assert np.array_equal(obs[i], single[0])
+            assert reward[i] == single[1]
+            assert (terminated[i], truncated[i]) == single[2:4]
+        done = terminated | truncated
+        ended += terminated.sum()
+    assert ended >= 1 and resets >= 8       # both endings and the autoreset were exercised
+    masses = {env.scenario.plant.tip_mass for env in singles}
+    assert len(masses) == num               # each env its own draws
+
+
+def test_vector_env_refuses_bad_actions_and_unsupported_options():
+    """The wrong shape or a NaN: ActionError, the envs unchanged; realism refused."""
+    vec = gymnasium.make_vec(ENV_ID, num_envs=2, scenario=SHORT)
+    clean = gymnasium.make_vec(ENV_ID, num_envs=2, scenario=SHORT)
+    vec.reset(seed=0)
+    clean.reset(seed=0)
+    with pytest.raises(ActionError, match=r'shape \(3,\)'):
+        vec.step(np.zeros(3))
+    with pytest.raises(ActionError, match=r'envs \[1\]'):
+        vec.step(np.array([[0.0, 0.0, 0.0], [0.0, math.nan, 0.0]]))
+    a = np.full((2, 3), 0.25)
+    assert np.array_equal(vec.step(a)[0], clean.step(a)[0])
+    with pytest.raises(ValueError, match='realism'):
+        gymnasium.make_vec(ENV_ID, num_envs=2, scenario=Scenario(duration=0.1,
+                                                                 realism=_realism()))
