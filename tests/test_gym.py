@@ -281,3 +281,85 @@ def test_vector_env_refuses_bad_actions_and_unsupported_options():
     with pytest.raises(ValueError, match='realism'):
         gymnasium.make_vec(ENV_ID, num_envs=2, scenario=Scenario(duration=0.1,
                                                                  realism=_realism()))
+
+
+def _hand_policy(tmp_path, extras=('hub_error',)):
+    """A 2-layer policy by hand: h = tanh(W0 o + b0), a = clip(W1 h + b1)."""
+    from timo_gym.policy import save_policy
+    size = 10 + len(extras) + 2 * ('last_action' in extras)
+    w0 = np.zeros((2, size))
+    w0[0, 10] = -3.0                           # the hub error (extras[0])
+    w0[1, layout.HUB_ANGLE_RATE] = -2.0
+    b0 = np.array([0.0, 0.1])
+    w1 = np.array([[0.0, 0.0], [4.0, 2.0], [0.5, -0.5]])
+    b1 = np.array([0.0, 0.0, 0.01])
+    path = save_policy(tmp_path / 'hand.npz', [w0, w1], [b0, b1], bounds=DEFAULT_BOUNDS,
+                       extras=extras,
+                       hub_target=SHORT.gains.theta_desired)
+    return path, (w0, b0, w1, b1)
+
+
+def test_policy_plugin_against_hand_written_weights(tmp_path, monkeypatch):
+    """The plug-in (short name's class, file from TIMO_POLICY_FILE) answers
+    clip(W1 tanh(W0 o + b0) + b1) ⊙ bounds, computed here by hand for a measurement."""
+    from timo_controller_node.plugins import Controller
+    path, (w0, b0, w1, b1) = _hand_policy(tmp_path)
+    monkeypatch.setenv('TIMO_POLICY_FILE', str(path))
+    controller = Controller('timo_gym.policy:PolicyController', {}, SHORT.control_period)
+    y = np.linspace(0.1, 1.0, 10)
+    y[layout.HUB_ANGLE] = 1.5
+    hub_error = 1.5 - SHORT.gains.theta_desired
+    h = [math.tanh(-3.0 * hub_error), math.tanh(-2.0 * y[layout.HUB_ANGLE_RATE] + 0.1)]
+    a = [0.0, 4.0 * h[0] + 2.0 * h[1], 0.5 * h[0] - 0.5 * h[1] + 0.01]
+    a = [min(1.0, max(-1.0, x)) for x in a]
+    expected = [a[i] * DEFAULT_BOUNDS[i] for i in range(3)]
+    assert np.allclose(controller.step(0.0, y), expected, rtol=1e-14, atol=0)
+
+
+def test_policy_in_timo_sim_equals_the_policy_in_the_env(tmp_path):
+    """A policy file bound by policy_class runs as a scenario's controller in timo sim's loop
+    (run_scenario); the env stepped with the same policy's actions from its own observations
+    gives the run's measurements bit for bit (extras: hub error and last action)."""
+    from timo_gym.policy import load_policy
+    path, _ = _hand_policy(tmp_path, extras=('hub_error', 'last_action'))
+    plugin = tmp_path / 'my_policy.py'
+    plugin.write_text(f'from timo_gym.policy import policy_class\n'
+                      f'Policy = policy_class({str(path)!r})\n')
+    scenario = Scenario(duration=0.1, controller=f'{plugin}:Policy')
+    record = run_scenario(scenario)
+    policy = load_policy(path)
+    env = FlexibleArmEnv(scenario=Scenario(duration=0.1), extras=('hub_error', 'last_action'))
+    obs, _ = env.reset(seed=0)
+    rows = [obs[:10]]
+    for _ in range(scenario.periods):
+        obs, *_ = env.step(policy.action(obs))
+        rows.append(obs[:10])
+    assert np.array_equal(np.array(rows), record['measurement'])
+    assert np.abs(record['gamma1']).max() > 1.0      # the policy acted
+
+
+def test_bad_policy_file_is_refused(tmp_path, monkeypatch):
+    """Wrong input size, no file: PolicyError naming the file and the reason."""
+    from timo_gym.policy import PolicyError, load_policy
+    np.savez(tmp_path / 'bad.npz', w0=np.zeros((3, 7)), b0=np.zeros(3), activation='tanh',
+             squash='clip', bounds=np.ones(3), extras=np.array([], dtype=str),
+             hub_target=1.0)
+    with pytest.raises(PolicyError, match=r"bad.npz.*layer 0 is w \(3, 7\).*10 inputs"):
+        load_policy(tmp_path / 'bad.npz')
+    with pytest.raises(PolicyError, match='does not load'):
+        load_policy(tmp_path / 'missing.npz')
+
+
+def test_export_from_sb3(tmp_path):
+    """An SB3 PPO model exported to .npz gives the model's deterministic actions."""
+    sb3 = pytest.importorskip('stable_baselines3', reason='stable-baselines3 is not '
+                              'installed (the optional [rl] extra): the export is untested here')
+    from timo_gym.policy import export_sb3, load_policy
+    env = FlexibleArmEnv(scenario=SHORT)
+    model = sb3.PPO('MlpPolicy', env, n_steps=64, batch_size=64, seed=0)
+    model.save(tmp_path / 'ppo.zip')
+    export_sb3(tmp_path / 'ppo.zip', tmp_path / 'ppo.npz', bounds=env.bounds)
+    policy = load_policy(tmp_path / 'ppo.npz')
+    obs, _ = env.reset(seed=0)
+    expected, _ = model.predict(obs, deterministic=True)
+    assert np.allclose(policy.action(obs), expected, atol=1e-6)
