@@ -77,9 +77,12 @@ def _paper_through_env(scenario: Scenario, seed: int = 0):
             return np.array(rows), terminated, truncated
 
 
-def test_paper_controller_through_the_env_is_timo_sim_bit_for_bit():
+def test_paper_controller_through_the_env_is_timo_sim_bit_for_bit(monkeypatch):
     """Every observation equals the run's measurement (boundary_state), row by row, to the
-    last bit; the episode truncates at the duration (K + 1 rows), not terminates."""
+    last bit; the episode truncates at the duration (K + 1 rows), not terminates.  The
+    disturbance blocks of the fast path are made 7 periods long, so that their joins are
+    crossed."""
+    monkeypatch.setattr('timo_gym.env.DISTURBANCE_BLOCK', 7)
     scenario = Scenario(duration=1.0)
     record = run_scenario(scenario)
     rows, terminated, truncated = _paper_through_env(scenario)
@@ -88,10 +91,11 @@ def test_paper_controller_through_the_env_is_timo_sim_bit_for_bit():
     assert np.array_equal(rows, record['measurement'])
 
 
-def test_paper_controller_through_the_env_with_realism_bit_for_bit():
-    """With the sensor model (noise from a pinned seed, quantisation, delay) and actuator
-    limits and lag, the observations equal ``measurement`` of the run."""
-    scenario = Scenario(duration=0.2, realism=_realism())
+@pytest.mark.parametrize('actuators', [True, False])
+def test_paper_controller_through_the_env_with_realism_bit_for_bit(actuators):
+    """With the sensor model (noise from a pinned seed, quantisation, delay), with and
+    without actuator limits and lag, the observations equal ``measurement`` of the run."""
+    scenario = Scenario(duration=0.2, realism=_realism(actuators))
     record = run_scenario(scenario)
     env = gymnasium.make(ENV_ID, scenario=scenario, bounds=DEFAULT_BOUNDS)
     controller = scenario.make_controller()
@@ -105,11 +109,12 @@ def test_paper_controller_through_the_env_with_realism_bit_for_bit():
     assert not np.array_equal(record['measurement'], record['measurement_true'])
 
 
-def _realism():
+def _realism(actuators=True):
     from timo_sim_node.core.realism import ActuatorModel, Realism, SensorModel
     noise = (1e-4,) * layout.MEASUREMENT_SIZE
-    return Realism(actuator=ActuatorModel(limits=(8.0, 32.0, 2.0),
-                                          time_constants=(0.0, 0.002, 0.0)),
+    actuator = ActuatorModel(limits=(8.0, 32.0, 2.0), time_constants=(0.0, 0.002, 0.0)) \
+        if actuators else ActuatorModel()
+    return Realism(actuator=actuator,
                    sensor=SensorModel(noise=noise, quantisation=(1e-5,) * 10, delay=1, seed=7))
 
 
@@ -363,3 +368,11 @@ def test_export_from_sb3(tmp_path):
     obs, _ = env.reset(seed=0)
     expected, _ = model.predict(obs, deterministic=True)
     assert np.allclose(policy.action(obs), expected, atol=1e-6)
+
+
+def test_sb3_check_env():
+    """SB3's own checker (symmetric [-1, 1] actions, no nested spaces) where SB3 is there."""
+    pytest.importorskip('stable_baselines3', reason='stable-baselines3 is not installed '
+                        '(the optional [rl] extra): its check_env is not run here')
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+    sb3_check_env(FlexibleArmEnv(scenario=SHORT), warn=True)

@@ -53,6 +53,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from timo_msgs_py import layout
@@ -66,6 +67,8 @@ from timo_offline.scenario import (
     with_values,
 )
 from timo_sim_node.core import Plant
+from timo_sim_node.core.kernel import advance
+from timo_sim_node.core.observers import measure_into
 from timo_sim_node.core.realism import Actuators, Sensor, apply_event
 
 #: Action bounds (u N, γ1 N m, γ2 N m) without actuator limits: powers of two (exact scaling).
@@ -78,10 +81,22 @@ REWARD_SCALES = {'tip': 0.1, 'hub': 0.1}
 DEFAULT_ENVELOPE = {'hub_error': math.pi, 'tip_deflection': 1.0}
 #: Extras an observation may carry after the 10 measurements.
 EXTRAS = ('hub_error', 'last_action')
+#: Control periods of disturbance samples computed at once on the fast path (~100 kB).
+DISTURBANCE_BLOCK = 4096
 RENDER_SIZE = (240, 320)
 RENDER_MAGNIFICATION = 5.0
 
 Reward = Callable[[NDArray[np.float64], NDArray[np.float64], float], float]
+
+
+@njit(cache=True, nogil=True)
+def advance_and_measure(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
+                        clamped, dt, command, dist, acc, y):  # pragma: no cover - compiled
+    """``Plant.advance`` then ``Plant.measurement`` in one compiled call (the same kernel and
+    the observers' port of the measurement: the same bits), y (10,) written in place."""
+    advance(w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear, clamped, dt,
+            command, dist, acc)
+    measure_into(w, phi, v, phid, hub, z, dz, y)
 
 
 class ActionError(ValueError):
@@ -235,6 +250,11 @@ class FlexibleArmEnv(gym.Env):
         self._steps = scenario.steps_per_period
         self._periods = scenario.periods
         self._k = 0
+        # the fast path (no actuator model, no events): the disturbance sampled a block of
+        # periods at a time at the times Plant.advance uses ((step_index + 0..n) Δt, the same
+        # values whether sampled alone or in an array) and one compiled call a step
+        self._fast = self._actuators is None and not self._events
+        self._block_start = self._block_end = 0
         self._last_action = np.zeros(3)
         self._frames: list[NDArray] = []
         self._done = False
@@ -316,16 +336,26 @@ class FlexibleArmEnv(gym.Env):
                               '[-1, 1]; the env is unchanged')
         if self._done:
             raise RuntimeError('step() after the episode ended: call reset() first')
-        a = np.clip(a, -1.0, 1.0)
+        if not (-1.0 <= a[0] <= 1.0 and -1.0 <= a[1] <= 1.0 and -1.0 <= a[2] <= 1.0):
+            a = np.clip(a, -1.0, 1.0)
+        elif a is action:
+            a = a.copy()
         command = a * self.bounds
-        if self._actuators is None:
+        if self._fast:
+            self._advance_fast(command)
+        elif self._actuators is None:
             self._plant.advance(self._steps, command)
         else:
             self._actuators.advance(self._plant, self._steps, command.tolist())
         self._k += 1
         self._last_action = a
-        self._measure()
-        y = self._true
+        if self._fast:
+            y = self._true
+            self._seen = y if self._sensor is None else np.array(
+                self._sensor.measure(y.tolist()))
+        else:
+            self._measure()
+            y = self._true
         reason = ''
         bad = first_out_of_bounds(y.tolist(), self.divergence_bound)
         if bad >= 0:
@@ -343,6 +373,28 @@ class FlexibleArmEnv(gym.Env):
         obs = self._observation()
         reward = self._reward(a) if not reason.startswith('diverged') else -self.divergence_bound
         return obs, reward, terminated, truncated, self._info(reason)
+
+    def _advance_fast(self, command: NDArray[np.float64]) -> None:
+        """One period of the plant and its measurement y (a new array) into ``_true``."""
+        plant = self._plant
+        p = plant.params
+        steps = self._steps
+        k = self._k
+        if k >= self._block_end:
+            count = min(DISTURBANCE_BLOCK, self._periods - k)
+            times = (k * steps + np.arange(count * steps + 1)) * p.time_step
+            self._dist = np.ascontiguousarray(plant.disturbance(times), dtype=np.float64)
+            self._block_start, self._block_end = k, k + count
+        start = (k - self._block_start) * steps
+        dist = self._dist[start:start + steps + 1]
+        y = np.empty(layout.MEASUREMENT_SIZE)
+        advance_and_measure(plant.w, plant.phi, plant.v, plant.phid, plant.hub, plant.z,
+                            plant._inv_m, plant._inv_j, plant._inv_hub, plant._dz,
+                            p.bending_stiffness, p.shear_stiffness, p.hub_clamped,
+                            p.time_step, command, dist, plant._acc, y)
+        plant.step_index += steps
+        plant.last_disturbance = dist[-1].copy()
+        self._true = y
 
     def _reward(self, a: NDArray[np.float64]) -> float:
         value = self.reward_function(self._seen, a, self.hub_target)
