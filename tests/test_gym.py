@@ -376,3 +376,19 @@ def test_sb3_check_env():
                         '(the optional [rl] extra): its check_env is not run here')
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
     sb3_check_env(FlexibleArmEnv(scenario=SHORT), warn=True)
+
+
+def test_scenario_file_with_overrides_and_bad_arguments():
+    """A scenario file with --set style overrides: the duration sets the truncation (20
+    periods); a bad extra, history or bounds is refused naming it."""
+    from timo_offline.scenario import PAPER_SCENARIO
+    env = gymnasium.make(ENV_ID, scenario=str(PAPER_SCENARIO),
+                         overrides=['timo_plant.duration=0.01'])
+    env.reset(seed=0)
+    flags = [env.step(np.zeros(3))[3] for _ in range(20)]
+    assert flags == [False] * 19 + [True]
+    for kwargs, message in (({'extras': ('nope',)}, 'extras'), ({'history': 0}, 'history'),
+                            ({'bounds': (1.0, -1.0, 1.0)}, 'bounds'),
+                            ({'render_mode': 'human'}, 'render_mode')):
+        with pytest.raises(ValueError, match=message):
+            FlexibleArmEnv(scenario=SHORT, **kwargs)
