@@ -32,16 +32,29 @@ def registered():
     register_envs()
 
 
-def test_entry_point_is_declared_in_setup_py():
-    """The ``gymnasium.envs`` entry point (what registers the env on install) names the
-    registration function, which exists and registers the id."""
+def test_registration_by_the_module_prefix():
+    """Gymnasium 1.x finds the env by the prefix: ``make('timo_gym:timo/FlexibleArm-v0')``
+    imports timo_gym (which registers, checked in a fresh interpreter); setup.py declares the
+    ``policy`` controller and no ``gymnasium.envs`` entry point, a group 1.x no longer reads
+    (Gymnasium 1.0 removed its plug-in loading)."""
+    import subprocess
+    import sys
+
     tree = ast.parse((ROOT / 'src/timo_gym/setup.py').read_text())
     groups = {}
     for node in ast.walk(tree):
         if isinstance(node, ast.keyword) and node.arg == 'entry_points':
             groups = ast.literal_eval(node.value)
-    assert groups['gymnasium.envs'] == ['timo = timo_gym.registration:register_envs']
-    assert ENV_ID in gymnasium.registry
+    assert groups['timo.controllers'] == ['policy = timo_gym.policy:PolicyController']
+    assert 'gymnasium.envs' not in groups
+    code = ('import gymnasium, sys; '
+            "env = gymnasium.make('timo_gym:timo/FlexibleArm-v0'); "
+            "vec = gymnasium.make_vec('timo_gym:timo/FlexibleArm-v0', num_envs=2); "
+            "print(type(env.unwrapped).__name__, type(vec).__name__)")
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ['FlexibleArmEnv', 'FlexibleArmVectorEnv']
     assert gymnasium.registry[ENV_ID].vector_entry_point == \
         'timo_gym.vector:FlexibleArmVectorEnv'
 

@@ -22,9 +22,8 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [],
-        # gymnasium imports this group's entry points at import time: registers
-        # timo/FlexibleArm-v0 (timo_gym.registration.register_envs)
-        'gymnasium.envs': ['timo = timo_gym.registration:register_envs'],
+        # no 'gymnasium.envs' entry point: Gymnasium 1.x no longer loads that group;
+        # gymnasium.make('timo_gym:timo/FlexibleArm-v0') imports timo_gym, which registers
         'timo.controllers': ['policy = timo_gym.policy:PolicyController'],
     },
 )

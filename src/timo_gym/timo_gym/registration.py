@@ -1,7 +1,9 @@
 """Registration of ``timo/FlexibleArm-v0`` with Gymnasium.
 
-Gymnasium calls :func:`register_envs` through the ``gymnasium.envs`` entry point that
-``setup.py`` declares, when the package is installed; without the install call it yourself.
+Importing ``timo_gym`` calls :func:`register_envs`; ``gymnasium.make('timo_gym:timo/
+FlexibleArm-v0')`` (and ``make_vec``) imports it by the prefix.  Gymnasium 1.x has no
+``gymnasium.envs`` entry-point group any more (0.x loaded it at import): a declared entry point
+would be read by nobody.
 No ``max_episode_steps``: the env truncates at its scenario's duration itself (a TimeLimit
 would have to know the duration of a scenario given to ``make``).
 """
