@@ -247,17 +247,22 @@ VECTOR_KWARGS = {'scenario': Scenario(duration=0.01),        # 20 periods an epi
                  'envelope': {'hub_error': 0.1005}}    # θ(0) − θd = 0.1
 
 
-def test_vector_env_equals_single_envs_on_the_same_seeds():
+@pytest.mark.parametrize('sensor', [False, True])
+def test_vector_env_equals_single_envs_on_the_same_seeds(sensor):
     """make_vec gives the native vector env; over 70 steps (3 episodes and a half of each of
     4 envs, some ending early by the envelope under full torque) its observations, rewards and
     flags equal 4 single envs seeded s + i, reset by hand as NEXT_STEP says: the step after an
-    episode ended is the reset (action ignored, reward 0, no flags)."""
+    episode ended is the reset (action ignored, reward 0, no flags).  With the sensor model
+    (noise drawn from each env's stream, quantisation, delay) too."""
     num = 4
-    vec = gymnasium.make_vec(ENV_ID, num_envs=num, **VECTOR_KWARGS)
+    kwargs = dict(VECTOR_KWARGS)
+    if sensor:
+        kwargs['scenario'] = Scenario(duration=0.01, realism=_realism(actuators=False))
+    vec = gymnasium.make_vec(ENV_ID, num_envs=num, **kwargs)
     from timo_gym.vector import FlexibleArmVectorEnv
     assert isinstance(vec, FlexibleArmVectorEnv)
     assert vec.metadata['autoreset_mode'] == gymnasium.vector.AutoresetMode.NEXT_STEP
-    singles = [FlexibleArmEnv(**VECTOR_KWARGS) for _ in range(num)]
+    singles = [FlexibleArmEnv(**kwargs) for _ in range(num)]
     obs, _ = vec.reset(seed=11)
     expected = np.array([env.reset(seed=11 + i)[0] for i, env in enumerate(singles)])
     assert np.array_equal(obs, expected)
@@ -282,6 +287,8 @@ def test_vector_env_equals_single_envs_on_the_same_seeds():
     assert ended >= 1 and resets >= 8       # both endings and the autoreset were exercised
     masses = {env.scenario.plant.tip_mass for env in singles}
     assert len(masses) == num               # each env its own draws
+    from timo_gym.vector import advance_batch
+    assert advance_batch.targetoptions['nogil']     # one compiled call, the GIL let go
 
 
 def test_vector_env_refuses_bad_actions_and_unsupported_options():
@@ -296,7 +303,7 @@ def test_vector_env_refuses_bad_actions_and_unsupported_options():
         vec.step(np.array([[0.0, 0.0, 0.0], [0.0, math.nan, 0.0]]))
     a = np.full((2, 3), 0.25)
     assert np.array_equal(vec.step(a)[0], clean.step(a)[0])
-    with pytest.raises(ValueError, match='realism'):
+    with pytest.raises(ValueError, match='actuators and events'):
         gymnasium.make_vec(ENV_ID, num_envs=2, scenario=Scenario(duration=0.1,
                                                                  realism=_realism()))
 

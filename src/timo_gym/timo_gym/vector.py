@@ -15,8 +15,10 @@ episode ended resets that env (its action is ignored) and returns its first obse
 reward 0, ``terminated`` and ``truncated`` False.  ``info`` holds ``'period'`` (N,) and, where
 an episode ended, ``'reason'`` (N,) strings.
 
-Not (yet) in the vector env: the realism options (sensor model, actuators, events) and
-``history`` > 1; a scenario with them is refused when the env is made.  A custom reward is
+The sensor model runs per env in Python after the compiled call (each env's own ``Sensor``,
+seeded from its stream as the single env's: ~5 µs an env and step).  Not (yet) in the vector
+env: the actuator model and events (they would need a Python call per env inside the period)
+and ``history`` > 1; a scenario with them is refused when the env is made.  A custom reward is
 called once per env and step from Python; the default reward is one numpy expression.
 """
 from __future__ import annotations
@@ -67,9 +69,11 @@ class FlexibleArmVectorEnv(VectorEnv):
         self.num_envs = num_envs
         self.envs = [FlexibleArmEnv(**kwargs) for _ in range(num_envs)]
         first = self.envs[0]
-        if first.base.realism.enabled:
-            raise ValueError('the vector env does not run the realism options (sensor model, '
-                             'actuators, events) yet: use the single env')
+        realism = first.base.realism
+        if realism.actuator.enabled or realism.events:
+            raise ValueError('the vector env does not run the realism options actuators and '
+                             'events yet: use the single env')
+        self._sensing = realism.sensor.enabled
         if any(name == 'time_step' for _, name, _ in first.draws):
             raise ValueError('randomise: timo_plant.time_step cannot vary across the vector '
                              "env's plants (the steps per period must be the same)")
@@ -92,6 +96,7 @@ class FlexibleArmVectorEnv(VectorEnv):
         self._clamped = np.zeros(n, dtype=np.bool_)
         self._acc = np.zeros((n, 2, nodes))
         self._y = np.zeros((n, layout.MEASUREMENT_SIZE))
+        self._seen = self._y if not self._sensing else np.zeros((n, layout.MEASUREMENT_SIZE))
         self._step_index = np.zeros(n, dtype=np.int64)
         self._period = np.zeros(n, dtype=np.int64)
         self._periods = np.zeros(n, dtype=np.int64)
@@ -119,6 +124,8 @@ class FlexibleArmVectorEnv(VectorEnv):
         self._clamped[i] = p.hub_clamped
         self._dt[i] = p.time_step
         self._y[i] = env._true
+        if self._sensing:
+            self._seen[i] = env._seen
         self._step_index[i] = 0
         self._period[i] = 0
         self._periods[i] = env.scenario.periods
@@ -130,12 +137,13 @@ class FlexibleArmVectorEnv(VectorEnv):
         self._last_action[i] = 0.0
 
     def _observations(self) -> NDArray[np.float64]:
-        parts = [self._y]
+        seen = self._seen
+        parts = [seen]
         if 'hub_error' in self.extras:
-            parts.append(self._y[:, layout.HUB_ANGLE:layout.HUB_ANGLE + 1] - self.hub_target)
+            parts.append(seen[:, layout.HUB_ANGLE:layout.HUB_ANGLE + 1] - self.hub_target)
         if 'last_action' in self.extras:
             parts.append(self._last_action)
-        return np.concatenate(parts, axis=1) if len(parts) > 1 else self._y.copy()
+        return np.concatenate(parts, axis=1) if len(parts) > 1 else seen.copy()
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None,
               options: dict[str, Any] | None = None
@@ -184,6 +192,9 @@ class FlexibleArmVectorEnv(VectorEnv):
         self._period[active] += 1
         self._last_action[active] = a[active]
         y = self._y
+        if self._sensing:
+            for i in np.flatnonzero(active):
+                self._seen[i] = self.envs[i]._sensor.measure(y[i].tolist())
         bound = self.envs[0].divergence_bound
         envelope = self.envs[0].envelope
         lengths = np.array([env.scenario.plant.length for env in self.envs]) \
@@ -193,7 +204,7 @@ class FlexibleArmVectorEnv(VectorEnv):
             np.abs(y[:, layout.TIP_DEFLECTION]) > envelope['tip_deflection'] * lengths)
         terminated = active & (diverged | left)
         truncated = active & ~terminated & (self._period >= self._periods)
-        reward = self._rewards(y, a)
+        reward = self._rewards(self._seen, a)
         reward[diverged] = -bound
         reasons = None
         if terminated.any():
