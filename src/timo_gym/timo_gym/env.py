@@ -40,8 +40,8 @@ pins ``'plant'`` ``{name: value}`` (plant parameters, over any draw), ``'hub_ang
 section, validated by the sweep's rules when the env is made (a bad range is refused before
 anything runs).
 
-``render_mode='rgb_array'``: the link drawn in the plane (hub at the left, θ rotating it),
-its deflection ω(z) magnified :data:`RENDER_MAGNIFICATION` times, an (H, W, 3) uint8 image.
+``render_mode='rgb_array'``: the link drawn in the plane (θ rotating it), the hub low in the
+middle, its deflection ω(z) times :data:`RENDER_MAGNIFICATION`: an (H, W, 3) uint8 image.
 """
 from __future__ import annotations
 
@@ -84,7 +84,7 @@ EXTRAS = ('hub_error', 'last_action')
 #: Control periods of disturbance samples computed at once on the fast path (~100 kB).
 DISTURBANCE_BLOCK = 4096
 RENDER_SIZE = (240, 320)
-RENDER_MAGNIFICATION = 5.0
+RENDER_MAGNIFICATION = 1.0     # ω(l) reaches l/2 in the paper's run: true scale
 
 Reward = Callable[[NDArray[np.float64], NDArray[np.float64], float], float]
 
@@ -424,17 +424,19 @@ class FlexibleArmEnv(gym.Env):
         z, w = plant.z, plant.w * RENDER_MAGNIFICATION
         theta = float(plant.hub[0])
         length = self.scenario.plant.length
-        scale = 0.45 * width / length
+        scale = min(0.45 * width, 0.8 * height) / length   # the link's reach on the canvas
         x = z * math.cos(theta) - w * math.sin(theta)
         y = z * math.sin(theta) + w * math.cos(theta)
-        cx, cy = 0.5 * width, 0.5 * height
+        cx, cy = 0.5 * width, 0.9 * height        # the hub low in the middle: θ in [0, π] shows
         samples = np.linspace(0.0, 1.0, 400)
         xs = np.interp(samples * (z.size - 1), np.arange(z.size), x)
         ys = np.interp(samples * (z.size - 1), np.arange(z.size), y)
-        px = np.clip((cx + scale * xs).astype(int), 0, width - 1)
-        py = np.clip((cy - scale * ys).astype(int), 0, height - 1)
+        px = np.round(cx + scale * xs).astype(int)
+        py = np.round(cy - scale * ys).astype(int)
+        inside = (px >= 0) & (px < width) & (py >= 1) & (py < height - 1)
+        px, py = px[inside], py[inside]
         for d in (-1, 0, 1):
-            image[np.clip(py + d, 0, height - 1), px] = (20, 60, 200)
+            image[py + d, px] = (20, 60, 200)
         image[int(cy) - 3:int(cy) + 4, int(cx) - 3:int(cx) + 4] = (0, 0, 0)
         return image
 
