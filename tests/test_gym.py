@@ -412,3 +412,16 @@ def test_scenario_file_with_overrides_and_bad_arguments():
                             ({'render_mode': 'human'}, 'render_mode')):
         with pytest.raises(ValueError, match=message):
             FlexibleArmEnv(scenario=SHORT, **kwargs)
+
+
+def test_bad_reset_options_are_refused_and_the_env_still_resets():
+    """A pinned parameter out of its range, an unknown option: ValueError naming it; the next
+    good reset is the same as on a fresh env."""
+    env = FlexibleArmEnv(scenario=SHORT)
+    with pytest.raises(ValueError, match='tip_mass'):
+        env.reset(seed=0, options={'plant': {'tip_mass': -1.0}})
+    with pytest.raises(ValueError, match=r"\['initial_speed'\] not known"):
+        env.reset(seed=0, options={'initial_speed': 1.0})
+    fresh = FlexibleArmEnv(scenario=SHORT)
+    assert np.array_equal(env.reset(seed=4)[0], fresh.reset(seed=4)[0])
+    assert np.array_equal(env.step(np.ones(3))[0], fresh.step(np.ones(3))[0])
