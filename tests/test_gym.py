@@ -247,17 +247,20 @@ VECTOR_KWARGS = {'scenario': Scenario(duration=0.01),        # 20 periods an epi
                  'envelope': {'hub_error': 0.1005}}    # θ(0) − θd = 0.1
 
 
-@pytest.mark.parametrize('sensor', [False, True])
-def test_vector_env_equals_single_envs_on_the_same_seeds(sensor):
+@pytest.mark.parametrize('realism', ['none', 'sensor', 'sensor+actuators'])
+def test_vector_env_equals_single_envs_on_the_same_seeds(realism):
     """make_vec gives the native vector env; over 70 steps (3 episodes and a half of each of
     4 envs, some ending early by the envelope under full torque) its observations, rewards and
     flags equal 4 single envs seeded s + i, reset by hand as NEXT_STEP says: the step after an
     episode ended is the reset (action ignored, reward 0, no flags).  With the sensor model
-    (noise drawn from each env's stream, quantisation, delay) too."""
+    (noise drawn from each env's stream, quantisation, delay) and the actuators (saturation,
+    lag: the compiled port in the vector env, the Python Actuators in the single env)."""
     num = 4
     kwargs = dict(VECTOR_KWARGS)
-    if sensor:
-        kwargs['scenario'] = Scenario(duration=0.01, realism=_realism(actuators=False))
+    if realism != 'none':
+        kwargs['scenario'] = Scenario(duration=0.01,
+                                      realism=_realism(actuators='actuators' in realism))
+        kwargs['bounds'] = (16.0, 64.0, 4.0)     # twice the limits: the actuators saturate
     vec = gymnasium.make_vec(ENV_ID, num_envs=num, **kwargs)
     from timo_gym.vector import FlexibleArmVectorEnv
     assert isinstance(vec, FlexibleArmVectorEnv)
@@ -289,10 +292,12 @@ def test_vector_env_equals_single_envs_on_the_same_seeds(sensor):
     assert len(masses) == num               # each env its own draws
     from timo_gym.vector import advance_batch
     assert advance_batch.targetoptions['nogil']     # one compiled call, the GIL let go
+    if 'actuators' in realism:
+        assert vec._saturated[:, 3].sum() > 0       # saturation was exercised
 
 
 def test_vector_env_refuses_bad_actions_and_unsupported_options():
-    """The wrong shape or a NaN: ActionError, the envs unchanged; realism refused."""
+    """The wrong shape or a NaN: ActionError, the envs unchanged; events refused."""
     vec = gymnasium.make_vec(ENV_ID, num_envs=2, scenario=SHORT)
     clean = gymnasium.make_vec(ENV_ID, num_envs=2, scenario=SHORT)
     vec.reset(seed=0)
@@ -303,9 +308,10 @@ def test_vector_env_refuses_bad_actions_and_unsupported_options():
         vec.step(np.array([[0.0, 0.0, 0.0], [0.0, math.nan, 0.0]]))
     a = np.full((2, 3), 0.25)
     assert np.array_equal(vec.step(a)[0], clean.step(a)[0])
-    with pytest.raises(ValueError, match='actuators and events'):
-        gymnasium.make_vec(ENV_ID, num_envs=2, scenario=Scenario(duration=0.1,
-                                                                 realism=_realism()))
+    from timo_sim_node.core.realism import Realism, parse_events
+    events = Realism(events=parse_events('t=0.05 tip_mass=3.0'))
+    with pytest.raises(ValueError, match='events'):
+        gymnasium.make_vec(ENV_ID, num_envs=2, scenario=Scenario(duration=0.1, realism=events))
 
 
 def _hand_policy(tmp_path, extras=('hub_error',)):

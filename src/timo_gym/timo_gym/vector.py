@@ -15,10 +15,11 @@ episode ended resets that env (its action is ignored) and returns its first obse
 reward 0, ``terminated`` and ``truncated`` False.  ``info`` holds ``'period'`` (N,) and, where
 an episode ended, ``'reason'`` (N,) strings.
 
-The sensor model runs per env in Python after the compiled call (each env's own ``Sensor``,
-seeded from its stream as the single env's: ~5 µs an env and step).  Not (yet) in the vector
-env: the actuator model and events (they would need a Python call per env inside the period)
-and ``history`` > 1; a scenario with them is refused when the env is made.  A custom reward is
+The actuator model (saturation, lag) runs in the compiled call (the batch loop's port of
+``realism.Actuators``); the sensor model per env in Python after it (each env's own
+``Sensor``, seeded from its stream as the single env's: ~5 µs an env and step).  Not (yet) in
+the vector env: events (they change an env's plant between periods) and ``history`` > 1; a
+scenario with them is refused when the env is made.  A custom reward is
 called once per env and step from Python; the default reward is one numpy expression.
 """
 from __future__ import annotations
@@ -37,21 +38,39 @@ from timo_msgs_py import layout
 from timo_sim_node.core.disturbances import NAMED_DISTURBANCES
 from timo_sim_node.core.kernel import advance
 from timo_sim_node.core.observers import measure_into
+from timo_sim_node.core.realism_compiled import actuate_into
 
 
 @njit(cache=True, nogil=True)
 def advance_batch(active, w, phi, v, phid, hub, z, inv_m, inv_j, inv_hub, dz, bending, shear,
-                  clamped, dt, command, dist, acc, y):  # pragma: no cover - compiled
+                  clamped, dt, command, dist, acc, y, actuator_on, limits, factors, lagged,
+                  any_lag, actuator_state, saturated, forcing, applied
+                  ):  # pragma: no cover - compiled
     """For every env i with ``active[i]``: the plant kernel over one period with
     ``command[i]`` held and disturbances ``dist[i]`` ((steps + 1, 3), :func:`kernel.advance`),
-    then its measurement into ``y[i]`` (:func:`observers.measure_into`).  Arrays (N, ...),
-    rows as in :class:`timo_sim_node.core.Plant`."""
+    through the actuators when ``actuator_on`` (``realism_compiled.actuate_into``, the batch
+    loop's port of ``realism.Actuators``: ``actuator_state[i]`` its lag state,
+    ``saturated[i]`` its counts, ``applied[i]`` the input at the period's start), then its
+    measurement into ``y[i]`` (:func:`observers.measure_into`).  Arrays (N, ...), rows as in
+    :class:`timo_sim_node.core.Plant`."""
+    steps = dist.shape[1] - 1
+    zero = np.zeros(3)
     for i in range(w.shape[0]):
-        if active[i]:
+        if not active[i]:
+            continue
+        if not actuator_on:
             advance(w[i], phi[i], v[i], phid[i], hub[i], z[i], inv_m[i], inv_j[i], inv_hub[i],
                     dz[i], bending[i], shear[i], clamped[i], dt[i], command[i], dist[i],
                     acc[i])
-            measure_into(w[i], phi[i], v[i], phid[i], hub[i], z[i], dz[i], y[i])
+        elif actuate_into(command[i], limits, factors, lagged, any_lag, actuator_state[i],
+                          saturated[i], steps, dist[i], forcing[i], applied[i]):
+            advance(w[i], phi[i], v[i], phid[i], hub[i], z[i], inv_m[i], inv_j[i], inv_hub[i],
+                    dz[i], bending[i], shear[i], clamped[i], dt[i], zero, forcing[i], acc[i])
+        else:
+            advance(w[i], phi[i], v[i], phid[i], hub[i], z[i], inv_m[i], inv_j[i], inv_hub[i],
+                    dz[i], bending[i], shear[i], clamped[i], dt[i], applied[i], dist[i],
+                    acc[i])
+        measure_into(w[i], phi[i], v[i], phid[i], hub[i], z[i], dz[i], y[i])
 
 
 class FlexibleArmVectorEnv(VectorEnv):
@@ -70,9 +89,14 @@ class FlexibleArmVectorEnv(VectorEnv):
         self.envs = [FlexibleArmEnv(**kwargs) for _ in range(num_envs)]
         first = self.envs[0]
         realism = first.base.realism
-        if realism.actuator.enabled or realism.events:
-            raise ValueError('the vector env does not run the realism options actuators and '
-                             'events yet: use the single env')
+        if realism.events:
+            raise ValueError('the vector env does not run the realism events yet: use the '
+                             'single env')
+        model = realism.actuator
+        lagged = np.array([tau > 0.0 for tau in model.time_constants])
+        self._actuators = (model.enabled, np.array(model.limits, dtype=np.float64),
+                           np.array(model.lag_factors(first.base.plant.time_step)), lagged,
+                           bool(lagged.any()))
         self._sensing = realism.sensor.enabled
         if any(name == 'time_step' for _, name, _ in first.draws):
             raise ValueError('randomise: timo_plant.time_step cannot vary across the vector '
@@ -104,6 +128,10 @@ class FlexibleArmVectorEnv(VectorEnv):
         self._zero = np.zeros(n, dtype=np.bool_)
         self._last_action = np.zeros((n, 3))
         self._offsets = np.arange(self._steps + 1)
+        self._actuator_state = np.zeros((n, 3))
+        self._saturated = np.zeros((n, 4), dtype=np.int64)
+        self._forcing = np.zeros((n, self._steps + 1, 3))
+        self._applied = np.zeros((n, 3))
         self._autoreset = np.zeros(n, dtype=np.bool_)
         self._started = False
 
@@ -135,6 +163,8 @@ class FlexibleArmVectorEnv(VectorEnv):
         self._zero[i] = name == 'zero'
         self._scale[i] = scale
         self._last_action[i] = 0.0
+        self._actuator_state[i] = 0.0
+        self._saturated[i] = 0
 
     def _observations(self) -> NDArray[np.float64]:
         seen = self._seen
@@ -187,7 +217,9 @@ class FlexibleArmVectorEnv(VectorEnv):
             dist[self._zero] = 0.0
         advance_batch(active, self._w, self._phi, self._v, self._phid, self._hub, self._z,
                       self._inv_m, self._inv_j, self._inv_hub, self._dz, self._bending,
-                      self._shear, self._clamped, self._dt, command, dist, self._acc, self._y)
+                      self._shear, self._clamped, self._dt, command, dist, self._acc, self._y,
+                      *self._actuators, self._actuator_state, self._saturated, self._forcing,
+                      self._applied)
         self._step_index[active] += self._steps
         self._period[active] += 1
         self._last_action[active] = a[active]
