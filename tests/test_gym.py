@@ -383,8 +383,8 @@ def test_bad_policy_file_is_refused(tmp_path, monkeypatch):
 
 def test_export_from_sb3(tmp_path):
     """An SB3 PPO model exported to .npz gives the model's deterministic actions."""
-    sb3 = pytest.importorskip('stable_baselines3', reason='stable-baselines3 is not '
-                              'installed (the optional [rl] extra): the export is untested here')
+    sb3 = pytest.importorskip('stable_baselines3', reason='stable-baselines3 is not installed '
+                              '(not a dependency of the twin): the export is untested here')
     from timo_gym.policy import export_sb3, load_policy
     env = FlexibleArmEnv(scenario=SHORT)
     model = sb3.PPO('MlpPolicy', env, n_steps=64, batch_size=64, seed=0)
@@ -399,7 +399,7 @@ def test_export_from_sb3(tmp_path):
 def test_sb3_check_env():
     """SB3's own checker (symmetric [-1, 1] actions, no nested spaces) where SB3 is there."""
     pytest.importorskip('stable_baselines3', reason='stable-baselines3 is not installed '
-                        '(the optional [rl] extra): its check_env is not run here')
+                        '(not a dependency of the twin): its check_env is not run here')
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
     sb3_check_env(FlexibleArmEnv(scenario=SHORT), warn=True)
 

@@ -187,14 +187,16 @@ def policy_class(path: str | Path) -> type:
 def export_sb3(model_file: str | Path, out: str | Path, bounds: Sequence[float],
                extras: Sequence[str] = (), hub_target: float = math.pi / 3) -> Path:
     """Write the policy ``.npz`` of a Stable-Baselines3 PPO or SAC model file (needs SB3 and
-    torch: the ``[rl]`` extra).  PPO: ``mlp_extractor.policy_net`` then ``action_net``, the
-    mean action clipped; SAC: ``actor.latent_pi`` then ``actor.mu``, squashed by tanh."""
+    torch, which the twin does not install: ``pip install stable-baselines3``).  PPO:
+    ``mlp_extractor.policy_net`` then ``action_net``, the mean action clipped; SAC:
+    ``actor.latent_pi`` then ``actor.mu``, squashed by tanh."""
     try:
         import stable_baselines3 as sb3
         import torch
     except ImportError as error:
         raise PolicyError(f'exporting an SB3 model needs stable-baselines3 and torch '
-                          f'(pip install -e src/timo_gym[rl]): {error}') from None
+                          f'(not installed with the twin: pip install stable-baselines3): '
+                          f'{error}') from None
     model_file = str(model_file)
     try:
         model = sb3.PPO.load(model_file, device='cpu')
