@@ -26,15 +26,14 @@ from numba import njit
 from timo_controller_node.core import baselines
 from timo_controller_node.core.baselines import BASELINES as CORE_BASELINES
 from timo_controller_node.core.baselines import PDBoundary
-from timo_offline.lqg import LQG, lqg_design
-
-BASELINES = {**CORE_BASELINES, 'lqg': LQG}
 from timo_msgs_py import layout
+from timo_offline.lqg import LQG, lqg_design
 from timo_sim_node.core import Plant, PlantParameters
 from timo_sim_node.core.kernel import advance
 from timo_sim_node.core.observers import energy_into, measure_into
 from timo_sim_node.core.run import RunSettings
 
+BASELINES = {**CORE_BASELINES, 'lqg': LQG}
 THETA_D = math.pi / 3
 TC = 5e-4
 
