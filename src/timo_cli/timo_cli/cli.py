@@ -45,7 +45,7 @@ from timo_cli import __version__
 #: The twin's ament packages, in dependency order (``timo info`` lists where each is).
 PACKAGES: tuple[str, ...] = (
     'timo_msgs_py', 'timo_sim_node', 'timo_controller_node', 'timo_recorder', 'timo_bringup',
-    'timo_offline', 'timo_analysis', 'timo_live', 'timo_cli',
+    'timo_offline', 'timo_analysis', 'timo_live', 'timo_cli', 'timo_gym',
 )
 
 #: The verbs, in the order ``timo --help`` lists them, as ``'module:add_<verb>_parser'``.
