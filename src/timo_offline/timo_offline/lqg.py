@@ -161,7 +161,16 @@ class LQGDesign:
 
 @lru_cache(maxsize=8)
 def _design(key: tuple) -> LQGDesign:
-    return LQGDesign(key)
+    # One BLAS thread, whoever asks: OpenBLAS's blocked LAPACK routines sum in another order
+    # with two threads (H and F moved by up to 7.5e-7 here), and the twin's processes run
+    # with one (timo_msgs_py.runtime.single_threaded_blas), so a design made with two in
+    # timo sim or a sweep was another controller than the node's.  SciPy's own OpenBLAS
+    # must be loaded first: the limit reaches only the libraries loaded when it is set.
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api='blas'):
+        return LQGDesign(key)
 
 
 def lqg_design(params: Mapping[str, float] | None, period: float) -> LQGDesign:
