@@ -6,16 +6,14 @@ plug-in; the bag is read by the analysis reader.  Real processes over DDS; nothi
 """
 from __future__ import annotations
 
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
 from graph_support import graph_domain
+from twin_paths import assert_bag_equals_record, timo_twin
 
-from timo_analysis.analysis import load_bag
 from timo_offline.closed_loop import run_scenario
 from timo_offline.scenario import load_scenario
 
@@ -55,14 +53,6 @@ def domain(tmp_path: Path):
     yield from graph_domain(tmp_path, stop_timeout=10.0)
 
 
-def _twin(env, tmp_path: Path, layout: str, spec: str, *extra: str,
-          timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, '-m', 'timo_cli.cli', 'twin', '--layout', layout, '--quiet',
-         '--controller', spec, '--log-dir', str(tmp_path / f'logs_{layout}'), *extra],
-        env=env, capture_output=True, text=True, timeout=timeout)
-
-
 @pytest.mark.parametrize('layout', ['composed', 'processes'])
 def test_a_plugin_from_a_file_runs_bit_for_bit_on_the_graph(domain, layout) -> None:
     """`timo twin --controller /tmp/.../mine.py:HubPI --set timo_controller.kp=40.0 --record`
@@ -75,17 +65,13 @@ def test_a_plugin_from_a_file_runs_bit_for_bit_on_the_graph(domain, layout) -> N
     spec = f'{path}:HubPI'
     overrides = ('timo_plant.duration=0.3', 'timo_controller.kp=40.0')
     bag = tmp_path / 'bag'
-    proc = _twin(env, tmp_path, layout, spec, '--record', str(bag),
-                 *(a for o in overrides for a in ('--set', o)))
+    proc = timo_twin(env, tmp_path, layout, '--controller', spec, '--record', str(bag),
+                     *(a for o in overrides for a in ('--set', o)))
     assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-2000:]
     reference = run_scenario(load_scenario(None, (f'timo_controller.controller={spec}',
                                                   *overrides)))
     assert reference['controller_state_fields'].tolist() == ['integral']
-    arrays = load_bag(bag).arrays()
-    assert arrays['measurement'].shape == (601, 10)
-    assert np.array_equal(arrays['measurement'], reference['measurement'])
-    for name in ('u', 'gamma1', 'gamma2'):
-        assert np.array_equal(arrays[name], reference[name]), name
+    assert_bag_equals_record(bag, reference, 600)
     # the gain given acts: another kp is another run
     other = run_scenario(load_scenario(None, (f'timo_controller.controller={spec}',
                                               'timo_plant.duration=0.3')))
@@ -100,8 +86,9 @@ def test_a_failing_plugin_stops_timo_twin_with_its_reason(domain, layout) -> Non
     env, _, tmp_path = domain
     path = tmp_path / 'mine.py'
     path.write_text(textwrap.dedent(PLUGIN))
-    proc = _twin(env, tmp_path, layout, f'{path}:HubPI', '--set', 'timo_plant.duration=60.0',
-                 '--set', 'timo_controller.fail_after=0.1', timeout=200)
+    proc = timo_twin(env, tmp_path, layout, '--controller', f'{path}:HubPI',
+                     '--set', 'timo_plant.duration=60.0',
+                     '--set', 'timo_controller.fail_after=0.1', timeout=200)
     assert proc.returncode == 6, proc.stderr[-3000:] + proc.stdout[-2000:]
     assert 'Traceback' not in proc.stderr
     assert 'failed at t = 0.100000 s: step raised RuntimeError: gain table exhausted' in \
@@ -114,7 +101,8 @@ def test_a_failing_plugin_stops_timo_twin_with_its_reason(domain, layout) -> Non
 def test_a_spec_that_does_not_load_stops_timo_twin_before_any_node(domain) -> None:
     """Exit 2, one line naming the spec and the reason, and no node log written."""
     env, _, tmp_path = domain
-    proc = _twin(env, tmp_path, 'processes', 'no_such_pkg_xyz.mod:C', timeout=60)
+    proc = timo_twin(env, tmp_path, 'processes', '--controller', 'no_such_pkg_xyz.mod:C',
+                     timeout=60)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "controller 'no_such_pkg_xyz.mod:C'" in lines[0]
