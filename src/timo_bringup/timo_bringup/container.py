@@ -23,8 +23,11 @@ container takes what the composed nodes publish through the intra-process hand-o
 subscriptions, and writes on a thread of its own through a bounded buffer; the live bridge
 (``live``, :mod:`timo_live.bridge`: Foxglove over a WebSocket) takes them the same way.
 
-Stop: SIGINT or SIGTERM ends the loop; the plant and controller are destroyed first (nothing
-more is published), then the recorder drains and closes its bag, then the context.  Exit
+Stop: SIGINT or SIGTERM ends the loop; the plant and controller publish nothing more (their
+executor is shut down), the recorder drains what DDS still holds while their writers exist
+(Fast DDS drops a reader's unread samples of a writer that goes away: the run's last
+``link_marker``, the one topic of the loop that comes over DDS, was lost in every composed
+bag that way), then they are destroyed, then the recorder closes its bag, then the context.  Exit
 status: 0, or the first non-zero ``exit_code`` of a node (3 the plant gave up on a silent
 controller, 4 the loop diverged, 5 a second plant or controller), 2 for refused parameters.
 """
@@ -146,9 +149,9 @@ def run(roles: Sequence[str], args: list[str] | None = None, until=None,
 
 def shutdown(nodes: list) -> int:
     """Let the readers of the loop's nodes in other processes acknowledge the end of the run
-    (:func:`timo_msgs_py.runtime.flush_publishers`), destroy the loop's nodes (nothing more is
-    published), then let each recorder take what DDS still holds (on an executor of its own)
-    and close its bag; returns the first non-zero exit code of a node."""
+    (:func:`timo_msgs_py.runtime.flush_publishers`), let each recorder take what DDS still
+    holds (on an executor of its own) while the loop's writers exist, destroy the loop's
+    nodes, then close each bag; returns the first non-zero exit code of a node."""
     from timo_msgs_py import runtime
 
     code = 0
@@ -160,10 +163,8 @@ def shutdown(nodes: list) -> int:
     if loop and loop[0].context.ok():
         runtime.stopping(loop)               # the plant's final status
         runtime.flush_publishers(loop)       # readers in other processes get the run's end
-    for node in loop:
-        node.destroy_node()
-    for node in bridges:
-        node.timo_close()
+    # drained while the loop's writers exist: Fast DDS removes a reader's unread samples of a
+    # writer that is destroyed (the run's last link_marker was lost so)
     for node in recorders:
         if node.subscriptions_dds and node.context.ok():
             executor = runtime.make_executor(context=node.context)
@@ -172,6 +173,11 @@ def shutdown(nodes: list) -> int:
                 node.drain(executor)
             finally:
                 executor.shutdown()
+    for node in loop:
+        node.destroy_node()
+    for node in bridges:
+        node.timo_close()
+    for node in recorders:
         report = node.finish()
         code = code or (1 if report.get('error') else 0)
         node.destroy_node()

@@ -322,6 +322,20 @@ class RecorderNode(Node):
         except Exception:  # noqa: BLE001 - a reader already gone: the check takes what came
             pass
 
+    def _take_queued(self) -> None:
+        """Take what each DDS reader still holds, without an executor: a sample that arrived
+        while no executor was waiting on the reader (the container's loop executor shut down,
+        the recorder's own not yet listening) raises no event for an EventsExecutor added
+        later, so the run's last ``link_marker`` stayed unread in every composed bag."""
+        for subscription in self.subscriptions_dds:
+            try:
+                with subscription.handle:
+                    while (taken := subscription.handle.take_message(
+                            subscription.msg_type, subscription.raw)) is not None:
+                        subscription.callback(taken[0])
+            except Exception:  # noqa: BLE001 - a reader already gone: the bag has what came
+                continue
+
     def _plant_announces(self) -> bool:
         """A plant's status writer (its node, in this namespace) is still matched."""
         from timo_msgs_py import topics
@@ -435,6 +449,7 @@ class RecorderNode(Node):
                         f'(its last here: t = {self.spans.last_status_sim_s or "?"} s; at '
                         f'most {deadline - now:.1f} s more)')
             executor.spin_once(timeout_sec=0.05)
+        self._take_queued()
 
     def finish(self) -> dict:
         """Stop taking messages, let the writer empty the cache, close the bag (summary,
