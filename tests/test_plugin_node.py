@@ -143,6 +143,9 @@ def test_after_a_fault_the_node_stays_up_and_a_reset_runs_it_again(domain, plugi
             controller_log.read_text()[-3000:]
         assert probe.controller_error.startswith(f"controller '{spec}' failed at t = 0.100000 s")
         assert 'gain table exhausted' in probe.controller_error
+        # the zero command and the ERROR status travel on two topics: either may come first
+        assert probe.spin_until(lambda: fault_ns in probe.commands, 60.0), \
+            sorted(probe.commands)[-3:]
         assert list(probe.commands[fault_ns]) == [0.0, 0.0, 0.0]
         # the plant asks again for t = 0.1005 s and gets nothing: the node stopped the run
         assert probe.spin_until(lambda: int(probe.plant_diagnostics.get('resends', 0)) >= 2,

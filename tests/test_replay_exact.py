@@ -127,16 +127,19 @@ def realtime_bags(tmp_path_factory) -> dict[str, Path]:
         _recorder(bags['both'], ('boundary_state', 'command', 'applied_command', 'clock'),
                   env, tmp / 'both.log')]
     init_rclpy(domain)
-    probe = TimeProbe(NS)
+    # t = 0 waits for the probe too (start_listeners): on a loaded machine its clock reader
+    # can match after a 0.5 s real-time run has begun, and the stall is placed by its clock
+    probe = TimeProbe(NS, listens=True)
     procs = []
     try:
         controller, _ = start_node('controller', PAPER_SCENARIO, NS,
-                                   {'start_subscribers': 3}, env=env, log_dir=tmp)
+                                   {'start_subscribers': 3, 'start_listeners': 1}, env=env,
+                                   log_dir=tmp)
         procs.append(controller)
         plant, plant_log = start_node(
             'plant', PAPER_SCENARIO, NS,
             {'mode': 'realtime', 'duration': REALTIME_S, 'start_subscribers': 3,
-             'controller_timeout': 0.05}, env=env, log_dir=tmp)
+             'controller_timeout': 0.05, 'start_listeners': 1}, env=env, log_dir=tmp)
         procs.append(plant)
         assert probe.wait_for_stamp(STOP_AT, 120.0), plant_log.read_text()
         stop_proven(controller)

@@ -70,9 +70,13 @@ def test_load_bag_returns_the_runs_arrays(runs, bags, scenario):
     run = load_bag(bags['closed'])
     record = runs['closed']
     arrays = run.arrays()
+    # (a bag does not say which controller ran: the record's 'controller' spec and its
+    # controller_state table are the one-process loop's; the bag's controller_state topic
+    # gives the paper's estimates, which are arrays of their own in the list)
     exact = [name for name in ARRAY_DOCS
              if name not in ('t', 't_profile', 'z', 'energy', 'beam_energy', 'open_loop',
-                             'scenario_yaml')]
+                             'scenario_yaml', 'controller', 'controller_state',
+                             'controller_state_fields')]
     for name in exact:
         assert name in arrays, name
         assert arrays[name].shape == record[name].shape, name

@@ -213,9 +213,13 @@ def _shadow_declarations() -> tuple[params.Declaration, ...]:
     """The shadow keys (:data:`timo_sim_node.core.shadow.KEYS`, declared after the realism
     keys by the plant node)."""
     out = []
-    for name, (_, _, declared) in shadow.KEYS.items():
-        out.append(params.string(name) if declared is None
-                   else params.double(name, declared[1], declared[2]))
+    for name, (default, _, declared) in shadow.KEYS.items():
+        if isinstance(default, bool):
+            out.append(params.boolean(name))            # shadow_accept_misfit
+        elif declared is None:
+            out.append(params.string(name))
+        else:
+            out.append(params.double(name, declared[1], declared[2]))
     return tuple(out)
 
 
