@@ -27,6 +27,9 @@ TIMING_MODULES = (
     'tests/test_graph.py', 'tests/test_replay_and_topic.py', 'tests/test_realism_graph.py',
     'tests/test_controller_node.py', 'tests/test_two_hosts.py', 'tests/test_fastdds.py',
     'tests/test_realtime_levers.py', 'tests/test_recorder_bytes.py', 'tests/test_shadow_graph.py',
+    # issue 24/25: real time with a stopped controller, a slow plug-in, the container's drain
+    'tests/test_replay_exact.py', 'tests/test_plugin_node.py', 'tests/test_container_bag_end.py',
+    'tests/test_plugin_graph.py',
 )
 HOG = 'while True:\n    pass\n'
 
