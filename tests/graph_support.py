@@ -8,6 +8,7 @@ import itertools
 import os
 import sys
 import time
+import zlib
 from pathlib import Path
 
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
@@ -24,9 +25,15 @@ from timo_msgs_py import runtime, topics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 #: Domain ids of this test session: from $TIMO_TEST_DOMAIN_BASE if set (so that two suites run
-#: side by side on one machine keep apart), else from the pid.  Under pytest-xdist each worker
-#: (gw0, gw1, ...) draws from a range of its own, so two tests running at once never share one.
-_BASE = int(os.environ.get('TIMO_TEST_DOMAIN_BASE') or 10 + (os.getpid() % 8) * 25)
+#: side by side on one machine keep apart), else from the test run.  Under pytest-xdist each
+#: worker (gw0, gw1, ...) draws from a range of its own, so two tests running at once never
+#: share one.  The base is the run's, the same in every worker (xdist's test-run id): drawn
+#: from each worker's own pid, two workers' ranges overlapped by up to 25 ids, and a twin of
+#: one worker's test answered another's (test_graph's bringup saw a foreign final stamp and
+#: stopped at 0.2 s; a controller test read a foreign controller's diagnostics).
+_RUN = os.environ.get('PYTEST_XDIST_TESTRUNUID') or str(os.getpid())
+_BASE = int(os.environ.get('TIMO_TEST_DOMAIN_BASE')
+            or 10 + (zlib.crc32(_RUN.encode()) % 8) * 25)
 _WORKER = os.environ.get('PYTEST_XDIST_WORKER', 'gw0')
 _WORKERS = max(1, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
 _SPAN = 230 // _WORKERS

@@ -445,14 +445,18 @@ def plugin_parameters(spec: str, values: dict[str, Any], where: dict[str, str], 
 
     :raises ScenarioError: where the refused value was set, and why.
     """
-    declarations = plugin_declarations(spec)
+    try:
+        declarations = plugin_declarations(spec)
+    except plugins.PluginError as error:        # a file's or a --set's controller value
+        raise ScenarioError(f'{where.get("controller", source)}: {CONTROLLER_SECTION}.'
+                            f'controller = {spec!r}: {error.reason}') from None
     declared = params.names(declarations)
     for name in values:
         if name not in declared:
             known = [*declared, *(n for n in CONTROLLER_NAMES if n not in RCLPY_KEYS)]
             close = difflib.get_close_matches(name, known, n=1)
             hint = (f'did you mean {close[0]!r}?' if close else
-                    'it declares: ' + (', '.join(declared) or 'none'))
+                    'it declares: ' + (', '.join(declared) or 'none') + '.')
             raise ScenarioError(
                 f'{where.get(name, source)}: unknown {CONTROLLER_SECTION} parameter {name!r} '
                 f'for controller {spec!r} ({hint} A node ignores a parameter it does not '
