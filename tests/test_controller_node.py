@@ -174,9 +174,11 @@ class Twin:
         return self.call(self.get_client, GetParameters.Request(names=[name])).values[0] \
             .double_value
 
-    def diagnostic_values(self, condition, timeout: float = 3.5) -> dict[str, str]:
-        """Values of the first diagnostics report (after now) for which ``condition`` holds."""
-        start = len(self.diagnostics)
+    def diagnostic_values(self, condition, timeout: float = 3.5, since: int | None = None
+                          ) -> dict[str, str]:
+        """Values of the first diagnostics report (after now, or after the ``since``-th one)
+        for which ``condition`` holds."""
+        start = len(self.diagnostics) if since is None else since
 
         def found():
             return next((s for s in self.diagnostics[start:]
@@ -252,11 +254,14 @@ def test_malformed_measurements_refused(twin):
     short.velocity = list(short.velocity)[:-1]
     renamed = convert.measurement_to_msg(good, 0)
     renamed.name = list(reversed(renamed.name))
+    # the report that says WARN is the first one after the refusals: it may come during the
+    # 0.5 s below, so it is searched for from before them (the next one is OK again)
+    before = len(twin.diagnostics)
     for msg in (nan, short, renamed):
         twin.pub.publish(msg)
     twin.spin_for(0.5)
     assert twin.commands == [] and twin.states == []
-    values = twin.diagnostic_values(lambda v: v['refused_measurements'] == '3')
+    values = twin.diagnostic_values(lambda v: v['refused_measurements'] == '3', since=before)
     assert twin.last_status.level == DiagnosticStatus.WARN
     assert twin.last_status.name == topics.CONTROLLER_NODE
     assert twin.last_status.hardware_id == '/' + topics.CONTROLLER_NODE
