@@ -448,8 +448,9 @@ def plugin_parameters(spec: str, values: dict[str, Any], where: dict[str, str], 
     try:
         declarations = plugin_declarations(spec)
     except plugins.PluginError as error:        # a file's or a --set's controller value
-        raise ScenarioError(f'{where.get("controller", source)}: {CONTROLLER_SECTION}.'
-                            f'controller = {spec!r}: {error.reason}') from None
+        # "timo_controller.controller 'spec': reason"
+        raise ScenarioError(f'{where.get("controller", source)}: {CONTROLLER_SECTION}.{error}'
+                            ) from None
     declared = params.names(declarations)
     for name in values:
         if name not in declared:
