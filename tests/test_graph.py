@@ -213,8 +213,14 @@ def _kill_controller_and_restart(probe: Probe, twin, env, tmp_path, expect: str)
     assert probe.spin_until(lambda: probe.latest_stamp() > 1000 * PERIOD_NS, 30.0)
     twin.controller.send_signal(signal.SIGKILL)
     twin.controller.wait()
-    assert probe.spin_until(lambda: (probe.last_diagnostics(topics.PLANT_NODE) or
-                                     (b'\x00', '', {}))[1] == 'controller silent', 15.0)
+    # 'controller silent' comes from the status timer as soon as the silence passes the
+    # time-out; the count comes from the loop (in real time the fallback's first period), so
+    # beside busy CPUs a status can say the first before the second: wait for both
+    def reported() -> bool:
+        level, message, values = (probe.last_diagnostics(topics.PLANT_NODE)
+                                  or (b'\x00', '', {}))
+        return message == 'controller silent' and int(values.get(expect, 0)) > 0
+    assert probe.spin_until(reported, 15.0), probe.last_diagnostics(topics.PLANT_NODE)
     level, _, values = probe.last_diagnostics(topics.PLANT_NODE)
     assert level == b'\x02' and int(values[expect]) > 0
     stopped_at = probe.latest_stamp()
