@@ -12,7 +12,11 @@ and replayed with the scenario's own values (biases 0, no delay: the exact measu
   two separate recorders beside it (``timo record --topics``): command only, applied_command
   only;
 - **real time, realism off**, plant and controller as processes, the controller SIGSTOPped
-  (proven) from t = 0.1 s to t = 0.3 s of the plant's clock with controller_timeout 0.05 s:
+  (proven) from t = 0.1 s to t = 0.3 s of the plant's clock (2 s of wall time at real-time
+  factor 0.1) with controller_timeout 0.5 s: the first 0.5 s of the stop are stale periods
+  and the rest fallback, whatever the load (at factor 1 and a 0.05 s time-out, beside two
+  CPU hogs the controller never answered within the time-out: 1000 fallback periods, 0
+  stale):
   stale periods, then the zero fallback, then stale answers again; recorded by a recorder of
   command only and one of command and applied_command.  The bags' metadata announces the
   stale and fallback periods; applied_command (published every real-time period) replays
@@ -139,7 +143,8 @@ def realtime_bags(tmp_path_factory) -> dict[str, Path]:
         plant, plant_log = start_node(
             'plant', PAPER_SCENARIO, NS,
             {'mode': 'realtime', 'duration': REALTIME_S, 'start_subscribers': 3,
-             'controller_timeout': 0.05, 'start_listeners': 1}, env=env, log_dir=tmp)
+             'controller_timeout': 0.5, 'real_time_factor': 0.1, 'start_listeners': 1},
+            env=env, log_dir=tmp)
         procs.append(plant)
         assert probe.wait_for_stamp(STOP_AT, 120.0), plant_log.read_text()
         stop_proven(controller)
