@@ -313,14 +313,7 @@ class RecorderNode(Node):
     def _take_statuses(self) -> None:
         """Read the plant's statuses still queued in the status reader (the container stops
         its recorder without spinning it again: the plant's final status is there)."""
-        subscription = self._status_subscription
-        try:
-            with subscription.handle:
-                while (taken := subscription.handle.take_message(
-                        subscription.msg_type, subscription.raw)) is not None:
-                    self._on_status(taken[0])
-        except Exception:  # noqa: BLE001 - a reader already gone: the check takes what came
-            pass
+        _take_all(self._status_subscription, self._on_status)
 
     def _take_queued(self) -> None:
         """Take what each DDS reader still holds, without an executor: a sample that arrived
@@ -328,13 +321,7 @@ class RecorderNode(Node):
         the recorder's own not yet listening) raises no event for an EventsExecutor added
         later, so the run's last ``link_marker`` stayed unread in every composed bag."""
         for subscription in self.subscriptions_dds:
-            try:
-                with subscription.handle:
-                    while (taken := subscription.handle.take_message(
-                            subscription.msg_type, subscription.raw)) is not None:
-                        subscription.callback(taken[0])
-            except Exception:  # noqa: BLE001 - a reader already gone: the bag has what came
-                continue
+            _take_all(subscription, subscription.callback)
 
     def _plant_announces(self) -> bool:
         """A plant's status writer (its node, in this namespace) is still matched."""
@@ -563,6 +550,18 @@ def topic_selection(value: object) -> tuple[str, ...]:
         raise ValueError(f'topics = {unknown} not known: the twin topics are '
                          f'{", ".join(topics.TOPICS)}')
     return tuple(dict.fromkeys(names)) or tuple(topics.TOPICS)
+
+
+def _take_all(subscription, handle) -> None:
+    """Pass every message still queued in ``subscription``'s reader to ``handle``, without an
+    executor (as rclpy's ``wait_for_message`` takes); a reader already gone gives nothing."""
+    try:
+        with subscription.handle:
+            while (taken := subscription.handle.take_message(
+                    subscription.msg_type, subscription.raw)) is not None:
+                handle(taken[0])
+    except Exception:  # noqa: BLE001 - a reader already gone: the bag has what came
+        pass
 
 
 def read_report(bag) -> dict:
